@@ -1,0 +1,1 @@
+"""Pure tensor math of the thesis: one function per equation (no TorchRL, no TensorDict)."""
