@@ -18,6 +18,7 @@ import torch
 
 __all__ = [
     "hyper_log_prob",
+    "hyper_log_prob_terms",
     "hyper_score",
     "policy_mean",
     "policy_log_prob",
@@ -25,6 +26,17 @@ __all__ = [
 ]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def hyper_log_prob_terms(theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """Per-coordinate terms log N(θᵢ; ηᵢ, τᵢ²) of the hyper-policy (§2.3.3): ``[*B, N, d]``.
+
+    log p(θ|ρ) is their sum over the last dim, and the i-th term depends on (ηᵢ, τᵢ) only.
+    """
+    eta = eta.unsqueeze(-2)
+    tau = tau.unsqueeze(-2)
+    z = (theta - eta) / tau
+    return -0.5 * z.square() - tau.log() - _LOG_SQRT_2PI
 
 
 def hyper_log_prob(theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -38,10 +50,7 @@ def hyper_log_prob(theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) ->
     Returns:
         ``[*B, N]``: Σᵢ −(θᵢ − ηᵢ)²/(2τᵢ²) − log τᵢ − ½ log 2π.
     """
-    eta = eta.unsqueeze(-2)
-    tau = tau.unsqueeze(-2)
-    z = (theta - eta) / tau
-    return (-0.5 * z.square() - tau.log() - _LOG_SQRT_2PI).sum(-1)
+    return hyper_log_prob_terms(theta, eta, tau).sum(-1)
 
 
 def hyper_score(

@@ -1,0 +1,197 @@
+"""Baselines: the moving average (§3.3.1), the optimal constant baselines (Thm 3.4, Thm 4.2 and
+Peters & Schaal's for REINFORCE, §3.3.1), and how a baseline enters an estimator.
+
+A *baseline* b turns the return Rₙ of sample n into the coefficient wₙ (Rₙ − b) that multiplies
+the score of that sample. Its accepted forms, relative to the trial dims ``*B``:
+
+* a float, or a tensor of shape ``[*B]`` — one constant per trial (the thesis' baselines);
+* a tensor ``[*B, N]`` — one value per sample (the moving average, leave-one-out baselines);
+* a tensor ``[*B, N|1, d|1]`` — per sample and/or per coordinate of the score block;
+* a pair ``(b_eta, b_tau)`` of the above — one baseline per block of ρ = (η, τ).
+"""
+
+from __future__ import annotations
+
+from typing import Union
+
+import torch
+
+__all__ = [
+    "BaselineLike",
+    "moving_average_baseline",
+    "weighted_mean_log_space",
+    "leave_one_out_weighted_mean_log_space",
+    "advantage_coefficients",
+]
+
+BaselineLike = Union[float, torch.Tensor, tuple[Union[float, torch.Tensor], Union[float, torch.Tensor]]]
+
+
+def moving_average_baseline(
+    returns: torch.Tensor, initial: torch.Tensor | float | None, xi: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The adaptive reinforcement baseline of Williams (1992), §3.3.1.
+
+    b(n) = ξ R(hⁿ⁻¹) + (1 − ξ) b(n − 1): sample n is compared with the exponential moving
+    average of the returns *before* it, so bₙ is independent of sample n and the estimator
+    stays unbiased.
+
+    Evaluated as bₙ₊₁ = bₙ + ξ (Rₙ − bₙ), which is the same recursion and keeps bₙ exactly
+    equal to R when every return equals R (so the gradient is exactly zero then).
+
+    Args:
+        returns: ``[*B, N]`` returns in sampling order.
+        initial: b(1), the state carried from earlier iterations, ``[*B]`` or a float. ``None``
+            means no earlier experience: b(1) is set to the first return R(h¹). (The thesis
+            leaves b(1) open; this choice makes the first sample contribute nothing instead
+            of the full return.)
+        xi: ξ ∈ (0, 1]. The thesis gives no value; the configs use ξ = 0.1, the value of
+            Sehnke et al.'s PGPE implementation.
+
+    Returns:
+        ``(baselines [*B, N], next_state [*B])`` with ``next_state`` = b(N + 1).
+    """
+    if not 0.0 < xi <= 1.0:
+        raise ValueError(f"moving-average xi must be in (0, 1]; got {xi!r}")
+    if returns.ndim < 1 or returns.shape[-1] == 0:
+        raise ValueError(f"returns must have shape [*B, N] with N ≥ 1; got {tuple(returns.shape)}")
+    batch = returns.shape[:-1]
+    if initial is None:
+        b = returns[..., 0].clone()
+    else:
+        b = torch.as_tensor(initial, dtype=returns.dtype, device=returns.device).expand(batch).clone()
+    out = torch.empty_like(returns)
+    # N is the number of episodes per iteration (tens to hundreds): the recursion over
+    # samples is sequential by definition; trials are batched.
+    for n in range(returns.shape[-1]):
+        out[..., n] = b
+        b = b + xi * (returns[..., n] - b)
+    return out, b
+
+
+def weighted_mean_log_space(
+    values: torch.Tensor, logits: torch.Tensor, fallback_logits: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Σₙ sₙ vₙ with sₙ = softmax(logits)ₙ, computed without leaving log space.
+
+    This is the form of every optimal constant baseline: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² is the
+    mean of R under weights with logits 2 log w + log ‖f‖², so weights that would underflow in
+    linear space (d = 10⁴, stale samples) are fine here.
+
+    The mean is taken around a reference value (the first entry) so that when every value
+    is equal the result equals it exactly, whatever the rounding of the weights.
+
+    Fallback (documented, RELIABILITY.md): where every logit is −inf (the denominator
+    Σ w²‖f‖² is exactly zero, e.g. every θ equals η), the ``fallback_logits`` are used (the
+    callers pass 2 log w, i.e. the w²-weighted mean), and where those are also all −inf (or
+    absent) the plain mean. No NaN is produced.
+
+    Args:
+        values: ``[*B, N]``.
+        logits: ``[*B, N]``, may hold −inf.
+        fallback_logits: ``[*B, N]`` or ``None``.
+
+    Returns:
+        ``[*B]``.
+    """
+    dead = torch.isneginf(logits).all(-1, keepdim=True)
+    if fallback_logits is not None:
+        logits = torch.where(dead, fallback_logits, logits)
+        dead = torch.isneginf(logits).all(-1, keepdim=True)
+    logits = torch.where(dead, torch.zeros_like(logits), logits)
+    s = torch.softmax(logits, dim=-1)
+    ref = values[..., :1]
+    return ref[..., 0] + (s * (values - ref)).sum(-1)
+
+
+def leave_one_out_weighted_mean_log_space(values: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """For each n, Σ_{m≠n} s⁽ⁿ⁾ₘ vₘ with s⁽ⁿ⁾ = softmax over the logits of the *other* samples.
+
+    The leave-one-out optimal baseline b₋ₙ does not depend on sample n, so the estimator
+    with it is exactly unbiased (the plug-in b* of the thesis, estimated from all samples
+    including n, has an O(1/N) bias; the thesis notes this in §4.3). O(N): prefix and suffix
+    sums, shifted by the largest logit among the others (the second largest for the argmax)
+    so that nothing underflows. Where no other sample has a finite logit (N = 1, or all other
+    weights are zero), the plain mean of the other values is used, and 0 when N = 1.
+
+    Args:
+        values: ``[*B, N]``.
+        logits: ``[*B, N]``.
+
+    Returns:
+        ``[*B, N]``.
+    """
+    n = values.shape[-1]
+    if n == 1:
+        return torch.zeros_like(values)
+    top2 = logits.topk(2, dim=-1)
+    is_max = torch.zeros_like(logits, dtype=torch.bool).scatter_(-1, top2.indices[..., :1], True)
+    ref = values[..., :1]
+    centered = values - ref
+
+    def excl_sum(x: torch.Tensor) -> torch.Tensor:
+        # Σ_{m≠n} xₘ without subtracting xₙ from a total (no cancellation, no inf − inf).
+        zero = torch.zeros_like(x[..., :1])
+        prefix = torch.cat([zero, x.cumsum(-1)[..., :-1]], -1)
+        suffix = torch.cat([x.flip(-1).cumsum(-1).flip(-1)[..., 1:], zero], -1)
+        return prefix + suffix
+
+    out = []
+    for shift, drop_max in ((top2.values[..., :1], False), (top2.values[..., 1:2], True)):
+        shift = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+        e = torch.exp(logits - shift)
+        if drop_max:
+            # pass for the argmax itself: its own term is excluded (and may overflow here)
+            e = torch.where(is_max, torch.zeros_like(e), e)
+        den = excl_sum(e)
+        num = excl_sum(e * centered)
+        plain = excl_sum(centered) / (n - 1)
+        safe_den = torch.where(den > 0, den, torch.ones_like(den))
+        out.append(torch.where(den > 0, num / safe_den, plain))
+    return ref + torch.where(is_max, out[1], out[0])
+
+
+def _expand(b: float | torch.Tensor, like: torch.Tensor, nb: int, blockwise: bool) -> torch.Tensor:
+    """Bring a baseline to a shape broadcastable against ``[*B, N, d]`` (see module doc)."""
+    b = torch.as_tensor(b, dtype=like.dtype, device=like.device)
+    if b.ndim == 0:
+        return b
+    if b.ndim == nb:
+        return b[..., None, None]
+    if b.ndim == nb + 1:
+        return b[..., None]
+    if b.ndim == nb + 2:
+        return b
+    raise ValueError(
+        f"a baseline{' block' if blockwise else ''} must be a float or have shape [*B], [*B, N] "
+        f"or [*B, N|1, d|1] with *B = {list(like.shape[:nb])}; got {tuple(b.shape)}"
+    )
+
+
+def advantage_coefficients(
+    returns: torch.Tensor,
+    baseline: BaselineLike = 0.0,
+    log_weights: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample, per-block coefficients wₙ (Rₙ − b) that multiply the scores (§3.3.1, §4.2.2).
+
+    Args:
+        returns: ``[*B, N]``.
+        baseline: see the module docstring.
+        log_weights: log wₙ, ``[*B, N]``, or ``None`` for w ≡ 1. wₙ = exp(log wₙ) is formed
+            here, after any truncation or normalisation has been done in log space.
+
+    Returns:
+        ``(c_eta, c_tau)``, each broadcastable to ``[*B, N, d]``.
+    """
+    nb = returns.ndim - 1
+    r = returns[..., None]
+    if isinstance(baseline, tuple):
+        b_eta, b_tau = (_expand(b, returns, nb, True) for b in baseline)
+    else:
+        b_eta = b_tau = _expand(baseline, returns, nb, False)
+    c_eta, c_tau = r - b_eta, r - b_tau
+    if log_weights is not None:
+        w = log_weights.exp()[..., None]
+        c_eta, c_tau = w * c_eta, w * c_tau
+    return c_eta, c_tau

@@ -1,0 +1,167 @@
+"""Importance weights for sample reuse (§4.2), in log space.
+
+w(θ) = p(θ|ρ) / p(θ|ρ′) is never formed as a ratio: log w = log p(θ|ρ) − log p(θ|ρ′), and
+truncation, self-normalisation and the effective sample size all work on log w.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from pgpe_rl.estimators._checks import (
+    check_finite,
+    check_hyper_params,
+    check_per_sample,
+    check_samples,
+)
+from pgpe_rl.estimators.baselines import BaselineLike
+from pgpe_rl.estimators.pgpe import RhoGradient, pgpe_gradient, pgpe_optimal_baseline
+from pgpe_rl.estimators.scores import hyper_log_prob
+
+__all__ = [
+    "log_importance_weights",
+    "truncate_log_weights",
+    "self_normalize_log_weights",
+    "effective_sample_size",
+    "log_sup_importance_weight",
+    "iw_pgpe_gradient",
+    "iw_pgpe_ob_gradient",
+]
+
+
+def log_importance_weights(
+    theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor, sample_log_prob: torch.Tensor
+) -> torch.Tensor:
+    """log w(θₙ) = log p(θₙ|ρ) − log p(θₙ|ρ′) (§4.2.1).
+
+    Args:
+        theta: ``[*B, N, d]`` reused samples.
+        eta, tau: the target ρ, ``[*B, d]``.
+        sample_log_prob: log p(θₙ|ρ′) recorded when θₙ was drawn, ``[*B, N]``. It must be
+            computed by :func:`pgpe_rl.estimators.scores.hyper_log_prob` (same constants), so
+            that ρ′ = ρ gives log w = 0 exactly.
+
+    Returns:
+        ``[*B, N]``.
+    """
+    check_hyper_params(eta, tau)
+    n = check_samples(theta, eta)
+    check_per_sample("sample_log_prob", sample_log_prob, eta.shape[:-1], n)
+    check_finite("sample_log_prob", sample_log_prob)
+    return hyper_log_prob(theta, eta, tau) - sample_log_prob
+
+
+def truncate_log_weights(
+    log_weights: torch.Tensor, c: float | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight truncation w ← min{w, c} (Wawrzynski 2009; §4.3.2 and §4.3.3 use c = 2), in log space.
+
+    Args:
+        log_weights: ``[*B, N]``.
+        c: the cap, > 0; ``None`` or ``math.inf`` leaves the weights unchanged (bit for bit).
+
+    Returns:
+        ``(truncated log-weights, mask of the truncated samples)``.
+    """
+    if c is None or c == math.inf:
+        return log_weights, torch.zeros_like(log_weights, dtype=torch.bool)
+    if not c > 0:
+        raise ValueError(f"truncation c must be > 0 (or None for none); got {c!r}")
+    log_c = math.log(c)
+    return log_weights.clamp(max=log_c), log_weights > log_c
+
+
+def self_normalize_log_weights(log_weights: torch.Tensor) -> torch.Tensor:
+    """Self-normalised weights w̃ₙ = N wₙ / Σₘ wₘ (mean 1), in log space (Shelton 2001).
+
+    Self-normalisation trades a small O(1/N) bias for robustness to the scale of w; it is an
+    option, not the thesis' IW-PGPE.
+    """
+    n = log_weights.shape[-1]
+    return log_weights - torch.logsumexp(log_weights, -1, keepdim=True) + math.log(n)
+
+
+def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
+    """Kish's effective sample size (Σw)² / Σw², in log space: ``[*B, N] → [*B]``.
+
+    Equals N for equal weights and 1 when a single weight dominates.
+    """
+    return torch.exp(
+        2.0 * torch.logsumexp(log_weights, -1) - torch.logsumexp(2.0 * log_weights, -1)
+    )
+
+
+def log_sup_importance_weight(
+    eta: torch.Tensor, tau: torch.Tensor, eta_p: torch.Tensor, tau_p: torch.Tensor
+) -> torch.Tensor:
+    """log sup_θ p(θ|ρ)/p(θ|ρ′) for diagonal Gaussians: the w_max of Thm 4.1 / Thm 4.3, exact.
+
+    Per coordinate, with τ < τ′ the log-ratio is a concave quadratic whose maximum is
+    log(τ′/τ) + (η − η′)² / (2(τ′² − τ²)); with τ > τ′ (or τ = τ′ and η ≠ η′) the ratio is
+    unbounded (+inf); with τ = τ′ and η = η′ it is 1.
+
+    Args:
+        eta, tau: target ρ, ``[*B, d]``; eta_p, tau_p: sampling ρ′, same shape.
+
+    Returns:
+        ``[*B]``.
+    """
+    d2 = (eta - eta_p).square()
+    gap = tau_p.square() - tau.square()
+    finite = (tau_p.log() - tau.log()) + d2 / (2.0 * torch.where(gap > 0, gap, torch.ones_like(gap)))
+    per = torch.where(
+        gap > 0,
+        finite,
+        torch.where((gap == 0) & (d2 == 0), torch.zeros_like(finite), torch.full_like(finite, math.inf)),
+    )
+    return per.sum(-1)
+
+
+def iw_pgpe_gradient(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    baseline: BaselineLike = 0.0,
+    truncation: float | None = None,
+    self_normalize: bool = False,
+) -> RhoGradient:
+    """Importance-weighted PGPE (§4.2.1, with a baseline §4.2.2).
+
+    ∇ρĴ_IW = 1/N′ Σₙ w(θ′ₙ) (R(h′ₙ) − b) ∇ρ log p(θ′ₙ|ρ), w = p(θ|ρ)/p(θ|ρ′),
+    optionally with w truncated (min{w, c}) and/or self-normalised, in that order.
+
+    Returns:
+        :class:`RhoGradient`.
+    """
+    log_w = log_importance_weights(theta, eta, tau, sample_log_prob)
+    log_w, _ = truncate_log_weights(log_w, truncation)
+    if self_normalize:
+        log_w = self_normalize_log_weights(log_w)
+    return pgpe_gradient(theta, returns, eta, tau, baseline, log_w)
+
+
+def iw_pgpe_ob_gradient(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    truncation: float | None = None,
+) -> tuple[RhoGradient, torch.Tensor]:
+    """IW-PGPE with the optimal constant baseline (Thm 4.2): the thesis' proposed method.
+
+    b* = Σ Rₙ wₙ² ‖∇ρ log p(θₙ|ρ)‖² / Σ wₙ² ‖∇ρ log p(θₙ|ρ)‖², then the IW gradient with b*.
+    With ``truncation=c`` the truncated weights min{w, c} are used in both (Truncated
+    IW-PGPE-OB, §4.3.3).
+
+    Returns:
+        ``(gradient, baseline [*B])``.
+    """
+    log_w = log_importance_weights(theta, eta, tau, sample_log_prob)
+    log_w, _ = truncate_log_weights(log_w, truncation)
+    b = pgpe_optimal_baseline(theta, returns, eta, tau, log_w)
+    return pgpe_gradient(theta, returns, eta, tau, b, log_w), b
