@@ -29,7 +29,7 @@ from pgpe_rl.estimators.importance import (
     iw_pgpe_gradient,
     iw_pgpe_ob_gradient,
     log_importance_weights,
-    log_sup_importance_weight,
+    log_importance_weight_range,
     self_normalize_log_weights,
     truncate_log_weights,
 )
@@ -83,7 +83,7 @@ __all__ = [
     "iw_pgpe_variance_upper_bounds",
     "leave_one_out_weighted_mean_log_space",
     "log_importance_weights",
-    "log_sup_importance_weight",
+    "log_importance_weight_range",
     "moving_average_baseline",
     "normalized_step_size",
     "ob_variance_upper_bounds",

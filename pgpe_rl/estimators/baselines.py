@@ -42,9 +42,9 @@ def moving_average_baseline(
     Args:
         returns: ``[*B, N]`` returns in sampling order.
         initial: b(1), the state carried from earlier iterations, ``[*B]`` or a float. ``None``
-            means no earlier experience: b(1) is set to the first return R(h¹). (The thesis
-            leaves b(1) open; this choice makes the first sample contribute nothing instead
-            of the full return.)
+            means no earlier experience: b(1) = 0. (The thesis leaves b(1) open. Taking
+            b(1) = R(h¹) instead would silence the first sample and bias the estimate by the
+            factor (N − 1)/N; b(1) = 0 keeps it unbiased.)
         xi: ξ ∈ (0, 1]. The thesis gives no value; the configs use ξ = 0.1, the value of
             Sehnke et al.'s PGPE implementation.
 
@@ -57,7 +57,7 @@ def moving_average_baseline(
         raise ValueError(f"returns must have shape [*B, N] with N ≥ 1; got {tuple(returns.shape)}")
     batch = returns.shape[:-1]
     if initial is None:
-        b = returns[..., 0].clone()
+        b = torch.zeros(batch, dtype=returns.dtype, device=returns.device)
     else:
         b = torch.as_tensor(initial, dtype=returns.dtype, device=returns.device).expand(batch).clone()
     out = torch.empty_like(returns)

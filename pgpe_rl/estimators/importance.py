@@ -25,7 +25,7 @@ __all__ = [
     "truncate_log_weights",
     "self_normalize_log_weights",
     "effective_sample_size",
-    "log_sup_importance_weight",
+    "log_importance_weight_range",
     "iw_pgpe_gradient",
     "iw_pgpe_ob_gradient",
 ]
@@ -93,30 +93,34 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
     )
 
 
-def log_sup_importance_weight(
+def log_importance_weight_range(
     eta: torch.Tensor, tau: torch.Tensor, eta_p: torch.Tensor, tau_p: torch.Tensor
-) -> torch.Tensor:
-    """log sup_θ p(θ|ρ)/p(θ|ρ′) for diagonal Gaussians: the w_max of Thm 4.1 / Thm 4.3, exact.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log inf_θ w(θ), log sup_θ w(θ)) for w = p(θ|ρ)/p(θ|ρ′), diagonal Gaussians, exact: the
+    w_min and w_max of Thms 4.1 and 4.3.
 
-    Per coordinate, with τ < τ′ the log-ratio is a concave quadratic whose maximum is
-    log(τ′/τ) + (η − η′)² / (2(τ′² − τ²)); with τ > τ′ (or τ = τ′ and η ≠ η′) the ratio is
-    unbounded (+inf); with τ = τ′ and η = η′ it is 1.
+    Per coordinate the log-ratio log(τ′/τ) − (θ−η)²/(2τ²) + (θ−η′)²/(2τ′²) is a quadratic in θ
+    whose stationary value is log(τ′/τ) + (η − η′)²/(2(τ′² − τ²)). With τ < τ′ it is concave:
+    that value is the sup and the inf is 0 (−inf in log space). With τ > τ′ it is convex: the
+    value is the inf and the sup is +inf. With τ = τ′ the ratio is constant 1 if η = η′ and
+    unbounded both ways otherwise. So a finite w_max and a positive w_min never hold together
+    unless ρ = ρ′ (the thesis' Table 4.1 uses the empirical extremes instead).
 
     Args:
         eta, tau: target ρ, ``[*B, d]``; eta_p, tau_p: sampling ρ′, same shape.
 
     Returns:
-        ``[*B]``.
+        ``(log_w_min [*B], log_w_max [*B])``.
     """
     d2 = (eta - eta_p).square()
     gap = tau_p.square() - tau.square()
-    finite = (tau_p.log() - tau.log()) + d2 / (2.0 * torch.where(gap > 0, gap, torch.ones_like(gap)))
-    per = torch.where(
-        gap > 0,
-        finite,
-        torch.where((gap == 0) & (d2 == 0), torch.zeros_like(finite), torch.full_like(finite, math.inf)),
-    )
-    return per.sum(-1)
+    safe_gap = torch.where(gap != 0, gap, torch.ones_like(gap))
+    value = (tau_p.log() - tau.log()) + d2 / (2.0 * safe_gap)
+    inf = torch.full_like(value, math.inf)
+    same = (gap == 0) & (d2 == 0)
+    lo = torch.where(gap < 0, value, torch.where(same, torch.zeros_like(value), -inf))
+    hi = torch.where(gap > 0, value, torch.where(same, torch.zeros_like(value), inf))
+    return lo.sum(-1), hi.sum(-1)
 
 
 def iw_pgpe_gradient(

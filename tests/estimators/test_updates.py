@@ -1,0 +1,74 @@
+"""The thesis' update rule ε = c/‖∇ρĴ‖ with the τ floor, and its torch.optim form."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pgpe_rl.distributions import GaussianHyperPolicy
+from pgpe_rl.estimators import adaptive_step, clamp_tau, normalized_step_size
+from pgpe_rl.optim import NormalizedGradientAscent
+
+D64 = torch.float64
+
+
+def test_adaptive_step_has_length_c_in_rho_space(gen):
+    eta, tau = torch.randn(4, 3, generator=gen, dtype=D64), 1 + torch.rand(4, 3, generator=gen, dtype=D64)
+    g_eta, g_tau = torch.randn(4, 3, generator=gen, dtype=D64), 0.1 * torch.randn(4, 3, generator=gen, dtype=D64)
+    e2, t2, clamped = adaptive_step(eta, tau, g_eta, g_tau, c=0.1)
+    step = torch.cat([e2 - eta, t2 - tau], -1)
+    torch.testing.assert_close(step.norm(dim=-1), torch.full((4,), 0.1, dtype=D64), rtol=1e-12, atol=0)
+    cos = torch.nn.functional.cosine_similarity(step, torch.cat([g_eta, g_tau], -1), dim=-1)
+    torch.testing.assert_close(cos, torch.ones(4, dtype=D64), rtol=1e-12, atol=0)
+    assert torch.equal(clamped, torch.zeros(4, dtype=torch.long))
+
+
+def test_zero_gradient_leaves_rho_unchanged_bit_for_bit():
+    eta = torch.tensor([[-0.0, 1.5], [0.3, -2.0]])
+    tau = torch.tensor([[1.0, 0.2], [0.7, 0.06]])
+    zero = torch.zeros_like(eta)
+    g_eta = torch.tensor([[0.0, 0.0], [1.0, 0.0]])
+    e2, t2, _ = adaptive_step(eta, tau, torch.where(torch.tensor([[True], [False]]), zero, g_eta), zero, c=1.0)
+    assert torch.equal(e2[0], eta[0]) and torch.equal(t2[0], tau[0])
+    assert torch.signbit(e2[0, 0])  # even −0.0 stays −0.0
+    assert not torch.equal(e2[1], eta[1])
+    assert normalized_step_size(torch.tensor([0.0, 2.0]), 1.0).tolist() == [0.0, 0.5]
+
+
+def test_tau_floor_clamps_and_counts():
+    tau, n = clamp_tau(torch.tensor([[0.01, 0.5, -0.2], [0.05, 0.049, 1.0]]), 0.05)
+    assert torch.equal(tau, torch.tensor([[0.05, 0.5, 0.05], [0.05, 0.05, 1.0]]))
+    assert n.tolist() == [2, 1]
+    eta, tau2, clamped = adaptive_step(torch.zeros(1, 1), torch.tensor([[0.1]]), torch.zeros(1, 1), torch.tensor([[-1.0]]), c=1.0)
+    assert tau2.item() == pytest.approx(0.05) and clamped.item() == 1
+    with pytest.raises(ValueError, match="tau floor"):
+        clamp_tau(tau, 0.0)
+
+
+def test_non_finite_gradient_is_refused():
+    with pytest.raises(ValueError, match="not finite"):
+        adaptive_step(torch.zeros(2), torch.ones(2), torch.tensor([float("nan"), 0.0]), torch.zeros(2), c=1.0)
+
+
+def test_optimizer_matches_the_pure_rule_per_trial(gen):
+    hp = GaussianHyperPolicy(torch.randn(3, 4, generator=gen, dtype=D64), 0.8)
+    g_eta, g_tau = torch.randn(3, 4, generator=gen, dtype=D64), torch.randn(3, 4, generator=gen, dtype=D64)
+    g_eta[1] = 0.0
+    g_tau[1] = 0.0
+    ref = adaptive_step(hp.eta.detach(), hp.tau.detach(), g_eta, g_tau, c=0.3)
+    opt = NormalizedGradientAscent([hp.eta, hp.tau], lr=0.3, trial_dims=1)
+    hp.eta.grad, hp.tau.grad = -g_eta, -g_tau  # the loss gradient is −∇ρĴ
+    before = hp.eta.detach().clone()
+    opt.step()
+    hp.clamp_tau_()
+    torch.testing.assert_close(hp.eta.detach(), ref[0], rtol=0, atol=1e-15)
+    torch.testing.assert_close(hp.tau.detach(), ref[1], rtol=0, atol=1e-15)
+    assert torch.equal(hp.eta.detach()[1], before[1])
+
+
+def test_optimizer_validates_arguments():
+    p = torch.nn.Parameter(torch.zeros(2))
+    with pytest.raises(ValueError, match="lr"):
+        NormalizedGradientAscent([p], lr=0.0)
+    with pytest.raises(ValueError, match="trial_dims"):
+        NormalizedGradientAscent([p], lr=1.0, trial_dims=-1)
