@@ -1,0 +1,6 @@
+# REINFORCE (Eq. 2.2) with the Gaussian policy; tau0 is the initial σ.
+name: REINFORCE
+family: reinforce
+baseline: none
+weighting: none
+window: 1

@@ -1,0 +1,28 @@
+# The training system's root config. Groups: algo/ (the method), env/ (the task), logger/,
+# experiment/ (overrides for one thesis experiment). The schema (types, key names) is
+# pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate before anything
+# is built.
+defaults:
+  - train_schema
+  - algo: iw_pgpe_ob
+  - env: mountain_car
+  - logger: default
+  - optional experiment: null
+  - _self_
+
+seed: 0
+iterations: 100
+episodes: 10          # N per iteration and trial
+trials: 10            # independent runs, batched as tensors
+eval_episodes: 100    # fresh test episodes per trial and evaluation (thesis: 100)
+eval_every: 1
+checkpoint_every: 1
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_${env.name}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_${env.name}
+    subdir: seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,4 @@
+tensorboard: true
+csv: true
+progress: true
+plot: true

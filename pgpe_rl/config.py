@@ -1,0 +1,212 @@
+"""Structured-config schemas of the training system and their validation.
+
+OmegaConf checks key names and types against these dataclasses (an unknown or misspelt key, or
+a wrong type, fails with the full key, e.g. ``algo.lrr``); :func:`validate` checks ranges and
+combinations and raises :class:`ConfigError` naming the full key and the value. Both happen
+before any env, logger or file is created.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = [
+    "AlgoConfig",
+    "EnvConfig",
+    "PolicyConfig",
+    "LoggerConfig",
+    "TrainConfig",
+    "ConfigError",
+    "register_configs",
+    "validate",
+    "to_yaml",
+    "from_yaml",
+]
+
+FAMILIES = ("pgpe", "reinforce")
+BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
+WEIGHTINGS = ("none", "naive", "importance")
+OPTIMIZERS = ("normalized", "sgd", "adam")
+ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9dof", "gym")
+FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
+POLICIES = ("linear", "mlp")
+DTYPES = ("float32", "float64")
+
+
+class ConfigError(ValueError):
+    """A configuration value out of range, naming the full key and the value."""
+
+
+@dataclass
+class AlgoConfig:
+    """The method: a row of EXPERIMENTS.md, as options of the loss modules and the update."""
+
+    name: str = "iw_pgpe_ob"  # a label for logs and plots
+    family: str = "pgpe"  # pgpe | reinforce
+    baseline: str = "optimal"  # none | moving | optimal | optimal_per_coordinate
+    symmetric: bool = False  # symmetric sampling (§3.4.1), PGPE only
+    weighting: str = "importance"  # none | naive | importance
+    truncation: Optional[float] = None  # w ← min{w, c}
+    self_normalize: bool = False
+    leave_one_out: bool = False
+    # ξ of the moving-average baseline: the thesis gives no value; 0.1 is the value of
+    # Sehnke et al.'s PGPE implementation.
+    xi: float = 0.1
+    window: Optional[int] = None  # iterations of records reused (K); None keeps all
+    optimizer: str = "normalized"  # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam
+    lr: Optional[float] = None  # None: the task's env.default_lr (the thesis' c per task)
+    tau0: float = 1.0  # initial τ (or σ for REINFORCE)
+    tau_floor: float = 0.05
+    eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
+
+
+@dataclass
+class EnvConfig:
+    """The task."""
+
+    name: str = "mountain_car"  # toy | cartpole | mountain_car | reach_2dof | reach_4dof | reach_9dof | gym
+    horizon: int = 40  # T
+    gamma: float = 0.95
+    features: str = "auto"  # auto (the thesis' features for the task) | identity | ...
+    dtype: str = "float32"
+    # The thesis' step constant c of ε = c/‖∇ρĴ‖ for this task: 1 for mountain car, 0.1 for the
+    # toy and the humanoid (§4.3). It states none for cart-pole (§3.4.2); 0.1 is our choice.
+    default_lr: float = 1.0
+    force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
+    gym_id: Optional[str] = None  # for name=gym: a Gymnasium id with a continuous action space
+
+
+@dataclass
+class PolicyConfig:
+    """The deterministic policy whose parameters θ PGPE searches."""
+
+    kind: str = "linear"  # linear a = Θᵀφ(s) | mlp (PGPE over its flattened weights)
+    hidden: list[int] = field(default_factory=lambda: [16])
+    action_scale: float = 1.0  # MLP output tanh(·) × action_scale
+
+
+@dataclass
+class LoggerConfig:
+    tensorboard: bool = True
+    csv: bool = True
+    progress: bool = True
+    plot: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; ``pgpe-train`` / ``recipes/train.py`` take it from Hydra."""
+
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    seed: int = 0
+    iterations: int = 100
+    episodes: int = 10  # N per iteration and trial
+    trials: int = 1  # independent runs batched as tensors
+    eval_episodes: int = 100
+    eval_every: int = 1
+    checkpoint_every: int = 1
+    resume: Optional[str] = None  # a run directory to continue
+    out_dir: str = "."  # Hydra's run directory by default
+
+
+def register_configs() -> None:
+    """Register the schema with Hydra's ConfigStore as ``train_schema``."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+
+
+def _fail(key: str, value: Any, why: str) -> None:
+    raise ConfigError(f"{key}={value!r}: {why}")
+
+
+def validate(cfg: DictConfig | TrainConfig) -> None:
+    """Range and combination checks; raises :class:`ConfigError` naming the full key."""
+    c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    a, e, p = c.algo, c.env, c.policy
+
+    def choice(key, value, options):
+        if value not in options:
+            _fail(key, value, f"must be one of {', '.join(options)}")
+
+    choice("algo.family", a.family, FAMILIES)
+    choice("algo.baseline", a.baseline, BASELINES)
+    choice("algo.weighting", a.weighting, WEIGHTINGS)
+    choice("algo.optimizer", a.optimizer, OPTIMIZERS)
+    choice("env.name", e.name, ENVS)
+    choice("env.features", e.features, FEATURES)
+    choice("env.dtype", e.dtype, DTYPES)
+    choice("policy.kind", p.kind, POLICIES)
+    if a.lr is not None and not (a.lr > 0 and math.isfinite(a.lr)):
+        _fail("algo.lr", a.lr, "must be > 0 (or null for env.default_lr)")
+    if not (e.default_lr > 0 and math.isfinite(e.default_lr)):
+        _fail("env.default_lr", e.default_lr, "must be > 0")
+    if not a.tau0 > 0:
+        _fail("algo.tau0", a.tau0, "must be > 0 (a standard deviation)")
+    if not a.tau_floor > 0:
+        _fail("algo.tau_floor", a.tau_floor, "must be > 0")
+    if not a.eta0_std >= 0:
+        _fail("algo.eta0_std", a.eta0_std, "must be ≥ 0")
+    if not 0 < a.xi <= 1:
+        _fail("algo.xi", a.xi, "must be in (0, 1]")
+    if a.truncation is not None and not a.truncation > 0:
+        _fail("algo.truncation", a.truncation, "must be > 0 or null")
+    if a.window is not None and a.window < 1:
+        _fail("algo.window", a.window, "must be ≥ 1 or null (keep all)")
+    if a.baseline == "moving" and a.weighting != "none":
+        _fail("algo.baseline", a.baseline, f"the moving average is on-policy; it needs algo.weighting=none, not {a.weighting}")
+    if (a.truncation is not None or a.self_normalize) and a.weighting != "importance":
+        _fail("algo.weighting", a.weighting, "algo.truncation / algo.self_normalize need algo.weighting=importance")
+    if a.leave_one_out and a.baseline not in ("optimal", "optimal_per_coordinate"):
+        _fail("algo.leave_one_out", a.leave_one_out, "applies to the optimal baselines only")
+    if a.family == "reinforce":
+        if a.symmetric:
+            _fail("algo.symmetric", a.symmetric, "symmetric sampling is a PGPE method (algo.family=pgpe)")
+        if a.baseline == "optimal_per_coordinate":
+            _fail("algo.baseline", a.baseline, "REINFORCE supports none | moving | optimal")
+        if p.kind != "linear":
+            _fail("policy.kind", p.kind, "REINFORCE uses the linear Gaussian policy")
+    if c.episodes < 1:
+        _fail("episodes", c.episodes, "must be ≥ 1")
+    if a.symmetric and c.episodes % 2:
+        _fail("episodes", c.episodes, "symmetric sampling needs an even number of episodes (pairs)")
+    if c.trials < 1:
+        _fail("trials", c.trials, "must be ≥ 1")
+    if c.iterations < 0:
+        _fail("iterations", c.iterations, "must be ≥ 0")
+    if c.eval_episodes < 1:
+        _fail("eval_episodes", c.eval_episodes, "must be ≥ 1")
+    for key in ("eval_every", "checkpoint_every"):
+        if c[key] < 1:
+            _fail(key, c[key], "must be ≥ 1")
+    if e.horizon < 1:
+        _fail("env.horizon", e.horizon, "must be ≥ 1")
+    if not 0 < e.gamma <= 1:
+        _fail("env.gamma", e.gamma, "must be in (0, 1]")
+    if e.force_bound is not None and not e.force_bound > 0:
+        _fail("env.force_bound", e.force_bound, "must be > 0")
+    if e.name == "gym" and not e.gym_id:
+        _fail("env.gym_id", e.gym_id, "env.name=gym needs a Gymnasium id")
+    if p.kind == "mlp" and (not p.hidden or any(h < 1 for h in p.hidden)):
+        _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
+    if not p.action_scale > 0:
+        _fail("policy.action_scale", p.action_scale, "must be > 0")
+
+
+def to_yaml(cfg: DictConfig | TrainConfig) -> str:
+    """The resolved config as YAML text (what checkpoints store: ``weights_only`` loadable)."""
+    c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    return OmegaConf.to_yaml(c, resolve=True)
+
+
+def from_yaml(text: str) -> DictConfig:
+    """Parse YAML text into a config typed by :class:`TrainConfig` (unknown keys fail)."""
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.create(text))

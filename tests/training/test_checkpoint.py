@@ -1,0 +1,78 @@
+"""Atomic, weights_only checkpoints (RELIABILITY.md: truncated file, other format version)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from pgpe_rl.checkpoint import (
+    FORMAT_VERSION,
+    CheckpointError,
+    atomic_torch_save,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+
+def _state(i):
+    return {"config_yaml": "seed: 0\n", "rho": {"eta": torch.full((2, 3), float(i))}, "rng": torch.Generator().manual_seed(i).get_state(), "history": [("eval/expected_return", i, 1.5)]}
+
+
+def test_round_trip_with_weights_only(tmp_path):
+    save_checkpoint(str(tmp_path), _state(3), iteration=3)
+    state = torch.load(checkpoint_path(str(tmp_path), 3), weights_only=True)
+    assert state["format_version"] == FORMAT_VERSION and state["iteration"] == 3
+    assert torch.equal(state["rho"]["eta"], torch.full((2, 3), 3.0))
+    g = torch.Generator()
+    g.set_state(state["rng"])
+    assert torch.equal(torch.rand(3, generator=g), torch.rand(3, generator=torch.Generator().manual_seed(3)))
+
+
+def test_keeps_the_newest_two_and_resumes_from_the_newest(tmp_path):
+    for i in range(1, 5):
+        save_checkpoint(str(tmp_path), _state(i), iteration=i)
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ckpt_00000003.pt", "ckpt_00000004.pt"]
+    assert latest_checkpoint(str(tmp_path))["iteration"] == 4
+
+
+def test_truncated_checkpoint_is_a_clear_error_and_resume_falls_back(tmp_path):
+    save_checkpoint(str(tmp_path), _state(1), iteration=1)
+    save_checkpoint(str(tmp_path), _state(2), iteration=2)
+    newest = checkpoint_path(str(tmp_path), 2)
+    with open(newest, "rb") as f:
+        data = f.read()
+    with open(newest, "wb") as f:
+        f.write(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated checkpoint .*ckpt_00000002.pt"):
+        load_checkpoint(newest)
+    with pytest.warns(RuntimeWarning, match="skipping unusable checkpoint"):
+        assert latest_checkpoint(str(tmp_path))["iteration"] == 1
+
+
+def test_other_format_version_is_refused_naming_both(tmp_path):
+    path = str(tmp_path / "x.pt")
+    torch.save({"format_version": FORMAT_VERSION + 1, "iteration": 0}, path)
+    with pytest.raises(CheckpointError, match=f"format version {FORMAT_VERSION + 1}; this pgpe_rl reads version {FORMAT_VERSION}"):
+        load_checkpoint(path)
+
+
+def test_atomic_save_leaves_the_old_file_when_writing_fails(tmp_path):
+    path = str(tmp_path / "a.pt")
+    atomic_torch_save({"v": torch.tensor(1)}, path)
+
+    class Boom:
+        def __reduce__(self):
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        atomic_torch_save({"v": Boom()}, path)
+    assert torch.load(path, weights_only=True)["v"].item() == 1
+    assert [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")] == []
+
+
+def test_no_checkpoint_is_none(tmp_path):
+    assert latest_checkpoint(str(tmp_path)) is None
