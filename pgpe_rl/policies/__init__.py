@@ -1,0 +1,9 @@
+"""Policies as TensorDict modules (``docs/DESIGN.md``): the linear deterministic policy of PGPE
+with one θ per parallel episode, and the Gaussian policy of the REINFORCE family."""
+
+from __future__ import annotations
+
+from pgpe_rl.policies.gaussian import GaussianPolicy
+from pgpe_rl.policies.linear import LinearPolicy
+
+__all__ = ["GaussianPolicy", "LinearPolicy"]
