@@ -1,0 +1,7 @@
+"""The replay store of (θ, trajectory) records with their sampling distribution (``docs/DESIGN.md``)."""
+
+from __future__ import annotations
+
+from pgpe_rl.data.store import EpisodeStore, StoreCorruptError, StoreSchemaError
+
+__all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
