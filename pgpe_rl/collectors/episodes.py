@@ -17,10 +17,11 @@ Engine, and why (measured by ``benchmarks/collect.py`` on this 2-core machine):
   the start of every call, so no episode can run with the previous call's θ (the
   ``reset_at_each_iter`` pitfall of ``Collector``). We chose it over ``Collector``, which adds
   about 30 % on top of ``env.rollout`` and whose batches need ``reset_at_each_iter=True`` and
-  ``frames_per_batch = N·T`` to mean "N fresh episodes of T steps". Its cost is a fixed
+  ``frames_per_batch = N·T`` to mean "N fresh episodes of T steps". Its cost: a fixed
   ≈ 0.1 ms of TensorDict bookkeeping per batched step (``EnvBase.step``, ``_complete_done``,
-  ``step_mdp``, the final ``torch.stack``), which at N = 1000 is several times the step of the
-  toy or the mountain car.
+  ``step_mdp``), several times the toy's or the mountain car's step at N = 1000, plus its final
+  stack along the time dimension, a strided copy that costs ~4× the toy's physics at N = 10⁵
+  (the table in ``benchmarks/collect.py``): rollout/raw ≈ 0.2–0.3 on the toy.
 * ``"fused"``, for the thesis' tasks (:class:`pgpe_rl.envs.BatchedTaskEnv`), runs the env's own
   transition code in a plain tensor loop (:meth:`~pgpe_rl.envs.BatchedTaskEnv.fused_rollout`) and
   returns the same TensorDict, bit for bit (``tests/collectors``). ``"auto"`` picks it whenever
