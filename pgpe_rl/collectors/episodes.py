@@ -16,12 +16,13 @@ Engine, and why (measured by ``benchmarks/collect.py`` on this 2-core machine):
   any batched ``EnvBase`` with batch ``[prod(B)·N]`` (the MuJoCo env among them) and resets at
   the start of every call, so no episode can run with the previous call's θ (the
   ``reset_at_each_iter`` pitfall of ``Collector``). We chose it over ``Collector``, which adds
-  about 30 % on top of ``env.rollout`` and whose batches need ``reset_at_each_iter=True`` and
-  ``frames_per_batch = N·T`` to mean "N fresh episodes of T steps". Its cost: a fixed
-  ≈ 0.1 ms of TensorDict bookkeeping per batched step (``EnvBase.step``, ``_complete_done``,
-  ``step_mdp``), several times the toy's or the mountain car's step at N = 1000, plus its final
-  stack along the time dimension, a strided copy that costs ~4× the toy's physics at N = 10⁵
-  (the table in ``benchmarks/collect.py``): rollout/raw ≈ 0.2–0.3 on the toy.
+  about 30 % on top of ``env.rollout`` (``../shared/TORCHRL_NOTES.md``) and whose batches need
+  ``reset_at_each_iter=True`` and ``frames_per_batch = N·T`` to mean "N fresh episodes of T
+  steps". Its cost: a fixed ≈ 0.1 ms of TensorDict bookkeeping per batched step
+  (``EnvBase.step``, ``_complete_done``, ``step_mdp``), several times the toy's or the mountain
+  car's step at N = 1000, plus its final stack along the time dimension, a strided copy that
+  costs ~4× the toy's physics at N = 10⁵ (the table in ``benchmarks/collect.py``): rollout/raw
+  ≈ 0.2–0.3 on the toy.
 * ``"fused"``, for the thesis' tasks (:class:`pgpe_rl.envs.BatchedTaskEnv`), runs the env's own
   transition code in a plain tensor loop (:meth:`~pgpe_rl.envs.BatchedTaskEnv.fused_rollout`) and
   returns the same TensorDict, bit for bit (``tests/collectors``). ``"auto"`` picks it whenever
@@ -147,10 +148,17 @@ def _env_episodes(env: EnvBase) -> int:
     return int(env.batch_size[0])
 
 
-def _action_dim(env: EnvBase, action_key: str) -> int:
+def _action_dim(env: EnvBase, action_key: str = "action") -> int:
+    """k, after checking that the action is continuous and in the observation's dtype."""
     spec = env.full_action_spec[action_key]
     if spec.dtype is None or not spec.dtype.is_floating_point:
         raise ValueError(f"the env's action spec must be continuous; got {spec}")
+    obs_dtype = env.full_observation_spec["observation"].dtype
+    if spec.dtype != obs_dtype:
+        raise ValueError(
+            f"the env's action dtype {spec.dtype} differs from its observation dtype {obs_dtype}:"
+            " pgpe_rl's policies compute actions in the observation's dtype"
+        )
     return int(spec.shape[-1])
 
 
@@ -319,7 +327,7 @@ def collect_linear(
     if not bool(torch.isfinite(theta).all()):
         raise ValueError("theta contains NaN or inf")
     batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
-    k = _action_dim(env, "action")
+    k = _action_dim(env)
     ell = int(feature_map.out_features)
     if d != ell * k:
         raise ValueError(
@@ -392,7 +400,7 @@ def collect_gaussian(
     """
     _check_horizon(horizon)
     _check_gamma(gamma)
-    k = _action_dim(env, "action")
+    k = _action_dim(env)
     if mu.ndim < 2 or mu.shape[-1] != k:
         raise ValueError(
             f"mu must have shape [*B, ℓ, k] with k = {k} (the env's action dimension); got "
@@ -403,7 +411,8 @@ def collect_gaussian(
     trials = math.prod(batch_shape)
     if total % trials:
         raise ValueError(
-            f"the env's {total} episodes cannot be split into {trials} trials (mu {tuple(mu.shape)})"
+            f"the env's {total} episodes cannot be split into {trials} trials "
+            f"(mu {tuple(mu.shape)})"
         )
     n = total // trials
     obs_dtype = env.full_observation_spec["observation"].dtype

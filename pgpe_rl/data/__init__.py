@@ -1,4 +1,7 @@
-"""The replay store of (θ, trajectory) records with their sampling distribution (``docs/DESIGN.md``)."""
+"""The replay store of (θ, trajectory) records with their sampling distribution.
+
+See ``docs/DESIGN.md`` for the record schema.
+"""
 
 from __future__ import annotations
 

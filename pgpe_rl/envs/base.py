@@ -9,7 +9,8 @@ are drawn in a documented order, so that a test can re-derive every draw.
 A subclass writes the dynamics once, as two pure-tensor hooks:
 
 * :meth:`BatchedTaskEnv._initial_state` ``(n) -> [n, obs_dim]``;
-* :meth:`BatchedTaskEnv._transition` ``(state [n, obs_dim], action [n, k]) -> (next_state, reward [n])``.
+* :meth:`BatchedTaskEnv._transition`
+  ``(state [n, obs_dim], action [n, k]) -> (next_state, reward [n])``.
 
 ``_reset``/``_step`` wrap them in TensorDicts for TorchRL (``env.rollout``, ``Collector``,
 ``check_env_specs``). :meth:`BatchedTaskEnv.fused_rollout` runs the *same* hooks in a plain
@@ -99,7 +100,7 @@ class BatchedTaskEnv(EnvBase):
     def _transition(
         self, state: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One decision step: ``(state [n, obs_dim], action [n, k]) -> (next_state, reward [n])``."""
+        """One decision step: ``(state [n, obs_dim], action [n, k]) → (next_state, reward [n])``."""
         raise NotImplementedError
 
     # ----------------------------------------------------------------- EnvBase
@@ -118,7 +119,8 @@ class BatchedTaskEnv(EnvBase):
             mask = tensordict.get("_reset", None)
             old = tensordict.get("observation", None)
             if mask is not None and old is not None:
-                # Partial reset: keep the state of the episodes that are not reset.
+                # Partial reset: a full batch is drawn (so the draws do not depend on the mask)
+                # and the episodes that are not reset keep their state.
                 state = torch.where(mask.reshape(self.num_envs, 1), state, old)
         return TensorDict(
             {"observation": state, "done": self._not_done(), "terminated": self._not_done()},
@@ -143,7 +145,7 @@ class BatchedTaskEnv(EnvBase):
 
     # ----------------------------------------------------------------- fast path
     def fused_rollout(self, max_steps: int, actor: Actor) -> TensorDict:
-        """``env.rollout(max_steps, policy, break_when_any_done=False)`` without per-step TensorDicts.
+        """The TensorDict of ``env.rollout(max_steps, policy, break_when_any_done=False)``, fast.
 
         Runs the same hooks (:meth:`_initial_state`, :meth:`_transition`) with the same generator
         draws, in the same order, as TorchRL's ``rollout`` of this env with a policy that calls

@@ -265,7 +265,8 @@ def test_any_batched_envbase_goes_through_env_rollout():
     theta = torch.tensor([[[1.0, 0.0], [0.0, -1.0]]])  # [B=1, N=2, d=2]
     batch = collect_linear(_PlainEnv(2), IdentityFeatures(2), theta, horizon=3, gamma=1.0)
     obs = batch.trajectories["observation"][0]
-    torch.testing.assert_close(batch.trajectories["action"][0, ..., 0], (obs * theta[0, :, None]).sum(-1))
+    expected = (obs * theta[0, :, None]).sum(-1)
+    torch.testing.assert_close(batch.trajectories["action"][0, ..., 0], expected)
     with pytest.raises(ValueError, match="fused"):
         collect_linear(_PlainEnv(2), IdentityFeatures(2), theta, horizon=3, gamma=1.0,
                        engine="fused")
@@ -302,3 +303,38 @@ def test_argument_errors():
     with pytest.raises(ValueError, match="cannot be split into 4 trials"):
         collect_gaussian(env, feats, torch.zeros(4, 12, 1), torch.ones(4, 1), horizon=5,
                          gamma=0.9)
+
+
+def test_single_trial_gaussian_collection():
+    """*B = (): mu [ℓ, k], sigma [k], records [N]."""
+    mu, sigma = torch.zeros(1, 1, dtype=torch.float64), torch.ones(1, dtype=torch.float64)
+    batch = collect_gaussian(ToyEnv(4, dtype=torch.float64, seed=0), IdentityFeatures(1), mu,
+                             sigma, horizon=5, gamma=0.9,
+                             generator=torch.Generator().manual_seed(0))
+    assert batch.records.batch_size == (4,) and batch.trajectories.batch_size == (4, 5)
+    assert batch.records["sampler_mu"].shape == (4, 1, 1)
+    logp = policy_log_prob(batch.records["action"], batch.records["features"], mu, sigma)
+    torch.testing.assert_close(batch.records["sample_log_prob"], logp.sum(-1))
+
+
+def test_mismatched_action_and_observation_dtypes_are_refused():
+    class Mixed(_PlainEnv):
+        def __init__(self, n):
+            super().__init__(n)
+            self.action_spec = Unbounded((n, 1), dtype=torch.float64)
+
+    with pytest.raises(ValueError, match="action dtype torch.float64 differs"):
+        collect_linear(Mixed(2), IdentityFeatures(2), torch.zeros(2, 2), horizon=3, gamma=0.9)
+
+
+def test_seeded_collections_are_bit_identical_and_seeds_matter():
+    theta = torch.randn(2, 3, 20, generator=torch.Generator().manual_seed(0))
+
+    def run(seed):
+        return collect_linear(CartPoleSwingUpEnv(6, seed=seed), CartPoleKernels(), theta,
+                              horizon=10, gamma=0.9)
+
+    a, b, c = run(5), run(5), run(6)
+    assert_same_tensordict(a.trajectories, b.trajectories)
+    assert torch.equal(a.returns, b.returns)
+    assert not torch.equal(a.returns, c.returns)
