@@ -1,0 +1,10 @@
+"""The replay store of (θ, trajectory) records with their sampling distribution.
+
+See ``docs/DESIGN.md`` for the record schema.
+"""
+
+from __future__ import annotations
+
+from pgpe_rl.data.store import EpisodeStore, StoreCorruptError, StoreSchemaError
+
+__all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
