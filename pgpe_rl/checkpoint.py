@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 import warnings
 from typing import Any
 
 import torch
+
+from pgpe_rl._io import atomic_torch_save
 
 __all__ = [
     "FORMAT_VERSION",
@@ -33,28 +34,6 @@ _NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: corrupt, truncated, or of another format version."""
-
-
-def atomic_torch_save(obj: Any, path: str) -> None:
-    """``torch.save`` to a temporary file, fsync, ``os.replace``, fsync the directory."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    dir_fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def checkpoint_path(run_dir: str, iteration: int) -> str:

@@ -20,7 +20,6 @@ fsync, ``os.replace``, fsync of the directory.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,6 +27,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage
+
+from pgpe_rl._io import atomic_torch_save
 
 __all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
 
@@ -276,10 +277,10 @@ class EpisodeStore:
         return self._read_rows().movedim(0, -1).contiguous()
 
     # ------------------------------------------------------------------ save / load
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the window to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
-        path = Path(path)
-        payload = {
+    def state_dict(self) -> dict:
+        """The window as a plain dict (tensors, strings, ints, lists: ``weights_only`` loadable);
+        what :meth:`save` writes and checkpoints embed."""
+        return {
             "format": _FORMAT,
             "version": _VERSION,
             "window": self.window,
@@ -295,25 +296,10 @@ class EpisodeStore:
             if self._len == 0
             else {k: v for k, v in self._read_rows().items()},  # [n, *B, ...], chronological
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        try:
-            dir_fd = os.open(path.parent, os.O_RDONLY)
-        except OSError:  # pragma: no cover - platforms without directory fds
-            return
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the window to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
+        atomic_torch_save(self.state_dict(), path)
 
     def load(self, path: str | os.PathLike) -> None:
         """Replace the store's content by the file's.
@@ -328,7 +314,8 @@ class EpisodeStore:
         """
         path = Path(path)
         try:
-            payload = torch.load(path, weights_only=True)
+            with open(path, "rb") as f:
+                payload = torch.load(f, weights_only=True)
         except FileNotFoundError:
             raise
         except Exception as err:
@@ -336,6 +323,11 @@ class EpisodeStore:
                 f"{path}: not a readable pgpe_rl store file (truncated or corrupt): "
                 f"{type(err).__name__}: {err}"
             ) from err
+        self.load_state_dict(payload, where=str(path))
+
+    def load_state_dict(self, payload: dict, where: str = "state_dict") -> None:
+        """Replace the store's content by a :meth:`state_dict` (with the checks of :meth:`load`)."""
+        path = where
         if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
             raise StoreCorruptError(f"{path}: not a pgpe_rl EpisodeStore file")
         if payload.get("version") != _VERSION:

@@ -84,6 +84,10 @@ def policy_mean(features: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
     Returns:
         ``[*B, N, T, k]``.
     """
+    if mu.shape[-2:] == (1, 1):
+        # ℓ = k = 1 (the toy task, a = θs): a 1×1 matmul is this single product, bit for bit,
+        # and batched 1×1 matmuls cost ~20× it (0.5 ms per step at 10⁵ episodes).
+        return features * mu.unsqueeze(-3)
     return features @ mu.unsqueeze(-3)
 
 

@@ -94,17 +94,9 @@ class LinearPolicy(TensorDictModuleBase):
         matrix = self._matrix
         if matrix.dtype != features.dtype:
             matrix = matrix.to(features.dtype)
-        if self.num_features == 1 and self.action_dim == 1:
-            # The scalar case a = θ s (the toy task): a 1×1 matmul is this one product (bit for
-            # bit, tests/policies), and torch's batched matmul of N 1×1 matrices costs ~20× it
-            # (0.5 ms per step at N = 10⁵, half the step of the toy system).
-            action = features * matrix[:, 0]
-        else:
-            # policy_mean works on [*B, N, T, ℓ] with mu [*B, ℓ, k]: here *B = (N,), one
-            # episode and one step per parameter matrix.
-            action = policy_mean(features.view(n, 1, 1, self.num_features), matrix).view(
-                n, self.action_dim
-            )
+        # policy_mean works on [*B, N, T, ℓ] with mu [*B, ℓ, k]: here *B = (N,), one episode and
+        # one step per parameter matrix.
+        action = policy_mean(features.view(n, 1, 1, self.num_features), matrix).view(n, self.action_dim)
         if self.features_key is None:
             return {self.action_key: action}
         return {self.features_key: features, self.action_key: action}

@@ -45,7 +45,8 @@ def test_scalar_case_is_bitwise_policy_mean():
     action = LinearPolicy(IdentityFeatures(1), theta).act(obs)["action"]
     via_policy_mean = policy_mean(obs.view(n, 1, 1, 1), theta.view(n, 1, 1)).view(n, 1)
     assert torch.equal(action, via_policy_mean)
-    assert torch.equal(action, obs * theta)
+    # policy_mean's ℓ = k = 1 shortcut is the 1×1 matmul, bit for bit
+    assert torch.equal(action, torch.bmm(obs.view(n, 1, 1), theta.view(n, 1, 1)).view(n, 1))
 
 
 def test_set_theta_replaces_theta_and_checks_shapes():

@@ -7,10 +7,10 @@ import os
 import pytest
 import torch
 
+from pgpe_rl._io import atomic_torch_save
 from pgpe_rl.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
-    atomic_torch_save,
     checkpoint_path,
     latest_checkpoint,
     load_checkpoint,
@@ -71,7 +71,7 @@ def test_atomic_save_leaves_the_old_file_when_writing_fails(tmp_path):
     with pytest.raises(RuntimeError, match="boom"):
         atomic_torch_save({"v": Boom()}, path)
     assert torch.load(path, weights_only=True)["v"].item() == 1
-    assert [n for n in os.listdir(tmp_path) if n.startswith(".tmp-")] == []
+    assert [n for n in os.listdir(tmp_path) if n.endswith(".tmp")] == []
 
 
 def test_no_checkpoint_is_none(tmp_path):
