@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import os
 import tempfile
+import time
 from typing import Any
 
 import torch
 
 __all__ = ["atomic_torch_save"]
+
+# Seconds to wait between writing the temporary file and replacing the target; set only by the
+# tests that kill a run in the middle of a checkpoint write (never in normal use).
+_FAULT_DELAY = float(os.environ.get("PGPE_RL_FAULT_SAVE_DELAY", "0") or 0)
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
@@ -23,6 +28,8 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        if _FAULT_DELAY:  # fault injection for the kill -9 tests: a window inside the write
+            time.sleep(_FAULT_DELAY)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -113,7 +113,7 @@ class TrainConfig:
     eval_every: int = 1
     checkpoint_every: int = 1
     resume: Optional[str] = None  # a run directory to continue
-    out_dir: str = "."  # Hydra's run directory by default
+    out_dir: Optional[str] = None  # None: Hydra's output directory
 
 
 def register_configs() -> None:

@@ -303,6 +303,7 @@ def collect_linear(
     eta: torch.Tensor | None = None,
     tau: torch.Tensor | None = None,
     engine: Engine = "auto",
+    policy: TensorDictModuleBase | None = None,
 ) -> EpisodeBatch:
     """Collect one episode per θₙ with the linear deterministic policy (PGPE family, Eq. 2.3).
 
@@ -315,6 +316,10 @@ def collect_linear(
         eta, tau: ρ′ ``[*B, d]`` that drew θ; if given, the records carry ``sampler_eta``,
             ``sampler_tau`` and ``sample_log_prob`` = log p(θ|ρ′).
         engine: see :func:`rollout_fixed_horizon`.
+        policy: another deterministic policy with one parameter vector per episode (e.g.
+            :class:`pgpe_rl.policies.MLPPolicy`): anything with ``param_dim``,
+            ``set_theta(theta [E, d])``, ``act`` and ``forward`` like :class:`LinearPolicy`.
+            ``None``: ``LinearPolicy(feature_map)``.
 
     Returns:
         :class:`EpisodeBatch`; returns and records are in θ's dtype (the env runs in its own dtype,
@@ -329,11 +334,13 @@ def collect_linear(
     batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
     k = _action_dim(env)
     ell = int(feature_map.out_features)
-    if d != ell * k:
+    if policy is None and d != ell * k:
         raise ValueError(
             f"theta's last dimension must be d = ℓ·k = {ell}·{k} = {ell * k}; got "
             f"{tuple(theta.shape)}"
         )
+    if policy is not None and d != policy.param_dim:
+        raise ValueError(f"theta's last dimension must be the policy's param_dim {policy.param_dim}; got {tuple(theta.shape)}")
     total = _env_episodes(env)
     if math.prod(batch_shape) * n != total:
         raise ValueError(
@@ -349,7 +356,9 @@ def collect_linear(
         )
 
     obs_dtype = env.full_observation_spec["observation"].dtype
-    policy = LinearPolicy(feature_map, theta.reshape(total, d).to(obs_dtype), action_dim=k)
+    if policy is None:
+        policy = LinearPolicy(feature_map, action_dim=k)
+    policy.set_theta(theta.reshape(total, d).to(obs_dtype))
     data = rollout_fixed_horizon(env, policy, horizon, engine=engine)
     check_finite_rollout(data, iteration=iteration, batch_shape=batch_shape)
 

@@ -1,0 +1,413 @@
+"""The training loop: sample θ → collect → store → loss → update ρ → evaluate → log → checkpoint.
+
+Every method row of ``EXPERIMENTS.md`` is a config (``configs/algo/``); M independent trials run
+as one batched computation (ρ of shape ``[M, d]``, M·N episodes per rollout).
+
+Randomness is counter-based: each iteration re-seeds the θ sampler and the envs from
+(seed, stream, iteration), so a run resumed from a checkpoint draws exactly what the
+uninterrupted run drew, and evaluating more or less often does not change training.
+
+Entry points: ``pgpe-train`` (console script) and ``recipes/train.py``, both Hydra apps over
+``configs/``; :func:`train` for programmatic use with a :class:`~pgpe_rl.config.TrainConfig`.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from pgpe_rl.checkpoint import latest_checkpoint, save_checkpoint
+from pgpe_rl.config import TrainConfig, from_yaml, register_configs, to_yaml, validate
+
+__all__ = ["TrainResult", "train", "main", "build_env", "build_features"]
+
+DTYPE = torch.float64  # ρ, θ and the records; the envs run in env.dtype
+
+
+@dataclass
+class TrainResult:
+    """What a run returns: per-trial evaluation curves and the final hyper-parameters."""
+
+    run_dir: str
+    eval_steps: torch.Tensor  # [E] iterations at which evaluations happened (0 = initial policy)
+    expected_return: torch.Tensor  # [E, M] mean return of θ ~ p(θ|ρ) on test episodes
+    mean_policy_return: torch.Tensor  # [E, M] mean return of θ = η (PGPE) / the mean action (REINFORCE)
+    params: dict[str, torch.Tensor]  # eta/tau or mu/sigma, [M, ...]
+
+
+def _seed(base: int, stream: str, iteration: int) -> int:
+    digest = hashlib.sha256(f"{base}:{stream}:{iteration}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def _gen(base: int, stream: str, iteration: int) -> torch.Generator:
+    return torch.Generator().manual_seed(_seed(base, stream, iteration))
+
+
+# ---------------------------------------------------------------------------- builders
+def build_env(cfg_env: DictConfig, num_envs: int):
+    """The task of ``env`` as a batched TorchRL env of ``num_envs`` parallel episodes."""
+    dtype = getattr(torch, cfg_env.dtype)
+    name = cfg_env.name
+    if name == "toy":
+        from pgpe_rl.envs import ToyEnv
+
+        return ToyEnv(num_envs, dtype=dtype, seed=0)
+    if name == "cartpole":
+        from pgpe_rl.envs import CartPoleSwingUpEnv
+
+        return CartPoleSwingUpEnv(num_envs, dtype=dtype, seed=0)
+    if name == "mountain_car":
+        from pgpe_rl.envs import MountainCarEnv
+
+        kwargs = {} if cfg_env.force_bound is None else {"force_bound": cfg_env.force_bound}
+        return MountainCarEnv(num_envs, dtype=dtype, seed=0, **kwargs)
+    if name.startswith("reach_"):
+        from pgpe_rl.envs import HumanoidReachEnv
+
+        return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, seed=0)
+    if name == "gym":
+        from torchrl.envs import GymEnv
+
+        # a Gymnasium vector env: batch [num_envs], one fixed-length episode per entry
+        return GymEnv(cfg_env.gym_id, num_envs=num_envs)
+    raise ValueError(f"env.name={name!r} is not a known task")
+
+
+def build_features(cfg_env: DictConfig, env) -> torch.nn.Module:
+    """φ: the thesis' features of the task for ``features=auto``, else the one named."""
+    from pgpe_rl.envs import CartPoleKernels, IdentityFeatures, MountainCarKernels
+
+    kind = cfg_env.features
+    if kind == "auto":
+        kind = {"cartpole": "cartpole_kernels", "mountain_car": "mountain_car_kernels"}.get(cfg_env.name, "identity")
+    if kind == "cartpole_kernels":
+        return CartPoleKernels()
+    if kind == "mountain_car_kernels":
+        return MountainCarKernels()
+    obs_dim = env.full_observation_spec["observation"].shape[-1]
+    return IdentityFeatures(obs_dim)
+
+
+def _action_dim(env) -> int:
+    return int(env.full_action_spec["action"].shape[-1])
+
+
+# ---------------------------------------------------------------------------- the run
+class _Run:
+    """Everything built from one config; the loop lives in :meth:`iterate`."""
+
+    def __init__(self, cfg: DictConfig, run_dir: str):
+        from pgpe_rl.data import EpisodeStore
+        from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
+        from pgpe_rl.objectives import GaussianReinforceLoss, PGPELoss
+        from pgpe_rl.optim import NormalizedGradientAscent
+        from pgpe_rl.policies import LinearPolicy, MLPPolicy
+
+        self.cfg, self.run_dir = cfg, run_dir
+        a, e = cfg.algo, cfg.env
+        self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
+        self.family = a.family
+        self.train_env = build_env(e, self.m * self.n)
+        self.eval_env = build_env(e, self.m * (2 * self.e if self.family == "pgpe" else self.e))
+        self.eval_env_mean = build_env(e, self.m * self.e) if self.family == "reinforce" else None
+        self.features = build_features(e, self.train_env)
+        self.k = _action_dim(self.train_env)
+        self.ell = int(self.features.out_features)
+        lr = a.lr if a.lr is not None else e.default_lr
+        init = _gen(cfg.seed, "init", 0)
+        if self.family == "pgpe":
+            if cfg.policy.kind == "mlp":
+                self.policy = MLPPolicy(self.features, list(cfg.policy.hidden), action_dim=self.k, action_scale=cfg.policy.action_scale)
+            else:
+                self.policy = LinearPolicy(self.features, action_dim=self.k)
+            d = self.policy.param_dim
+            eta0 = a.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
+            self.params = GaussianHyperPolicy(eta0, a.tau0, tau_floor=a.tau_floor)
+            self.loss = PGPELoss(
+                self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
+                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
+            )
+            tensors = [self.params.eta, self.params.tau]
+            self.store = EpisodeStore(a.window, theta_dim=d)
+        else:
+            mu0 = a.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
+            self.params = LinearGaussianPolicyParams(mu0, a.tau0, sigma_floor=a.tau_floor)
+            self.loss = GaussianReinforceLoss(
+                self.params, baseline=a.baseline, weighting=a.weighting, truncation=a.truncation,
+                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
+            )
+            tensors = [self.params.mu, self.params.sigma]
+            self.store = EpisodeStore(a.window)
+        if a.optimizer == "normalized":
+            self.opt = NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
+        elif a.optimizer == "sgd":
+            self.opt = torch.optim.SGD(tensors, lr=lr)
+        else:
+            self.opt = torch.optim.Adam(tensors, lr=lr)
+        self.eval_steps: list[int] = []
+        self.eval_expected: list[torch.Tensor] = []
+        self.eval_mean: list[torch.Tensor] = []
+
+    # -- one iteration ---------------------------------------------------------------------
+    def collect(self, it: int):
+        from pgpe_rl.collectors import collect_gaussian, collect_linear
+
+        c = self.cfg
+        self.train_env.set_seed(_seed(c.seed, "env", it))
+        if self.family == "pgpe":
+            g = _gen(c.seed, "theta", it)
+            hp = self.params
+            theta = hp.sample_symmetric(self.n // 2, g) if c.algo.symmetric else hp.sample(self.n, g)
+            return collect_linear(
+                self.train_env, self.features, theta, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it,
+                eta=hp.eta.detach(), tau=hp.tau.detach(), policy=self.policy,
+            )
+        pol = self.params
+        return collect_gaussian(
+            self.train_env, self.features, pol.mu.detach(), pol.sigma.detach(), horizon=c.env.horizon, gamma=c.env.gamma,
+            iteration=it, generator=_gen(c.seed, "action", it),
+        )
+
+    def update(self, records) -> dict[str, torch.Tensor]:
+        self.store.add(records)
+        window = self.store.read()
+        self.opt.zero_grad(set_to_none=True)
+        out = self.loss(window)
+        loss = out["loss_pgpe" if self.family == "pgpe" else "loss_reinforce"]
+        loss.backward()
+        grads = [p.grad for g in self.opt.param_groups for p in g["params"]]
+        if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
+            raise FloatingPointError("the gradient of the loss is not finite; rho was not updated")
+        self.opt.step()
+        clamped = self.params.clamp_tau_() if self.family == "pgpe" else self.params.clamp_sigma_()
+        return {**{k: v for k, v in out.items()}, "clamped": clamped}
+
+    @torch.no_grad()
+    def evaluate(self, it: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean return over fresh test episodes per trial: θ ~ p(θ|ρ) and θ = η (PGPE), or the
+        Gaussian policy and its mean action (REINFORCE)."""
+        from pgpe_rl.collectors import collect_gaussian, collect_linear
+
+        c = self.cfg
+        self.eval_env.set_seed(_seed(c.seed, "eval_env", it))
+        if self.family == "pgpe":
+            hp = self.params
+            theta = hp.sample(self.e, _gen(c.seed, "eval_theta", it))
+            both = torch.cat([theta, hp.eta.detach().unsqueeze(-2).expand_as(theta)], -2)
+            r = collect_linear(self.eval_env, self.features, both, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it, policy=self.policy).returns
+            return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
+        pol = self.params
+        self.eval_env_mean.set_seed(_seed(c.seed, "eval_env_mean", it))
+        r = collect_gaussian(self.eval_env, self.features, pol.mu, pol.sigma, horizon=c.env.horizon, gamma=c.env.gamma,
+                             iteration=it, generator=_gen(c.seed, "eval_action", it)).returns
+        theta = pol.mu.flatten(-2).unsqueeze(-2).expand(self.m, self.e, self.ell * self.k)
+        rm = collect_linear(self.eval_env_mean, self.features, theta, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it).returns
+        return r.mean(-1), rm.mean(-1)
+
+    def record_eval(self, step: int) -> dict[str, float]:
+        exp, mean = self.evaluate(step)
+        self.eval_steps.append(step)
+        self.eval_expected.append(exp)
+        self.eval_mean.append(mean)
+        return {"eval/expected_return": exp.mean().item(), "eval/mean_policy_return": mean.mean().item()}
+
+    def diagnostics(self, batch, out: dict[str, torch.Tensor], it: int) -> dict[str, float]:
+        if self.family == "pgpe":
+            loc, scale = self.params.eta.detach(), self.params.tau.detach()
+        else:
+            loc, scale = self.params.mu.detach().flatten(-2), self.params.sigma.detach()
+        return {
+            "train/return_mean": batch.returns.mean().item(),
+            "train/return_max": batch.returns.max().item(),
+            "train/episodes": float((it + 1) * self.n),
+            "diag/eta_mean": loc.mean().item(),
+            "diag/eta_norm": loc.norm(dim=-1).mean().item(),
+            "diag/tau_mean": scale.mean().item(),
+            "diag/tau_min": scale.min().item(),
+            "diag/tau_clamped": float(out["clamped"].sum().item()),
+            "diag/baseline": out["baseline"].mean().item(),
+            "diag/ess": out["ess"].mean().item(),
+            "diag/max_weight": out["max_weight"].max().item(),
+            "diag/max_log_weight": out["max_log_weight"].max().item(),
+            "diag/frac_truncated": out["frac_truncated"].mean().item(),
+            "diag/grad_norm": out["grad_norm"].mean().item(),
+            "diag/n_records": float(out["n_records"].item()),
+        }
+
+    # -- state -----------------------------------------------------------------------------
+    def state(self, history: list) -> dict[str, Any]:
+        return {
+            "config_yaml": to_yaml(self.cfg),
+            "loss": dict(self.loss.state_dict()),
+            "optimizer": self.opt.state_dict(),
+            "rng": {"torch": torch.get_rng_state()},
+            "store": self.store.state_dict(),
+            "history": [[t, s, v] for t, s, v in history],
+            "eval": {
+                "steps": torch.tensor(self.eval_steps, dtype=torch.int64),
+                "expected": torch.stack(self.eval_expected) if self.eval_expected else torch.zeros(0, self.m, dtype=DTYPE),
+                "mean_policy": torch.stack(self.eval_mean) if self.eval_mean else torch.zeros(0, self.m, dtype=DTYPE),
+            },
+        }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.store.load_state_dict(state["store"], where="checkpoint")
+        ev = state["eval"]
+        self.eval_steps = [int(s) for s in ev["steps"]]
+        self.eval_expected = list(ev["expected"].unbind(0))
+        self.eval_mean = list(ev["mean_policy"].unbind(0))
+
+    def result(self) -> TrainResult:
+        params = {k: v.detach().clone() for k, v in self.params.named_parameters()}
+        return TrainResult(
+            self.run_dir,
+            torch.tensor(self.eval_steps, dtype=torch.int64),
+            torch.stack(self.eval_expected) if self.eval_expected else torch.zeros(0, self.m),
+            torch.stack(self.eval_mean) if self.eval_mean else torch.zeros(0, self.m),
+            params,
+        )
+
+
+def _flat_hparams(cfg: DictConfig) -> dict[str, object]:
+    out: dict[str, object] = {}
+
+    def walk(node, prefix):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(v, key + ".")
+            else:
+                out[key] = "null" if v is None else v
+    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    return out
+
+
+def _plot(run: _Run, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = run.result()
+    x = res.eval_steps.to(torch.float64) * run.n
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for y, label in ((res.expected_return, "expected return, θ ~ p(θ|ρ)"), (res.mean_policy_return, "mean policy")):
+        y = y.to(torch.float64)
+        mean = y.mean(-1)
+        se = y.std(-1) / math.sqrt(y.shape[-1]) if y.shape[-1] > 1 else torch.zeros_like(mean)
+        ax.plot(x, mean, label=label)
+        ax.fill_between(x, mean - se, mean + se, alpha=0.25)
+    ax.set_xlabel("training episodes per trial")
+    ax.set_ylabel("return on test episodes")
+    ax.set_title(f"{run.cfg.algo.name} on {run.cfg.env.name} ({run.m} trials, mean ± se)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainResult:
+    """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
+
+    Every check of the config happens before any env, file or writer exists.
+    """
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.structured(cfg)
+    validate(cfg)
+    state = None
+    if cfg.resume:
+        run_dir = cfg.resume
+        state = latest_checkpoint(run_dir)
+        if state is None:
+            raise FileNotFoundError(f"resume={run_dir!r}: no checkpoint in {os.path.join(run_dir, 'checkpoints')}")
+        cfg = from_yaml(state["config_yaml"])  # the run's own config; it continues as configured
+        validate(cfg)
+        for stale in glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")):
+            os.unlink(stale)  # a checkpoint write killed half-way
+    run_dir = run_dir or cfg.out_dir
+    if not run_dir:
+        raise ValueError("no run directory: set out_dir (Hydra sets it to its output directory)")
+    from pgpe_rl.monitoring import RunLogger
+
+    os.makedirs(run_dir, exist_ok=True)
+    run = _Run(cfg, run_dir)
+    start = 0
+    if state is not None:
+        run.load_state(state)
+        start = int(state["iteration"])
+    lg = cfg.logger
+    logger = RunLogger(run_dir, tensorboard=lg.tensorboard, csv_file=lg.csv, history=[tuple(h) for h in state["history"]] if state else None)
+    try:
+        logger.log_hparams(_flat_hparams(cfg))  # once per (re)written set of event files
+        if state is None:
+            with open(os.path.join(run_dir, "config.yaml"), "w") as f:
+                f.write(to_yaml(cfg))
+            logger.log(run.record_eval(0), step=0)
+            save_checkpoint(run_dir, run.state(logger.history), iteration=0)
+        bar = None
+        if lg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.algo.name} on {cfg.env.name}", unit="it", dynamic_ncols=True)
+        for it in range(start, cfg.iterations):
+            batch = run.collect(it)
+            out = run.update(batch.records)
+            scalars = run.diagnostics(batch, out, it)
+            step = it + 1
+            if step % cfg.eval_every == 0 or step == cfg.iterations:
+                scalars.update(run.record_eval(step))
+            logger.log(scalars, step=step)
+            if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
+                logger.flush()
+                save_checkpoint(run_dir, run.state(logger.history), iteration=step)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(eval=f"{run.eval_expected[-1].mean().item():.3f}", mean_policy=f"{run.eval_mean[-1].mean().item():.3f}")
+        if bar is not None:
+            bar.close()
+    finally:
+        logger.close()
+    if lg.plot:
+        _plot(run, os.path.join(run_dir, "learning_curve.png"))
+    return run.result()
+
+
+register_configs()
+
+
+def main() -> None:
+    """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``."""
+    import logging
+
+    import hydra
+
+    # torchrl logs every growth of a LazyTensorStorage at INFO; it would break the progress bar
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+    @hydra.main(config_path="pkg://pgpe_rl.configs", config_name="config", version_base="1.3")
+    def _app(cfg: DictConfig) -> None:
+        from hydra.core.hydra_config import HydraConfig
+
+        run_dir = cfg.out_dir or HydraConfig.get().runtime.output_dir
+        res = train(cfg, run_dir=None if cfg.resume else run_dir)
+        first, last = res.expected_return[0].mean().item(), res.expected_return[-1].mean().item()
+        print(f"{cfg.algo.name} on {cfg.env.name}: eval expected return {first:.3f} -> {last:.3f} "
+              f"({cfg.trials} trials); run directory {res.run_dir}")
+
+    _app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Helpers for the training-system tests: compose the real Hydra configs, run the CLI, read TB."""
+
+from __future__ import annotations
+
+import glob
+import os
+import subprocess
+import sys
+from collections import Counter
+
+from hydra import compose, initialize_config_module
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def compose_cfg(*overrides: str):
+    """The packaged config with overrides, as Hydra's CLI would build it (without ``hydra:``)."""
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def cli(args: list[str], cwd: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    """Start ``python -m pgpe_rl.train ARGS`` (the Hydra app of ``pgpe-train``)."""
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.Popen(
+        [sys.executable, "-m", "pgpe_rl.train", *args], cwd=cwd, env=full_env,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw,
+    )
+
+
+def tb_scalars(tb_dir: str) -> dict[tuple[str, int], list[float]]:
+    """Every (tag, step) in the event files of ``tb_dir`` with all values written for it."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.util import tensor_util
+
+    out: dict[tuple[str, int], list[float]] = {}
+    for path in sorted(glob.glob(os.path.join(tb_dir, "events.out.tfevents.*"))):
+        for ev in EventFileLoader(path).Load():
+            for v in ev.summary.value:
+                if v.tag.startswith("_hparams_"):
+                    continue
+                value = v.simple_value if v.HasField("simple_value") else float(tensor_util.make_ndarray(v.tensor))
+                out.setdefault((v.tag, ev.step), []).append(value)
+    return out
+
+
+def tb_tag_counts(tb_dir: str) -> Counter:
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    c: Counter = Counter()
+    for path in glob.glob(os.path.join(tb_dir, "events.out.tfevents.*")):
+        for ev in EventFileLoader(path).Load():
+            for v in ev.summary.value:
+                c[v.tag] += 1
+    return c

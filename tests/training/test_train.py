@@ -1,0 +1,119 @@
+"""The training loop: it learns, it is deterministic, every method runs, any TorchRL env trains."""
+
+from __future__ import annotations
+
+import csv
+import os
+
+import pytest
+import torch
+
+from pgpe_rl.checkpoint import latest_checkpoint
+from pgpe_rl.monitoring import TAGS as MONITORING_TAGS
+from pgpe_rl.train import train
+
+from ._util import REPO, compose_cfg, tb_tag_counts
+
+ALGOS = sorted(f[:-5] for f in os.listdir(os.path.join(REPO, "configs", "algo")) if f.endswith(".yaml"))
+
+
+def test_default_config_shortened_improves_mountain_car(tmp_path):
+    """The main job (IW-PGPE-OB, mountain car, N = 10) over 40 instead of 100 iterations."""
+    cfg = compose_cfg("trials=4", "iterations=40", "eval_episodes=20", "eval_every=40", "logger=none")
+    res = train(cfg, run_dir=str(tmp_path))
+    first, last = res.expected_return[0].mean(), res.expected_return[-1].mean()
+    assert last > first + 0.2, (first, last)
+    assert res.mean_policy_return[-1].mean() > res.mean_policy_return[0].mean() + 1.0
+
+
+def test_default_config_shortened_improves_the_toy_task(tmp_path):
+    cfg = compose_cfg("env=toy", "trials=4", "iterations=20", "eval_episodes=50", "eval_every=20", "logger=none")
+    res = train(cfg, run_dir=str(tmp_path))
+    assert (res.expected_return[-1] > res.expected_return[0] + 1.0).all(), res.expected_return
+
+
+def _short(*extra):
+    return compose_cfg("trials=3", "iterations=6", "eval_episodes=10", *extra)
+
+
+def test_seeded_runs_are_bit_identical_and_seeds_differ(tmp_path):
+    runs = [train(_short(f"seed={s}", "logger.progress=false", "logger.plot=false"), run_dir=str(tmp_path / f"{i}")) for i, s in enumerate((0, 0, 1))]
+    a, b, c = runs
+    for k in a.params:
+        assert torch.equal(a.params[k], b.params[k]) and not torch.equal(a.params[k], c.params[k])
+    assert torch.equal(a.expected_return, b.expected_return) and torch.equal(a.mean_policy_return, b.mean_policy_return)
+    ha = latest_checkpoint(str(tmp_path / "0"))["history"]
+    hb = latest_checkpoint(str(tmp_path / "1"))["history"]
+    assert ha == hb  # every logged scalar, bit for bit
+    with open(tmp_path / "0" / "scalars.csv") as f1, open(tmp_path / "1" / "scalars.csv") as f2:
+        assert f1.read() == f2.read()
+
+
+def test_run_directory_holds_logs_plot_and_checkpoints(tmp_path):
+    train(_short("logger.progress=false"), run_dir=str(tmp_path))
+    assert (tmp_path / "learning_curve.png").stat().st_size > 1000
+    assert (tmp_path / "config.yaml").exists()
+    counts = tb_tag_counts(str(tmp_path / "tb"))
+    assert counts["_hparams_/session_start_info"] == 1
+    assert {t for t in counts if not t.startswith("_hparams_")} == set(MONITORING_TAGS)
+    assert counts["eval/expected_return"] == 7 and counts["diag/ess"] == 6
+    with open(tmp_path / "scalars.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["tag"] for r in rows} == set(MONITORING_TAGS)
+    ckpt = latest_checkpoint(str(tmp_path))
+    assert ckpt["iteration"] == 6 and "algo:" in ckpt["config_yaml"]
+    # weights_only: the config is YAML text and the RNG state a tensor
+    assert isinstance(ckpt["config_yaml"], str) and isinstance(ckpt["rng"]["torch"], torch.Tensor)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_method_config_trains(tmp_path, algo):
+    cfg = compose_cfg(f"algo={algo}", "env=toy", "trials=2", "episodes=4", "iterations=3", "eval_episodes=4", "logger=none")
+    res = train(cfg, run_dir=str(tmp_path))
+    assert res.expected_return.shape == (4, 2) and torch.isfinite(res.expected_return).all()
+    moved = [not torch.equal(v, v0) for v, v0 in zip(res.params.values(), _initial_params(cfg, tmp_path))]
+    assert any(moved), algo
+
+
+def _initial_params(cfg, tmp_path):
+    from pgpe_rl.train import _Run
+
+    return [v.detach() for _, v in _Run(cfg, str(tmp_path / "fresh")).params.named_parameters()]
+
+
+def test_mlp_policy_trains(tmp_path):
+    cfg = compose_cfg("policy.kind=mlp", "policy.hidden=[4]", "trials=2", "iterations=3", "eval_episodes=4", "logger=none")
+    res = train(cfg, run_dir=str(tmp_path))
+    assert res.params["eta"].shape == (2, 12 * 4 + 4 + 4 * 1 + 1)
+    assert torch.isfinite(res.expected_return).all()
+
+
+def test_gymnasium_env_through_torchrl_gymenv(tmp_path):
+    """End-to-end on Pendulum-v1 (continuous actions) through torchrl's GymEnv."""
+    cfg = compose_cfg("env=gym_pendulum", "env.horizon=20", "trials=2", "episodes=4", "iterations=3", "eval_episodes=2", "logger.progress=false")
+    res = train(cfg, run_dir=str(tmp_path))
+    assert res.params["eta"].shape == (2, 3)  # linear policy on the 3-D observation
+    assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (4, 2)
+    assert (tmp_path / "learning_curve.png").exists()
+
+
+def test_nan_from_the_env_stops_before_any_update(tmp_path, monkeypatch):
+    from pgpe_rl.collectors import NonFiniteRolloutError
+    from pgpe_rl.envs import ToyEnv
+
+    original = ToyEnv._transition
+
+    def poisoned(self, state, action):
+        nxt, r = original(self, state, action)
+        if self.num_envs == 2 * 4 and getattr(self, "_calls", 0) == 3:
+            r = r.clone()
+            r[5] = float("nan")
+        self._calls = getattr(self, "_calls", 0) + 1
+        return nxt, r
+
+    monkeypatch.setattr(ToyEnv, "_transition", poisoned)
+    cfg = compose_cfg("env=toy", "trials=2", "episodes=4", "iterations=3", "eval_episodes=3", "logger=none")
+    with pytest.raises(NonFiniteRolloutError, match=r"episode 5 \(index \[1, 1\].*at step 3 of 10, iteration 0; last action"):
+        train(cfg, run_dir=str(tmp_path))
+    ckpt = latest_checkpoint(str(tmp_path))
+    assert ckpt["iteration"] == 0 and ckpt["store"]["groups"] == []  # nothing entered the store
