@@ -13,6 +13,7 @@ Choices the thesis leaves open, made here (see also the model file):
 
 * **Control period** 50 ms = ``CONTROL_SUBSTEPS`` = 10 physics steps of 5 ms. The servos settle
   in about 0.2 s, so a reach takes the "about 10 steps" of Fig 4.11 and T = 100 steps is 5 s.
+  The 5 ms timestep is accurate to millimetres for smooth motions (see the model file).
 * **State** (thesis: "the current angle and the current angular velocity of each joint"): the
   active joints' angles (rad, 0 = the initial pose), then their angular velocities (rad/s), under
   ``"observation"``, ``[N, 2k]``.

@@ -22,7 +22,7 @@
     upper-body model, so balance is not part of the task.
   * Contacts are disabled (no self-collision): the reward does not involve contact and the thesis
     does not mention it; joint limits are the only constraints. A hand may therefore pass through
-    the torso; the joint ranges below keep the arms outside it for the reaching poses.
+    the torso (the arm's adduction is limited to 15 degrees, which keeps it mostly outside).
   * Joint ranges are human active ranges of motion (AAOS), narrowed where a robot could not follow
     without self-collision:
       shoulder pitch (flexion +, extension -)        -50 .. 170
@@ -36,20 +36,24 @@
     waist. The two shoulder axes meet at the shoulder centre.
   * Actuators are position servos: the control is each joint's target angle (radians, ctrlrange =
     the joint range), torque = kp (target - q) - kv qdot, clamped to forcerange (a motor's peak
-    torque, of the order of human peak joint torques). Gains are chosen for a critically damped
-    response with the arm's inertia about the joint (armature included) and a gravity sag of a few
-    degrees with the arm held horizontal:
+    torque, of the order of human peak joint torques). Gains are chosen for a damping ratio near 1
+    with the inertia the joint moves (armature included; 0.8 to 1.2 over the reaching poses) and a
+    gravity sag of a few degrees with the arm held horizontal (10 N m at the shoulder, 2.7 N m at
+    the elbow):
       joint            kp [N m/rad]   kv [N m s/rad]   forcerange [N m]   inertia seen [kg m^2]
       shoulder pitch   200            20               80                 ~0.45 (straight arm)
       shoulder roll    200            20               80                 ~0.45
       elbow pitch      100             6               50                 ~0.09
-      waist yaw        400            35              100                 ~0.7
-      torso roll      1000           100              200                 ~3 (gravity -80 N m/rad)
-      torso pitch     1000           100              200                 ~3
+      waist yaw        400            35              100                 0.5 .. 1
+      torso roll      1000           100              200                 3 .. 4 (gravity: about
+      torso pitch     1000           100              200                 3 .. 4  -100 N m/rad)
     Each joint also has armature 0.02 kg m^2 (a geared motor's reflected rotor inertia) and no
     passive damping or friction.
   * Integrator implicitfast (the servo damping is integrated implicitly), timestep 5 ms; the
-    environment applies a control every 10 timesteps (50 ms).
+    environment applies a control every 10 timesteps (50 ms). Against a 0.2 ms timestep, the hand
+    is off by 0.5 to 2 mm on average (2 cm at most) over a 100-step reach of a smooth linear
+    policy, and by 1 to 2 cm on average over random step targets every 50 ms; the error halves
+    with the timestep (first order), at twice the cost.
 
   The target site is placed by the task (pgpe_rl.envs.humanoid.TASKS); it is drawn but has no
   physics and is only used in the reward. The hand site is the right palm centre.
