@@ -316,7 +316,14 @@ def test_partial_reset_resets_only_the_masked_episodes():
 # -- faults -------------------------------------------------------------------------------------
 
 
-def test_non_finite_action_is_a_clear_error_naming_the_episode_and_step():
+@pytest.fixture
+def in_tmp(tmp_path, monkeypatch):
+    """MuJoCo appends its warnings to MUJOCO_LOG.TXT in the working directory: keep it out of
+    the checkout."""
+    monkeypatch.chdir(tmp_path)
+
+
+def test_non_finite_action_is_a_clear_error_naming_the_episode_and_step(in_tmp):
     env = HumanoidReachEnv("reach-2dof", 3, dtype=torch.float64)
     td = env.reset()
     for _ in range(2):
@@ -331,7 +338,7 @@ def test_non_finite_action_is_a_clear_error_naming_the_episode_and_step():
     assert list(env.steps) == [2, 2, 2]
 
 
-def test_absurd_gain_is_a_clear_error_naming_the_episode_and_step():
+def test_absurd_gain_is_a_clear_error_naming_the_episode_and_step(in_tmp):
     env = HumanoidReachEnv("reach-2dof", 3, dtype=torch.float64)
     td = env.reset()
     td = env.step(td.set("action", torch.zeros(3, 2)))["next"]
@@ -348,7 +355,7 @@ def test_absurd_gain_is_a_clear_error_naming_the_episode_and_step():
     assert not env.sims.warning.any()
 
 
-def test_non_finite_state_is_a_clear_error_naming_the_episode():
+def test_non_finite_state_is_a_clear_error_naming_the_episode(in_tmp):
     env = HumanoidReachEnv("reach-4dof", 3, dtype=torch.float64)
     td = env.reset()
     env.sims.joint("waist_yaw").qpos[1] = float("inf")
