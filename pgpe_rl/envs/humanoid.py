@@ -15,8 +15,13 @@ Choices the thesis leaves open, made here (see also the model file):
   in about 0.2 s, so a reach takes the "about 10 steps" of Fig 4.11 and T = 100 steps is 5 s.
   The 5 ms timestep is accurate to millimetres for smooth motions (see the model file).
 * **State** (thesis: "the current angle and the current angular velocity of each joint"): the
-  active joints' angles (rad, 0 = the initial pose), then their angular velocities (rad/s), under
-  ``"observation"``, ``[N, 2k]``.
+  active joints' angles (rad, 0 = the initial pose), then their angular velocities in rad per
+  control step (rad/s × 0.05 s), under ``"observation"``, ``[N, 2k]``. The unit of velocity is a
+  choice the thesis leaves open and it matters: the policy starts from Θ ~ N(0, I), and with
+  velocities in rad/s its velocity feedback makes the servos chatter between the joint limits —
+  with Θ ~ N(0, I), 87% (4-DoF) and 100% (9-DoF) of the steps had their control cost at the cap,
+  every return near the floor −50, and nothing to learn from. In rad per step, 13% and 42%, and
+  the returns spread (measured over 512 draws of Θ, T = 100, γ = 0.9).
 * **Action** (thesis: "the target angle of each joint"): the active joints' target angles
   *measured from the centre of each joint's range*, ``[N, k]``, under ``"action"``, bounded by the
   joint limits (± half the range); the env clips out-of-range targets to the limits (the policy
@@ -81,6 +86,7 @@ from torchrl.data import Bounded, Composite, Unbounded  # noqa: E402
 from torchrl.envs import EnvBase  # noqa: E402
 
 __all__ = [
+    "CONTROL_PERIOD",
     "CONTROL_SUBSTEPS",
     "COST_CAP",
     "COST_WEIGHT",
@@ -112,6 +118,9 @@ JOINT_NAMES: tuple[str, ...] = (
 
 #: Physics steps (5 ms each, the model's timestep) per control step: a 50 ms control period.
 CONTROL_SUBSTEPS = 10
+#: The control period [s]: ``CONTROL_SUBSTEPS`` × the model's 5 ms timestep. Observed velocities
+#: are in rad per control period.
+CONTROL_PERIOD = 0.05
 #: rₜ = exp(−DISTANCE_SCALE·dₜ) − COST_WEIGHT·min{cₜ, COST_CAP} (thesis: k₁ = 1, 10, k₂, 10000).
 DISTANCE_SCALE = 10.0
 COST_WEIGHT = 0.0005
@@ -262,7 +271,8 @@ class HumanoidReachEnv(EnvBase):
             (clipped to the joint limits); 0, the thesis' fixed initial pose, by default.
         dtype: floating dtype of observations, actions and rewards.
 
-    Keys: ``"observation"`` ``[N, 2k]`` (angles, then velocities, in ``task.joints`` order),
+    Keys: ``"observation"`` ``[N, 2k]`` (angles [rad], then velocities [rad per step], in
+    ``task.joints`` order),
     ``"action"`` ``[N, k]`` (target angles from the range centres), ``"reward"`` ``[N, 1]``, and
     for diagnostics ``"distance"`` (dₜ [m]) and ``"control_cost"`` (cₜ [N m]²), ``[N, 1]`` each.
     """
@@ -292,6 +302,12 @@ class HumanoidReachEnv(EnvBase):
         if num_threads is None:
             num_threads = min(os.cpu_count() or 1, max(1, num_envs // 32))
         self._sims = mjbatch.Batch(self.model, num_envs, num_threads)
+        period = CONTROL_SUBSTEPS * self.model.opt.timestep
+        if not math.isclose(period, CONTROL_PERIOD):
+            raise ValueError(
+                f"model timestep {self.model.opt.timestep}: {CONTROL_SUBSTEPS} substeps make a "
+                f"control period of {period} s, not {CONTROL_PERIOD} s"
+            )
 
         m = self.model
         joints = [m.joint(name) for name in self.task.joints]
@@ -420,7 +436,8 @@ class HumanoidReachEnv(EnvBase):
     # -- helpers -------------------------------------------------------------------------------
 
     def _observation(self) -> np.ndarray:
-        return np.concatenate([self._qpos[:, self._qadr], self._qvel[:, self._dadr]], axis=1)
+        velocity = self._qvel[:, self._dadr] * CONTROL_PERIOD  # rad per control step
+        return np.concatenate([self._qpos[:, self._qadr], velocity], axis=1)
 
     def _distance(self) -> np.ndarray:
         return np.linalg.norm(self._site_xpos[:, self._hand] - self.target, axis=1)

@@ -11,6 +11,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from pgpe_rl.envs.humanoid import (
+    CONTROL_PERIOD,
     CONTROL_SUBSTEPS,
     COST_CAP,
     COST_WEIGHT,
@@ -191,14 +192,15 @@ def test_observation_lists_the_named_joints_angles_then_velocities(task):
     obs = env.observation()
     for j in range(k):
         assert torch.all(obs[:, j] == 0.1 + 0.01 * j)
-        assert torch.all(obs[:, k + j] == -1.0 - j)
+        assert torch.all(obs[:, k + j] == (-1.0 - j) * CONTROL_PERIOD)  # rad per step
     # and a step's observation is the simulation's state after the step, by joint name
     td = env.reset()
     td["action"] = _random_actions(env, 1)[0]
     nxt = env.step(td)["next", "observation"]
     for j, name in enumerate(joints):
         np.testing.assert_array_equal(nxt[:, j].numpy(), env.sims.joint(name).qpos[:, 0])
-        np.testing.assert_array_equal(nxt[:, k + j].numpy(), env.sims.joint(name).qvel[:, 0])
+        velocity = env.sims.joint(name).qvel[:, 0] * CONTROL_PERIOD
+        np.testing.assert_array_equal(nxt[:, k + j].numpy(), velocity)
 
 
 def test_reward_matches_an_independent_simulation_of_the_formula():
@@ -243,6 +245,7 @@ def test_reward_matches_an_independent_simulation_of_the_formula():
             assert got["reward"].item() == pytest.approx(reward, rel=1e-9, abs=1e-12)
     assert capped > 0, "the cap of the control cost was not exercised"
     assert DISTANCE_SCALE == 10.0 and COST_WEIGHT == 0.0005 and COST_CAP == 10000.0  # thesis
+    assert CONTROL_PERIOD == pytest.approx(CONTROL_SUBSTEPS * m.opt.timestep)
 
 
 def test_actions_are_target_angles_from_the_range_centres_clipped_to_the_limits():
@@ -271,6 +274,24 @@ def test_a_linear_policy_reaches_the_2dof_target_within_ten_steps():
     assert distance[0] > 0.3
     assert distance[:10].min() < 0.05
     assert distance[-1] < 0.05
+
+
+def test_initial_policies_spread_above_the_cost_floor_in_9dof():
+    """θ ~ N(0, I), the thesis' initial η with τ = 1, must give returns to learn from: not every
+    step at the control-cost cap (the floor return is −0.0005·10000/(1 − 0.9) = −50)."""
+    torch.manual_seed(0)
+    env = HumanoidReachEnv("reach-9dof", 64)
+    theta = torch.randn(64, 18, 9)
+
+    def policy(td):
+        return td.set("action", torch.einsum("nl,nlk->nk", td["observation"], theta))
+
+    td = env.rollout(100, policy)
+    reward = td["next", "reward"][..., 0].double()
+    returns = (reward * 0.9 ** torch.arange(100, dtype=torch.float64)).sum(1)
+    capped = (td["next", "control_cost"] > COST_CAP).double().mean()
+    assert capped < 0.7
+    assert (returns > -45).double().mean() > 0.3 and returns.std() > 3
 
 
 def test_repeated_runs_are_bit_identical_at_any_thread_count():
