@@ -2,6 +2,12 @@
 
 Batch = number of parallel episodes; observation ``"observation"`` is the raw state; action
 ``"action"``; fixed-length episodes (never done).
+
+* toy system (§3.4.1), cart-pole swing-up (§3.4.2), mountain car (§4.3.2): pure torch;
+* upper-body humanoid reaching in MuJoCo (§4.3.3): ``HumanoidReachEnv`` with the tasks
+  ``reach-2dof``, ``reach-4dof``, ``reach-9dof``; pictures of its episodes in
+  :mod:`pgpe_rl.envs.render`. Imported on first use, so that ``import pgpe_rl.envs`` does not
+  load MuJoCo.
 """
 
 from __future__ import annotations
@@ -11,6 +17,8 @@ from pgpe_rl.envs.cartpole import CartPoleSwingUpEnv, wrap_angle
 from pgpe_rl.envs.features import CartPoleKernels, IdentityFeatures, MountainCarKernels
 from pgpe_rl.envs.mountain_car import VALLEY_BOTTOM, MountainCarEnv
 from pgpe_rl.envs.toy import ToyEnv
+
+_HUMANOID = ("JOINT_NAMES", "TASKS", "HumanoidReachEnv", "ReachTask", "SimulationUnstableError")
 
 __all__ = [
     "Actor",
@@ -23,4 +31,13 @@ __all__ = [
     "ToyEnv",
     "VALLEY_BOTTOM",
     "wrap_angle",
+    *_HUMANOID,
 ]
+
+
+def __getattr__(name: str):
+    if name in _HUMANOID:
+        from pgpe_rl.envs import humanoid
+
+        return getattr(humanoid, name)
+    raise AttributeError(f"module 'pgpe_rl.envs' has no attribute {name!r}")
