@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
+# Before any test module imports torchrl (which imports mujoco, which reads MUJOCO_GL once):
+# offscreen EGL rendering on machines without a display (pgpe_rl/__init__.py does the same).
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
 import pytest
 import torch
 

@@ -65,18 +65,13 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-# Offscreen rendering (pgpe_rl.envs.render) needs an OpenGL backend chosen before mujoco is first
-# imported. On a machine without a display the default (GLFW) cannot work at all, so default to
-# EGL there; an explicit MUJOCO_GL always wins.
-if "mujoco" not in sys.modules and not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
+# The OpenGL backend for offscreen rendering is chosen in pgpe_rl/__init__.py, before torchrl
+# (which imports mujoco eagerly) can load mujoco with its default.
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
