@@ -4,11 +4,11 @@
 # is built.
 defaults:
   - train_schema
+  - _self_
   - algo: iw_pgpe_ob
   - env: mountain_car
   - logger: default
-  - optional experiment: null
-  - _self_
+  - optional experiment: null   # last: an experiment overrides everything above
 
 seed: 0
 iterations: 100

@@ -128,9 +128,24 @@ def _fail(key: str, value: Any, why: str) -> None:
     raise ConfigError(f"{key}={value!r}: {why}")
 
 
+def _check_schema(c: DictConfig) -> None:
+    """Hydra's ``+key=value`` adds keys even to a structured config; re-merging the plain values
+    into a fresh schema refuses anything the schema does not have, naming the full key."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    plain = OmegaConf.to_container(c, resolve=True)
+    plain.pop("hydra", None)
+    try:
+        OmegaConf.merge(OmegaConf.structured(TrainConfig), plain)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or "?"
+        raise ConfigError(f"{key}: {str(err).splitlines()[0]} (not in the schema pgpe_rl.config.TrainConfig)") from None
+
+
 def validate(cfg: DictConfig | TrainConfig) -> None:
     """Range and combination checks; raises :class:`ConfigError` naming the full key."""
     c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    _check_schema(c)
     a, e, p = c.algo, c.env, c.policy
 
     def choice(key, value, options):

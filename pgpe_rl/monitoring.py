@@ -14,7 +14,7 @@ from collections.abc import Mapping
 
 import torch
 
-__all__ = ["TAGS", "RunLogger", "plot_learning_curve"]
+__all__ = ["TAGS", "RunLogger"]
 
 #: The tag vocabulary. ``train/`` is about the episodes collected for learning, ``eval/`` about
 #: fresh test episodes (never used for learning), ``diag/`` about the estimator and the update.
@@ -100,29 +100,3 @@ class RunLogger:
             self._tb.flush()
             self._tb.close()
             self._tb = None
-
-    def series(self, tag: str) -> tuple[list[int], list[float]]:
-        pts = [(s, v) for t, s, v in self.history if t == tag]
-        return [s for s, _ in pts], [v for _, v in pts]
-
-
-def plot_learning_curve(logger: RunLogger, path: str, title: str, episodes_per_step: int) -> None:
-    """The eval returns against the number of training episodes, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for tag, label in (("eval/expected_return", "expected return, θ ~ p(θ|ρ)"), ("eval/mean_policy_return", "mean policy, θ = η")):
-        steps, values = logger.series(tag)
-        if steps:
-            ax.plot([s * episodes_per_step for s in steps], values, label=label)
-    ax.set_xlabel("training episodes")
-    ax.set_ylabel("return on test episodes")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -72,7 +72,7 @@ def build_env(cfg_env: DictConfig, num_envs: int):
     if name.startswith("reach_"):
         from pgpe_rl.envs import HumanoidReachEnv
 
-        return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, seed=0)
+        return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, dtype=dtype)
     if name == "gym":
         from torchrl.envs import GymEnv
 

@@ -15,6 +15,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 def compose_cfg(*overrides: str):
     """The packaged config with overrides, as Hydra's CLI would build it (without ``hydra:``)."""
+    from pgpe_rl.config import register_configs
+
+    register_configs()
     with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
         return compose("config", overrides=list(overrides))
 

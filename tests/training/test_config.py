@@ -1,0 +1,66 @@
+"""Bad configs exit ≠ 0 naming the offending key, before any env or writer exists; -m over seeds."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from pgpe_rl.config import ConfigError, TrainConfig, validate
+
+from ._util import cli, compose_cfg
+
+# (overrides, text the error must contain: the full key)
+BAD = [
+    (["+algo.lrr=0.1"], "algo.lrr"),  # misspelt key (added)
+    (["algo.lrr=0.1"], "algo.lrr"),  # misspelt key (overridden)
+    (["+env.force=0.3"], "env.force"),
+    (["algo.lr=fast"], "algo.lr"),  # wrong type
+    (["episodes=ten"], "episodes"),
+    (["algo.symmetric=maybe"], "algo.symmetric"),
+    (["algo.lr=-1"], "algo.lr=-1.0"),  # out of range
+    (["episodes=0"], "episodes=0"),
+    (["algo=pgpe_ob_sys", "episodes=9"], "episodes=9"),  # odd N with symmetric sampling
+    (["env.gamma=1.5"], "env.gamma=1.5"),
+    (["algo.window=0"], "algo.window=0"),
+    (["algo.tau0=0"], "algo.tau0=0.0"),
+    (["algo.baseline=moving", "algo.weighting=importance"], "algo.baseline='moving'"),
+    (["algo.baseline=mean"], "algo.baseline='mean'"),
+    (["env.name=nowhere"], "env.name='nowhere'"),
+    (["trials=0"], "trials=0"),
+    (["algo.truncation=0"], "algo.truncation=0.0"),
+    (["algo=nonexistent"], "algo"),  # no such config group option
+]
+
+
+def test_bad_configs_exit_nonzero_naming_the_key(tmp_path):
+    procs = []
+    for i, (overrides, _) in enumerate(BAD):
+        run = tmp_path / f"run{i}"
+        procs.append(cli([*overrides, f"hydra.run.dir={run}", f"out_dir={run}"], cwd=str(tmp_path)))
+    for (overrides, key), p, i in zip(BAD, procs, range(len(BAD))):
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode != 0, (overrides, out)
+        assert key in out, (overrides, key, out[-2000:])
+        run = tmp_path / f"run{i}"
+        made = set(os.listdir(run)) if run.exists() else set()
+        assert not made & {"tb", "checkpoints", "scalars.csv", "config.yaml"}, (overrides, made)
+
+
+def test_validate_names_the_full_key_in_process():
+    cfg = compose_cfg("algo.xi=1.5")
+    with pytest.raises(ConfigError, match=r"algo\.xi=1\.5: must be in \(0, 1\]"):
+        validate(cfg)
+    validate(TrainConfig())  # the schema's defaults are valid
+
+
+def test_multirun_over_seeds(tmp_path):
+    sweep = tmp_path / "sweep"
+    p = cli(["-m", "seed=0,1", "env=toy", "trials=1", "episodes=4", "iterations=2", "eval_episodes=2",
+             "logger.progress=false", f"hydra.sweep.dir={sweep}"], cwd=str(tmp_path))
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+    for s in (0, 1):
+        run = sweep / f"seed{s}"
+        assert (run / "checkpoints").is_dir() and (run / "learning_curve.png").exists(), sorted(os.listdir(sweep))
+        assert f"seed: {s}" in (run / "config.yaml").read_text()

@@ -1,0 +1,95 @@
+"""kill -9 at several points (one of them inside a checkpoint write), then resume: the final ρ equals
+the uninterrupted run's bit for bit, and no (tag, step) appears twice in TensorBoard or the CSV."""
+
+from __future__ import annotations
+
+import csv
+import glob
+import os
+import signal
+import time
+
+import torch
+
+from pgpe_rl.checkpoint import latest_checkpoint
+from pgpe_rl.train import train
+
+from ._util import compose_cfg, cli, tb_scalars
+
+ARGS = ["env=toy", "trials=2", "episodes=6", "iterations=24", "eval_episodes=8", "logger.progress=false", "logger.plot=false"]
+
+
+def _wait_for(predicate, proc, timeout=120.0):
+    t0 = time.time()
+    while not predicate():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended before the kill point:\n{proc.stdout.read()}")
+        if time.time() - t0 > timeout:
+            proc.kill()
+            raise AssertionError("timed out waiting for the kill point")
+        time.sleep(0.005)
+
+
+def _ckpt_iters(run_dir):
+    return sorted(int(os.path.basename(p)[5:13]) for p in glob.glob(os.path.join(run_dir, "checkpoints", "ckpt_*.pt")))
+
+
+def _kill(proc):
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stdout.close()
+
+
+def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
+    ref = train(compose_cfg(*ARGS, "logger=none"), run_dir=str(tmp_path / "reference"))
+
+    run_dir = str(tmp_path / "run")
+    overrides = [*ARGS, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    # 1. kill inside a checkpoint write: the temporary file exists, os.replace has not happened
+    p = cli(overrides, cwd=str(tmp_path), env={"PGPE_RL_FAULT_SAVE_DELAY": "0.3"})
+    _wait_for(lambda: bool(_ckpt_iters(run_dir)) and _ckpt_iters(run_dir)[-1] >= 3
+              and bool(glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp"))), p)
+    _kill(p)
+    assert glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")), "the kill was not inside a write"
+    killed_at = _ckpt_iters(run_dir)[-1]
+    assert killed_at < 24
+
+    # 2. resume, and kill again between checkpoints, after it has logged further
+    p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra2'}"], cwd=str(tmp_path))
+    _wait_for(lambda: _ckpt_iters(run_dir)[-1] >= killed_at + 5, p)
+    time.sleep(0.05)
+    _kill(p)
+    second = _ckpt_iters(run_dir)[-1]
+    assert killed_at + 5 <= second < 24
+
+    # 3. resume to the end
+    p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra3'}"], cwd=str(tmp_path))
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+
+    final = latest_checkpoint(run_dir)
+    assert final["iteration"] == 24
+    loss_state = final["loss"]
+    assert torch.equal(loss_state["hyper_policy.eta"], ref.params["eta"])
+    assert torch.equal(loss_state["hyper_policy.tau"], ref.params["tau"])
+    assert torch.equal(final["eval"]["expected"], ref.expected_return)
+
+    scalars = tb_scalars(os.path.join(run_dir, "tb"))
+    dupes = {k: v for k, v in scalars.items() if len(v) > 1}
+    assert not dupes, dupes
+    steps = sorted(s for t, s in scalars if t == "eval/expected_return")
+    assert steps == list(range(25))
+    with open(os.path.join(run_dir, "scalars.csv")) as f:
+        rows = [(r["tag"], int(r["step"])) for r in csv.DictReader(f)]
+    assert len(rows) == len(set(rows)) == len(scalars)
+    # the TB values are those of the uninterrupted run (float32 in the event file)
+    for (tag, step), (value,) in scalars.items():
+        if tag == "eval/expected_return":
+            assert abs(value - ref.expected_return[step].mean().item()) < 1e-5
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    import pytest
+
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(compose_cfg(*ARGS, f"resume={tmp_path}"))
