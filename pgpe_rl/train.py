@@ -389,12 +389,16 @@ register_configs()
 
 def main() -> None:
     """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``."""
-    import logging
-
     import hydra
 
-    # torchrl logs every growth of a LazyTensorStorage at INFO; it would break the progress bar
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    # torchrl logs every growth of a LazyTensorStorage at INFO, which breaks the progress bar; it
+    # reads its level from RL_LOGGING_LEVEL when first imported (an explicit setting wins).
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    # Hydra sends INFO of every library to the console; PyOpenGL (loaded by mujoco) announces a
+    # missing optional accelerator module there.
+    import logging
+
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
 
     @hydra.main(config_path="pkg://pgpe_rl.configs", config_name="config", version_base="1.3")
     def _app(cfg: DictConfig) -> None:
