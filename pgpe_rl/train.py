@@ -387,18 +387,25 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
 register_configs()
 
 
+def quiet_libraries() -> None:
+    """Keep third-party INFO lines off the console of the Hydra apps.
+
+    torchrl logs every growth of a LazyTensorStorage at INFO (it breaks the progress bar) and reads
+    its level from RL_LOGGING_LEVEL when first imported (an explicit setting wins); Hydra sends
+    INFO of every library to the console, where PyOpenGL (loaded by mujoco) announces a missing
+    optional accelerator module.
+    """
+    import logging
+
+    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+
+
 def main() -> None:
     """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``."""
     import hydra
 
-    # torchrl logs every growth of a LazyTensorStorage at INFO, which breaks the progress bar; it
-    # reads its level from RL_LOGGING_LEVEL when first imported (an explicit setting wins).
-    os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    # Hydra sends INFO of every library to the console; PyOpenGL (loaded by mujoco) announces a
-    # missing optional accelerator module there.
-    import logging
-
-    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    quiet_libraries()
 
     @hydra.main(config_path="pkg://pgpe_rl.configs", config_name="config", version_base="1.3")
     def _app(cfg: DictConfig) -> None:

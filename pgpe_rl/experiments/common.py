@@ -1,0 +1,92 @@
+"""What every experiment shares: output files, timing, the Hydra entry point, toy-task returns."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = ["recipe_main", "write_csv", "save_figure", "toy_returns", "experiment_figure"]
+
+
+def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
+    """Rows of dicts with the same keys, as CSV (floats with repr precision)."""
+    if not rows:
+        raise ValueError(f"no rows to write to {path}")
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(float(v)) if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def experiment_figure(ncols: int = 1, nrows: int = 1, size: tuple[float, float] = (5.0, 3.6)):
+    """A matplotlib figure (Agg) with a grid of axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(nrows, ncols, figsize=(size[0] * ncols, size[1] * nrows), squeeze=False)
+    return fig, axes
+
+
+def save_figure(fig, path: str) -> None:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def toy_returns(theta: torch.Tensor, horizon: int, gamma: float, seed: int) -> torch.Tensor:
+    """Discounted returns of the toy task (§3.4.1) for θ ``[*B, N, 1]``: one batched rollout of
+    prod(B)·N episodes through the collector. Returns ``[*B, N]`` in θ's dtype."""
+    from pgpe_rl.collectors import collect_linear
+    from pgpe_rl.envs import IdentityFeatures, ToyEnv
+
+    n_eps = theta[..., 0].numel()
+    env = ToyEnv(n_eps, dtype=theta.dtype, seed=seed)
+    return collect_linear(env, IdentityFeatures(1), theta, horizon=horizon, gamma=gamma).returns
+
+
+def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str], dict[str, Any]]) -> Callable[[], None]:
+    """The Hydra app of a recipe: primary config ``configs/experiment/<id>.yaml`` (its defaults:
+    ``/<id>_schema``, ``_recipe``), typed by the dataclass ``schema``;
+    ``run(cfg, out_dir)`` writes ``<id>.csv`` and ``<id>.png`` and returns headline numbers,
+    which are written with the wall time to ``<id>.json``."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=f"{experiment_id}_schema", node=schema)
+
+    def main() -> None:
+        import hydra
+
+        from pgpe_rl.train import quiet_libraries
+
+        quiet_libraries()
+        @hydra.main(config_path="pkg://pgpe_rl.configs", config_name=f"experiment/{experiment_id}", version_base="1.3")
+        def _app(cfg: DictConfig) -> None:
+            from hydra.core.hydra_config import HydraConfig
+
+            out = cfg.out_dir or HydraConfig.get().runtime.output_dir
+            os.makedirs(out, exist_ok=True)
+            t0 = time.perf_counter()
+            headline = run(cfg, out)
+            wall = time.perf_counter() - t0
+            summary = {"id": experiment_id, "quick": bool(cfg.quick), "wall_time_s": round(wall, 2), **(headline or {})}
+            with open(os.path.join(out, f"{experiment_id}.json"), "w") as f:
+                json.dump(summary, f, indent=2, default=float)
+            with open(os.path.join(out, f"{experiment_id}.yaml"), "w") as f:
+                f.write(OmegaConf.to_yaml(cfg))
+            print(f"{experiment_id}: {wall:.1f} s; wrote {out}/{experiment_id}.csv, .png, .json")
+
+        _app()
+
+    return main
