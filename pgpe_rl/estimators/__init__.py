@@ -9,6 +9,7 @@ from pgpe_rl.estimators.baselines import (
     advantage_coefficients,
     leave_one_out_weighted_mean_log_space,
     moving_average_baseline,
+    optimal_constant_baseline,
     weighted_mean_log_space,
 )
 from pgpe_rl.estimators.bounds import (
@@ -87,6 +88,7 @@ __all__ = [
     "moving_average_baseline",
     "normalized_step_size",
     "ob_variance_upper_bounds",
+    "optimal_constant_baseline",
     "pgpe_gradient",
     "pgpe_ob_reduction_bounds",
     "pgpe_optimal_baseline",

@@ -22,6 +22,7 @@ __all__ = [
     "weighted_mean_log_space",
     "leave_one_out_weighted_mean_log_space",
     "advantage_coefficients",
+    "optimal_constant_baseline",
 ]
 
 BaselineLike = Union[float, torch.Tensor, tuple[Union[float, torch.Tensor], Union[float, torch.Tensor]]]
@@ -195,3 +196,30 @@ def advantage_coefficients(
         w = log_weights.exp()[..., None]
         c_eta, c_tau = w * c_eta, w * c_tau
     return c_eta, c_tau
+
+
+def optimal_constant_baseline(
+    returns: torch.Tensor,
+    sq_score_norm: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    leave_one_out: bool = False,
+) -> torch.Tensor:
+    """b* = Σₙ wₙ² Rₙ qₙ / Σₙ wₙ² qₙ from the squared score norms qₙ (Thm 3.4, Thm 4.2, and
+    Peters & Schaal's for REINFORCE): the common form of every optimal constant baseline.
+
+    In log space (logits log qₙ + 2 log wₙ, :func:`weighted_mean_log_space`, whose fallback for a
+    zero denominator is the w²-weighted mean, then the plain mean), or leave-one-out
+    (:func:`leave_one_out_weighted_mean_log_space`).
+
+    Args:
+        returns: ``[*B, N]``; sq_score_norm: qₙ ≥ 0, ``[*B, N]``; log_weights: ``[*B, N]`` or None.
+
+    Returns:
+        ``[*B]``, or ``[*B, N]`` with ``leave_one_out=True``.
+    """
+    logits = sq_score_norm.log()
+    if log_weights is not None:
+        logits = logits + 2.0 * log_weights
+    if leave_one_out:
+        return leave_one_out_weighted_mean_log_space(returns, logits)
+    return weighted_mean_log_space(returns, logits, None if log_weights is None else 2.0 * log_weights)

@@ -25,12 +25,7 @@ from pgpe_rl.estimators._checks import (
     check_returns,
     check_samples,
 )
-from pgpe_rl.estimators.baselines import (
-    BaselineLike,
-    advantage_coefficients,
-    leave_one_out_weighted_mean_log_space,
-    weighted_mean_log_space,
-)
+from pgpe_rl.estimators.baselines import BaselineLike, advantage_coefficients, optimal_constant_baseline
 from pgpe_rl.estimators.scores import hyper_score
 
 __all__ = [
@@ -58,10 +53,12 @@ class RhoGradient(NamedTuple):
         return torch.sqrt(self.eta.square().sum(-1) + self.tau.square().sum(-1))
 
 
-def _validate(theta, returns, eta, tau) -> int:
+def _validate(theta, returns, eta, tau, log_weights=None) -> int:
     check_hyper_params(eta, tau)
     n = check_samples(theta, eta)
     check_returns(returns, eta.shape[:-1], n)
+    if log_weights is not None:
+        check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
     return n
 
 
@@ -109,16 +106,10 @@ def pgpe_gradient(
     Returns:
         :class:`RhoGradient` with ``eta`` and ``tau`` blocks of shape ``[*B, d]``.
     """
-    n = _validate(theta, returns, eta, tau)
-    if log_weights is not None:
-        check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
+    _validate(theta, returns, eta, tau, log_weights)
     f_eta, f_tau = hyper_score(theta, eta, tau)
     c_eta, c_tau = advantage_coefficients(returns, baseline, log_weights)
     return score_gradient(f_eta, f_tau, c_eta, c_tau)
-
-
-def _baseline_logits(log_sq_norm: torch.Tensor, log_weights: torch.Tensor | None) -> torch.Tensor:
-    return log_sq_norm if log_weights is None else log_sq_norm + 2.0 * log_weights
 
 
 def pgpe_optimal_baseline(
@@ -152,28 +143,19 @@ def pgpe_optimal_baseline(
     Returns:
         ``[*B]`` (plug-in) or ``[*B, N]`` (leave-one-out), ready to pass as ``baseline``.
     """
-    n = _validate(theta, returns, eta, tau)
-    if log_weights is not None:
-        check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
+    _validate(theta, returns, eta, tau, log_weights)
     f_eta, f_tau = hyper_score(theta, eta, tau)
-    log_q = (f_eta.square().sum(-1) + f_tau.square().sum(-1)).log()
-    logits = _baseline_logits(log_q, log_weights)
-    if leave_one_out:
-        return leave_one_out_weighted_mean_log_space(returns, logits)
-    fallback = None if log_weights is None else 2.0 * log_weights
-    return weighted_mean_log_space(returns, logits, fallback)
+    q = f_eta.square().sum(-1) + f_tau.square().sum(-1)
+    return optimal_constant_baseline(returns, q, log_weights, leave_one_out)
 
 
 def _per_coordinate(returns, f, log_weights, leave_one_out) -> torch.Tensor:
-    # one baseline per coordinate: logits [*B, d, N] over samples
-    logits = f.square().log().transpose(-1, -2)
-    if log_weights is not None:
-        logits = logits + 2.0 * log_weights.unsqueeze(-2)
-    values = returns.unsqueeze(-2).expand_as(logits)
-    if leave_one_out:
-        return leave_one_out_weighted_mean_log_space(values, logits).transpose(-1, -2)  # [*B,N,d]
-    fallback = None if log_weights is None else (2.0 * log_weights).unsqueeze(-2).expand_as(logits)
-    return weighted_mean_log_space(values, logits, fallback).unsqueeze(-2)  # [*B, 1, d]
+    # one baseline per coordinate: each coordinate's samples on the last dim, [*B, d, N]
+    q = f.square().transpose(-1, -2)
+    values = returns.unsqueeze(-2).expand_as(q)
+    lw = None if log_weights is None else log_weights.unsqueeze(-2).expand_as(q)
+    b = optimal_constant_baseline(values, q, lw, leave_one_out)
+    return b.transpose(-1, -2) if leave_one_out else b.unsqueeze(-2)  # [*B, N, d] or [*B, 1, d]
 
 
 def pgpe_optimal_baseline_per_coordinate(
@@ -195,9 +177,7 @@ def pgpe_optimal_baseline_per_coordinate(
         ``(b_eta, b_tau)``, each ``[*B, 1, d]`` (plug-in) or ``[*B, N, d]`` (leave-one-out),
         ready to pass as ``baseline=(b_eta, b_tau)``.
     """
-    n = _validate(theta, returns, eta, tau)
-    if log_weights is not None:
-        check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
+    _validate(theta, returns, eta, tau, log_weights)
     f_eta, f_tau = hyper_score(theta, eta, tau)
     return (
         _per_coordinate(returns, f_eta, log_weights, leave_one_out),
@@ -225,18 +205,12 @@ def pgpe_optimal_baseline_blockwise(
         ``(b_eta, b_tau)``, each ``[*B]`` (plug-in) or ``[*B, N]`` (leave-one-out), ready to
         pass as ``baseline=(b_eta, b_tau)``.
     """
-    n = _validate(theta, returns, eta, tau)
-    if log_weights is not None:
-        check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
+    _validate(theta, returns, eta, tau, log_weights)
     f_eta, f_tau = hyper_score(theta, eta, tau)
-    out = []
-    for f in (f_eta, f_tau):
-        logits = _baseline_logits(f.square().sum(-1).log(), log_weights)
-        if leave_one_out:
-            out.append(leave_one_out_weighted_mean_log_space(returns, logits))
-        else:
-            out.append(weighted_mean_log_space(returns, logits, None if log_weights is None else 2.0 * log_weights))
-    return out[0], out[1]
+    return (
+        optimal_constant_baseline(returns, f_eta.square().sum(-1), log_weights, leave_one_out),
+        optimal_constant_baseline(returns, f_tau.square().sum(-1), log_weights, leave_one_out),
+    )
 
 
 def symmetric_split(
@@ -344,8 +318,5 @@ def symmetric_optimal_baseline(
     r_bar = 0.5 * (r_plus + r_minus)
     if per_coordinate:
         return _per_coordinate(r_bar, f_tau, None, leave_one_out)
-    logits = f_tau.square().sum(-1).log()
-    if leave_one_out:
-        return leave_one_out_weighted_mean_log_space(r_bar, logits)
-    return weighted_mean_log_space(r_bar, logits)
+    return optimal_constant_baseline(r_bar, f_tau.square().sum(-1), None, leave_one_out)
 

@@ -12,11 +12,7 @@ from typing import NamedTuple
 import torch
 
 from pgpe_rl.estimators._checks import check_finite, check_per_sample, check_returns
-from pgpe_rl.estimators.baselines import (
-    advantage_coefficients,
-    leave_one_out_weighted_mean_log_space,
-    weighted_mean_log_space,
-)
+from pgpe_rl.estimators.baselines import advantage_coefficients, optimal_constant_baseline
 from pgpe_rl.estimators.scores import policy_log_prob, policy_score
 
 __all__ = [
@@ -131,12 +127,8 @@ def reinforce_optimal_baseline(
     """
     _validate(action, features, mu, sigma, returns)
     g_mu, g_sigma = trajectory_scores(action, features, mu, sigma)
-    log_q = (g_mu.square().sum((-1, -2)) + g_sigma.square().sum(-1)).log()
-    logits = log_q if log_weights is None else log_q + 2.0 * log_weights
-    if leave_one_out:
-        return leave_one_out_weighted_mean_log_space(returns, logits)
-    fallback = None if log_weights is None else 2.0 * log_weights
-    return weighted_mean_log_space(returns, logits, fallback)
+    q = g_mu.square().sum((-1, -2)) + g_sigma.square().sum(-1)
+    return optimal_constant_baseline(returns, q, log_weights, leave_one_out)
 
 
 def trajectory_log_weights(

@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
 
-__all__ = ["check_record_batch", "read_per_record", "newest_iteration", "summarize_baseline"]
+__all__ = ["SampleReuseLoss", "check_record_batch", "read_per_record", "newest_iteration", "summarize_baseline"]
 
 
 def check_record_batch(td: TensorDictBase, batch: torch.Size) -> int:
@@ -72,3 +73,116 @@ def summarize_baseline(b, batch: torch.Size, like: torch.Tensor) -> torch.Tensor
     if b.ndim > nb:
         b = b.reshape(*batch, -1).mean(-1)
     return b
+
+
+class SampleReuseLoss(LossModule):
+    """What the PGPE and REINFORCE loss modules share: the options of baselines and sample
+    reuse, the moving-average state, importance-weight post-processing, and the output
+    TensorDict with its diagnostics.
+
+    Subclasses define ``_AcceptedKeys``, ``_record_keys()`` and ``forward``.
+    """
+
+    _BASELINES: tuple[str, ...] = ("none", "moving", "optimal")
+    _LOSS_KEY = "loss"
+
+    def __init__(
+        self, batch_shape: torch.Size, like: torch.Tensor, *, baseline: str, weighting: str,
+        truncation: float | None, self_normalize: bool, xi: float, leave_one_out: bool,
+    ) -> None:
+        if baseline not in self._BASELINES:
+            raise ValueError(f"baseline must be one of {', '.join(map(repr, self._BASELINES))}; got {baseline!r}")
+        if weighting not in ("none", "naive", "importance"):
+            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
+        if baseline == "moving" and weighting != "none":
+            raise ValueError(
+                "baseline='moving' is the on-policy moving average of §3.3.1 (weighting='none'); "
+                f"with weighting={weighting!r} use baseline='optimal'"
+            )
+        if truncation is not None and weighting != "importance":
+            raise ValueError(f"truncation applies to importance weights; got truncation={truncation!r} with weighting={weighting!r}")
+        if truncation is not None and not truncation > 0:
+            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
+        if self_normalize and weighting != "importance":
+            raise ValueError(f"self_normalize applies to importance weights; got weighting={weighting!r}")
+        if not 0.0 < xi <= 1.0:
+            raise ValueError(f"xi must be in (0, 1]; got {xi!r}")
+        if leave_one_out and not baseline.startswith("optimal"):
+            raise ValueError(f"leave_one_out applies to the optimal baselines; got baseline={baseline!r}")
+        super().__init__()
+        self.baseline_type = baseline
+        self.weighting = weighting
+        self.truncation = truncation
+        self.self_normalize = bool(self_normalize)
+        self.xi = float(xi)
+        self.leave_one_out = bool(leave_one_out)
+        self.register_buffer("moving_baseline", torch.full(batch_shape, float("nan"), dtype=like.dtype, device=like.device))
+        self._in_keys = None
+
+    # -- keys ------------------------------------------------------------------------------
+    def _record_keys(self) -> list:
+        raise NotImplementedError
+
+    def _set_in_keys(self) -> None:
+        self._in_keys = self._record_keys()
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+    # -- shared pieces of the estimator ----------------------------------------------------
+    def _moving(self, returns: torch.Tensor) -> torch.Tensor:
+        """Per-sample moving-average baselines (§3.3.1) from the carried state; advances it."""
+        from pgpe_rl.estimators import moving_average_baseline
+
+        state = self.moving_baseline
+        init = None if bool(torch.isnan(state).all()) else state
+        b, nxt = moving_average_baseline(returns, init, self.xi)
+        self.moving_baseline.copy_(nxt)
+        return b
+
+    def _post_process(self, log_w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Truncation min{w, c}, then optional self-normalisation, in log space."""
+        from pgpe_rl.estimators import self_normalize_log_weights, truncate_log_weights
+
+        log_w, truncated = truncate_log_weights(log_w, self.truncation)
+        if self.self_normalize:
+            log_w = self_normalize_log_weights(log_w)
+        return log_w, truncated
+
+    def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor):
+        from tensordict import TensorDict
+
+        from pgpe_rl.estimators import effective_sample_size
+
+        with torch.no_grad():
+            if log_w is None:
+                ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)
+                max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
+                frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
+            else:
+                ess = effective_sample_size(log_w)
+                max_lw = log_w.amax(-1)
+                frac = truncated.to(like.dtype).mean(-1)
+        return TensorDict(
+            {
+                self._LOSS_KEY: loss,
+                "baseline": summarize_baseline(b, batch, like),
+                "ess": ess,
+                "max_log_weight": max_lw,
+                "max_weight": max_lw.exp(),
+                "frac_truncated": frac,
+                "grad_norm": grad_norm,
+                "n_records": torch.tensor(n_used),
+            },
+            batch_size=[],
+        )

@@ -6,30 +6,25 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from pgpe_rl.distributions import GaussianHyperPolicy
 from pgpe_rl.estimators import (
     advantage_coefficients,
-    effective_sample_size,
     hyper_log_prob_terms,
     hyper_score,
     log_importance_weights,
-    moving_average_baseline,
     pgpe_optimal_baseline,
     pgpe_optimal_baseline_blockwise,
     pgpe_optimal_baseline_per_coordinate,
     score_gradient,
-    self_normalize_log_weights,
     symmetric_coefficients,
     symmetric_optimal_baseline,
     symmetric_split,
-    truncate_log_weights,
 )
-from pgpe_rl.objectives._common import newest_iteration, read_per_record, summarize_baseline
+from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_per_record
 
 __all__ = ["PGPELoss"]
 
@@ -37,7 +32,7 @@ Baseline = Literal["none", "moving", "optimal", "optimal_per_coordinate"]
 Weighting = Literal["none", "naive", "importance"]
 
 
-class PGPELoss(LossModule):
+class PGPELoss(SampleReuseLoss):
     """Loss whose gradient with respect to ρ = (η, τ) is minus a PGPE gradient estimate.
 
     The method rows of ``EXPERIMENTS.md`` are option combinations:
@@ -96,6 +91,8 @@ class PGPELoss(LossModule):
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_pgpe", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
+    _BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
+    _LOSS_KEY = "loss_pgpe"
 
     def __init__(
         self,
@@ -109,65 +106,20 @@ class PGPELoss(LossModule):
         xi: float = 0.1,
         leave_one_out: bool = False,
     ) -> None:
-        if baseline not in ("none", "moving", "optimal", "optimal_per_coordinate"):
-            raise ValueError(f"baseline must be 'none', 'moving', 'optimal' or 'optimal_per_coordinate'; got {baseline!r}")
-        if weighting not in ("none", "naive", "importance"):
-            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
-        if baseline == "moving" and weighting != "none":
-            raise ValueError(
-                "baseline='moving' is the on-policy moving average of §3.3.1 (weighting='none'); "
-                f"with weighting={weighting!r} use baseline='optimal'"
-            )
-        if truncation is not None and weighting != "importance":
-            raise ValueError(f"truncation applies to importance weights; got truncation={truncation!r} with weighting={weighting!r}")
-        if truncation is not None and not truncation > 0:
-            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
-        if self_normalize and weighting != "importance":
-            raise ValueError(f"self_normalize applies to importance weights; got weighting={weighting!r}")
-        if not 0.0 < xi <= 1.0:
-            raise ValueError(f"xi must be in (0, 1]; got {xi!r}")
-        if leave_one_out and baseline not in ("optimal", "optimal_per_coordinate"):
-            raise ValueError(f"leave_one_out applies to the optimal baselines; got baseline={baseline!r}")
-        super().__init__()
+        super().__init__(
+            hyper_policy.batch_shape, hyper_policy.eta, baseline=baseline, weighting=weighting, truncation=truncation,
+            self_normalize=self_normalize, xi=xi, leave_one_out=leave_one_out,
+        )
         self.hyper_policy = hyper_policy
-        self.baseline_type = baseline
         self.symmetric = bool(symmetric)
-        self.weighting = weighting
-        self.truncation = truncation
-        self.self_normalize = bool(self_normalize)
-        self.xi = float(xi)
-        self.leave_one_out = bool(leave_one_out)
-        eta = hyper_policy.eta
-        self.register_buffer("moving_baseline", torch.full(hyper_policy.batch_shape, float("nan"), dtype=eta.dtype, device=eta.device))
-        self._in_keys = None
 
-    def _set_in_keys(self) -> None:
+    def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
         if self.weighting == "importance":
             keys.append(self.tensor_keys.sample_log_prob)
-        self._in_keys = keys
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
+        return keys
 
     # -- the estimator, without gradient -------------------------------------------------
-    def _moving(self, returns: torch.Tensor) -> torch.Tensor:
-        state = self.moving_baseline
-        init = None if bool(torch.isnan(state).all()) else state
-        b, nxt = moving_average_baseline(returns, init, self.xi)
-        self.moving_baseline.copy_(nxt)
-        return b
-
     def coefficients(self, theta, returns, log_q, eta, tau):
         """(samples used, c_eta, c_tau, baseline, log_weights, truncated mask) — no gradient."""
         kind = self.baseline_type
@@ -186,10 +138,7 @@ class PGPELoss(LossModule):
             return plus, c_eta, c_tau, b, None, None
         log_w = truncated = None
         if self.weighting == "importance":
-            log_w = log_importance_weights(theta, eta, tau, log_q)
-            log_w, truncated = truncate_log_weights(log_w, self.truncation)
-            if self.self_normalize:
-                log_w = self_normalize_log_weights(log_w)
+            log_w, truncated = self._post_process(log_importance_weights(theta, eta, tau, log_q))
         if kind == "none":
             b = 0.0
         elif kind == "moving":
@@ -225,27 +174,4 @@ class PGPELoss(LossModule):
         lp_eta = hyper_log_prob_terms(used, eta, tau_d)
         lp_tau = hyper_log_prob_terms(used, eta_d, tau)
         surrogate = ((c_eta * lp_eta).sum(-1) + (c_tau * lp_tau).sum(-1)).mean(-1)
-        n_used = used.shape[-2]
-        batch = hp.batch_shape
-        with torch.no_grad():
-            if log_w is None:
-                ess = torch.full(batch, float(n_used), dtype=eta.dtype, device=eta.device)
-                max_lw = torch.zeros(batch, dtype=eta.dtype, device=eta.device)
-                frac = torch.zeros(batch, dtype=eta.dtype, device=eta.device)
-            else:
-                ess = effective_sample_size(log_w)
-                max_lw = log_w.amax(-1)
-                frac = truncated.to(eta.dtype).mean(-1)
-        return TensorDict(
-            {
-                "loss_pgpe": -surrogate.sum(),
-                "baseline": summarize_baseline(b, batch, eta),
-                "ess": ess,
-                "max_log_weight": max_lw,
-                "max_weight": max_lw.exp(),
-                "frac_truncated": frac,
-                "grad_norm": grad.norm(),
-                "n_records": torch.tensor(n_used),
-            },
-            batch_size=[],
-        )
+        return self._output(-surrogate.sum(), b, log_w, truncated, grad.norm(), used.shape[-2], hp.batch_shape, eta)

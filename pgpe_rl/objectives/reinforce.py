@@ -10,30 +10,25 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
     PolicyGradient,
     advantage_coefficients,
-    effective_sample_size,
-    moving_average_baseline,
     policy_log_prob,
     reinforce_optimal_baseline,
-    self_normalize_log_weights,
     trajectory_log_weights,
     trajectory_scores,
-    truncate_log_weights,
 )
-from pgpe_rl.objectives._common import check_record_batch, newest_iteration, read_per_record, summarize_baseline
+from pgpe_rl.objectives._common import SampleReuseLoss, check_record_batch, newest_iteration, read_per_record
 
 __all__ = ["GaussianReinforceLoss"]
 
 
-class GaussianReinforceLoss(LossModule):
+class GaussianReinforceLoss(SampleReuseLoss):
     """Loss whose gradient with respect to the Gaussian policy's (M, σ) is minus a REINFORCE
     estimate.
 
@@ -69,6 +64,7 @@ class GaussianReinforceLoss(LossModule):
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_reinforce", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
+    _LOSS_KEY = "loss_reinforce"
 
     def __init__(
         self,
@@ -81,51 +77,18 @@ class GaussianReinforceLoss(LossModule):
         xi: float = 0.1,
         leave_one_out: bool = False,
     ) -> None:
-        if baseline not in ("none", "moving", "optimal"):
-            raise ValueError(f"baseline must be 'none', 'moving' or 'optimal'; got {baseline!r}")
-        if weighting not in ("none", "naive", "importance"):
-            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
-        if baseline == "moving" and weighting != "none":
-            raise ValueError(f"baseline='moving' is on-policy (weighting='none'); got weighting={weighting!r}")
-        if (truncation is not None or self_normalize) and weighting != "importance":
-            raise ValueError("truncation and self_normalize apply to weighting='importance'")
-        if truncation is not None and not truncation > 0:
-            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
-        if not 0.0 < xi <= 1.0:
-            raise ValueError(f"xi must be in (0, 1]; got {xi!r}")
-        if leave_one_out and baseline != "optimal":
-            raise ValueError(f"leave_one_out applies to baseline='optimal'; got {baseline!r}")
-        super().__init__()
+        super().__init__(
+            policy.batch_shape, policy.mu, baseline=baseline, weighting=weighting, truncation=truncation,
+            self_normalize=self_normalize, xi=xi, leave_one_out=leave_one_out,
+        )
         self.policy = policy
-        self.baseline_type = baseline
-        self.weighting = weighting
-        self.truncation = truncation
-        self.self_normalize = bool(self_normalize)
-        self.xi = float(xi)
-        self.leave_one_out = bool(leave_one_out)
-        mu = policy.mu
-        self.register_buffer("moving_baseline", torch.full(policy.batch_shape, float("nan"), dtype=mu.dtype, device=mu.device))
-        self._in_keys = None
 
-    def _set_in_keys(self) -> None:
+    def _record_keys(self) -> list:
         k = self.tensor_keys
         keys = [k.features, k.action, k.returns]
         if self.weighting == "importance":
             keys.append(k.sample_log_prob)
-        self._in_keys = keys
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
+        return keys
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -152,16 +115,11 @@ class GaussianReinforceLoss(LossModule):
             log_w = truncated = None
             if self.weighting == "importance":
                 log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
-                log_w = trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
-                log_w, truncated = truncate_log_weights(log_w, self.truncation)
-                if self.self_normalize:
-                    log_w = self_normalize_log_weights(log_w)
+                log_w, truncated = self._post_process(trajectory_log_weights(action, features, mu_d, sigma_d, log_q))
             if self.baseline_type == "none":
                 b = 0.0
             elif self.baseline_type == "moving":
-                init = None if bool(torch.isnan(self.moving_baseline).all()) else self.moving_baseline
-                b, nxt = moving_average_baseline(returns, init, self.xi)
-                self.moving_baseline.copy_(nxt)
+                b = self._moving(returns)
             else:
                 b = reinforce_optimal_baseline(action, features, mu_d, sigma_d, returns, log_w, self.leave_one_out)
             c, _ = advantage_coefficients(returns, b, log_w)
@@ -170,26 +128,4 @@ class GaussianReinforceLoss(LossModule):
             grad = PolicyGradient((c[..., None, None] * s_mu).mean(-3), (c[..., None] * s_sigma).mean(-2))
         logp = policy_log_prob(action, features, mu, sigma).sum(-1)  # [*B, n]
         surrogate = (c * logp).mean(-1)
-        n_used = returns.shape[-1]
-        with torch.no_grad():
-            if log_w is None:
-                ess = torch.full(batch, float(n_used), dtype=dt, device=mu.device)
-                max_lw = torch.zeros(batch, dtype=dt, device=mu.device)
-                frac = torch.zeros(batch, dtype=dt, device=mu.device)
-            else:
-                ess = effective_sample_size(log_w)
-                max_lw = log_w.amax(-1)
-                frac = truncated.to(dt).mean(-1)
-        return TensorDict(
-            {
-                "loss_reinforce": -surrogate.sum(),
-                "baseline": summarize_baseline(b, batch, mu),
-                "ess": ess,
-                "max_log_weight": max_lw,
-                "max_weight": max_lw.exp(),
-                "frac_truncated": frac,
-                "grad_norm": grad.norm(),
-                "n_records": torch.tensor(n_used),
-            },
-            batch_size=[],
-        )
+        return self._output(-surrogate.sum(), b, log_w, truncated, grad.norm(), returns.shape[-1], batch, mu)
