@@ -30,7 +30,8 @@ __all__ = [
 FAMILIES = ("pgpe", "reinforce")
 BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
 WEIGHTINGS = ("none", "naive", "importance")
-OPTIMIZERS = ("normalized", "sgd", "adam")
+OPTIMIZERS = ("normalized", "sgd", "adam", "clipup")
+SHAPINGS = ("none", "centered_rank")
 ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9dof", "gym")
 FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
 POLICIES = ("linear", "mlp")
@@ -57,8 +58,16 @@ class AlgoConfig:
     # Sehnke et al.'s PGPE implementation.
     xi: float = 0.1
     window: Optional[int] = None  # iterations of records reused (K); None keeps all
-    optimizer: str = "normalized"  # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam
+    optimizer: str = "normalized"  # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam | clipup
     lr: Optional[float] = None  # None: the task's env.default_lr (the thesis' c per task)
+    # Beyond the thesis (off by default), from modern ES practice:
+    momentum: float = 0.9  # ClipUp's momentum
+    max_speed: Optional[float] = None  # ClipUp's speed cap; None: 2·lr (evotorch's default)
+    tau_lr: Optional[float] = None  # τ stepped on its own: τ ← τ + tau_lr·ĝ_τ; None: with η
+    tau_max_change: Optional[float] = None  # bound on |Δτ/τ| per update (evotorch: 0.2)
+    lr_decay: float = 1.0  # step size × lr_decay after every iteration
+    shaping: str = "none"  # none | centered_rank (fitness shaping of the returns)
+    natural: bool = False  # natural gradient of p(θ|ρ): (τ², τ²/2) per coordinate
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
@@ -170,6 +179,14 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("algo.tau_floor", a.tau_floor, "must be > 0")
     if not a.eta0_std >= 0:
         _fail("algo.eta0_std", a.eta0_std, "must be ≥ 0")
+    choice("algo.shaping", a.shaping, SHAPINGS)
+    if not 0 <= a.momentum < 1:
+        _fail("algo.momentum", a.momentum, "must be in [0, 1)")
+    for key in ("max_speed", "tau_lr", "tau_max_change"):
+        if a[key] is not None and not a[key] > 0:
+            _fail(f"algo.{key}", a[key], "must be > 0 or null")
+    if not 0 < a.lr_decay <= 1:
+        _fail("algo.lr_decay", a.lr_decay, "must be in (0, 1]")
     if not 0 < a.xi <= 1:
         _fail("algo.xi", a.xi, "must be in (0, 1]")
     if a.truncation is not None and not a.truncation > 0:
@@ -189,6 +206,9 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail("algo.baseline", a.baseline, "REINFORCE supports none | moving | optimal")
         if p.kind != "linear":
             _fail("policy.kind", p.kind, "REINFORCE uses the linear Gaussian policy")
+        if a.shaping != "none" or a.natural:
+            _fail("algo.shaping" if a.shaping != "none" else "algo.natural", a.shaping if a.shaping != "none" else a.natural,
+                  "fitness shaping and the natural gradient are options of the PGPE family")
     if c.episodes < 1:
         _fail("episodes", c.episodes, "must be ≥ 1")
     if a.symmetric and c.episodes % 2:

@@ -14,7 +14,26 @@ import torch
 
 from pgpe_rl.estimators.updates import normalized_step_size
 
-__all__ = ["NormalizedGradientAscent"]
+__all__ = ["NormalizedGradientAscent", "ClipUp"]
+
+
+def _trial_norms(params: list[torch.Tensor], k: int) -> tuple[torch.Size, torch.Tensor]:
+    """The trial dims and ‖g‖ per trial over all parameters of a group (raises if not finite)."""
+    batch = params[0].shape[:k]
+    sq = None
+    for p in params:
+        if p.shape[:k] != batch:
+            raise ValueError(f"all parameters of a group must share the trial dims {tuple(batch)}; got {tuple(p.shape)}")
+        s = p.grad.square().reshape(*batch, -1).sum(-1)
+        sq = s if sq is None else sq + s
+    norm = sq.sqrt()
+    if not bool(torch.isfinite(norm).all()):
+        raise ValueError("gradient is not finite; refusing to step")
+    return batch, norm
+
+
+def _per_trial(x: torch.Tensor, batch: torch.Size, p: torch.Tensor) -> torch.Tensor:
+    return x.reshape(*batch, *([1] * (p.ndim - len(batch))))
 
 
 class NormalizedGradientAscent(torch.optim.Optimizer):
@@ -43,26 +62,67 @@ class NormalizedGradientAscent(torch.optim.Optimizer):
             with torch.enable_grad():
                 loss = closure()
         for group in self.param_groups:
-            k = group["trial_dims"]
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
                 continue
-            batch = params[0].shape[:k]
-            sq = None
-            for p in params:
-                if p.shape[:k] != batch:
-                    raise ValueError(
-                        f"all parameters of a group must share the trial dims {tuple(batch)}; got {tuple(p.shape)}"
-                    )
-                s = p.grad.square().reshape(*batch, -1).sum(-1)
-                sq = s if sq is None else sq + s
-            norm = sq.sqrt()
-            if not bool(torch.isfinite(norm).all()):
-                raise ValueError("gradient is not finite; refusing to step")
+            batch, norm = _trial_norms(params, group["trial_dims"])
             eps = normalized_step_size(norm, group["lr"])
             moving = norm > 0
             for p in params:
-                shape = (*batch, *([1] * (p.ndim - k)))
-                new = p - eps.reshape(shape) * p.grad
-                p.copy_(torch.where(moving.reshape(shape), new, p))
+                new = p - _per_trial(eps, batch, p) * p.grad
+                p.copy_(torch.where(_per_trial(moving, batch, p), new, p))
+        return loss
+
+
+class ClipUp(torch.optim.Optimizer):
+    """ClipUp (Toklu et al. 2020), the default optimizer of evotorch's PGPE, per trial.
+
+    v ← clip(m·v − lr·g/‖g‖, max_speed), p ← p + v, with g the gradient of the loss (−∇ρĴ),
+    ‖g‖ over all parameters of a group and clip(x, s) = x·min(1, s/‖x‖). The normalised gradient
+    makes the step length independent of the gradient's scale (as the thesis' ε = c/‖∇ρĴ‖ does);
+    momentum accumulates consistent directions and the speed cap keeps it from overshooting.
+    Where ‖g‖ = 0 the velocity only decays.
+
+    Args:
+        params: parameters or groups (typically ``[hyper_policy.eta]``, with τ in another group or
+            optimizer).
+        lr: the step size; max_speed: the speed cap (evotorch's default: 2·lr); momentum: m.
+        trial_dims: leading dims indexing independent trials.
+    """
+
+    def __init__(self, params, lr: float = 0.15, momentum: float = 0.9, max_speed: float | None = None, trial_dims: int = 0):
+        if not lr > 0:
+            raise ValueError(f"lr must be > 0; got {lr!r}")
+        if not 0 <= momentum < 1:
+            raise ValueError(f"momentum must be in [0, 1); got {momentum!r}")
+        max_speed = 2.0 * lr if max_speed is None else max_speed
+        if not max_speed > 0:
+            raise ValueError(f"max_speed must be > 0; got {max_speed!r}")
+        super().__init__(params, {"lr": lr, "momentum": momentum, "max_speed": max_speed, "trial_dims": trial_dims})
+
+    @torch.no_grad()
+    def step(self, closure=None):  # noqa: D102 - torch.optim contract
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            batch, norm = _trial_norms(params, group["trial_dims"])
+            eps = normalized_step_size(norm, group["lr"])
+            velocities = []
+            for p in params:
+                state = self.state[p]
+                if "velocity" not in state:
+                    state["velocity"] = torch.zeros_like(p)
+                velocities.append(group["momentum"] * state["velocity"] - _per_trial(eps, batch, p) * p.grad)
+            speed = torch.sqrt(sum(v.square().reshape(*batch, -1).sum(-1) for v in velocities))
+            safe = torch.where(speed > 0, speed, torch.ones_like(speed))
+            ratio = torch.where(speed > group["max_speed"], group["max_speed"] / safe, torch.ones_like(speed))
+            for p, v in zip(params, velocities):
+                v = v * _per_trial(ratio, batch, p)
+                self.state[p]["velocity"] = v
+                p.add_(v)
         return loss

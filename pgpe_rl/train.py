@@ -108,7 +108,6 @@ class _Run:
         from pgpe_rl.data import EpisodeStore
         from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
         from pgpe_rl.objectives import GaussianReinforceLoss, PGPELoss
-        from pgpe_rl.optim import NormalizedGradientAscent
         from pgpe_rl.policies import LinearPolicy, MLPPolicy
 
         self.cfg, self.run_dir = cfg, run_dir
@@ -133,7 +132,7 @@ class _Run:
             self.params = GaussianHyperPolicy(eta0, a.tau0, tau_floor=a.tau_floor)
             self.loss = PGPELoss(
                 self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
-                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
+                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out, shaping=a.shaping, natural=a.natural,
             )
             tensors = [self.params.eta, self.params.tau]
             self.store = EpisodeStore(a.window, theta_dim=d)
@@ -146,15 +145,28 @@ class _Run:
             )
             tensors = [self.params.mu, self.params.sigma]
             self.store = EpisodeStore(a.window)
-        if a.optimizer == "normalized":
-            self.opt = NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
-        elif a.optimizer == "sgd":
-            self.opt = torch.optim.SGD(tensors, lr=lr)
-        else:
-            self.opt = torch.optim.Adam(tensors, lr=lr)
+        # One optimizer over (location, scale), as the thesis steps ρ jointly; with algo.tau_lr the
+        # scale gets its own plain ascent step (as evotorch's PGPE does for its stdev).
+        main, scale = (tensors, None) if a.tau_lr is None else (tensors[:1], tensors[1:])
+        self.opts = [self._optimizer(a, main, lr)]
+        if scale is not None:
+            self.opts.append(torch.optim.SGD(scale, lr=a.tau_lr))
+        self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(o, gamma=a.lr_decay) for o in self.opts] if a.lr_decay < 1 else []
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []
+
+    @staticmethod
+    def _optimizer(a: DictConfig, tensors: list, lr: float) -> torch.optim.Optimizer:
+        from pgpe_rl.optim import ClipUp, NormalizedGradientAscent
+
+        if a.optimizer == "normalized":
+            return NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
+        if a.optimizer == "clipup":
+            return ClipUp(tensors, lr=lr, momentum=a.momentum, max_speed=a.max_speed, trial_dims=1)
+        if a.optimizer == "sgd":
+            return torch.optim.SGD(tensors, lr=lr)
+        return torch.optim.Adam(tensors, lr=lr)
 
     # -- one iteration ---------------------------------------------------------------------
     def collect(self, it: int):
@@ -179,15 +191,25 @@ class _Run:
     def update(self, records) -> dict[str, torch.Tensor]:
         self.store.add(records)
         window = self.store.read()
-        self.opt.zero_grad(set_to_none=True)
+        for opt in self.opts:
+            opt.zero_grad(set_to_none=True)
         out = self.loss(window)
         loss = out["loss_pgpe" if self.family == "pgpe" else "loss_reinforce"]
         loss.backward()
-        grads = [p.grad for g in self.opt.param_groups for p in g["params"]]
+        grads = [p.grad for o in self.opts for g in o.param_groups for p in g["params"]]
         if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
             raise FloatingPointError("the gradient of the loss is not finite; rho was not updated")
-        self.opt.step()
-        clamped = self.params.clamp_tau_() if self.family == "pgpe" else self.params.clamp_sigma_()
+        if self.family == "pgpe":
+            before = self.params.tau.detach().clone()
+            for opt in self.opts:
+                opt.step()
+            clamped = self.params.clamp_tau_(before, self.cfg.algo.tau_max_change)
+        else:
+            for opt in self.opts:
+                opt.step()
+            clamped = self.params.clamp_sigma_()
+        for sched in self.schedulers:
+            sched.step()
         return {**{k: v for k, v in out.items()}, "clamped": clamped}
 
     @torch.no_grad()
@@ -247,7 +269,8 @@ class _Run:
         return {
             "config_yaml": to_yaml(self.cfg),
             "loss": dict(self.loss.state_dict()),
-            "optimizer": self.opt.state_dict(),
+            "optimizer": [o.state_dict() for o in self.opts],
+            "scheduler": [sc.state_dict() for sc in self.schedulers],
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
             "history": [[t, s, v] for t, s, v in history],
@@ -260,7 +283,10 @@ class _Run:
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.opt.load_state_dict(state["optimizer"])
+        for o, st in zip(self.opts, state["optimizer"], strict=True):
+            o.load_state_dict(st)
+        for sc, st in zip(self.schedulers, state["scheduler"], strict=True):
+            sc.load_state_dict(st)
         torch.set_rng_state(state["rng"]["torch"])
         self.store.load_state_dict(state["store"], where="checkpoint")
         ev = state["eval"]

@@ -7,7 +7,7 @@ from torch import nn
 
 from pgpe_rl.estimators._checks import check_hyper_params
 from pgpe_rl.estimators.scores import hyper_log_prob, hyper_score
-from pgpe_rl.estimators.updates import DEFAULT_TAU_FLOOR, clamp_tau
+from pgpe_rl.estimators.updates import DEFAULT_TAU_FLOOR, bound_relative_change, clamp_tau
 
 __all__ = ["GaussianHyperPolicy", "LinearGaussianPolicyParams"]
 
@@ -80,9 +80,17 @@ class GaussianHyperPolicy(nn.Module):
         return hyper_score(theta, self.eta.detach(), self.tau.detach())
 
     @torch.no_grad()
-    def clamp_tau_(self) -> torch.Tensor:
-        """Apply the τ floor in place (§4.3.1); returns the number of clamped coordinates ``[*B]``."""
-        tau, n = clamp_tau(self.tau, self.tau_floor)
+    def clamp_tau_(self, previous: torch.Tensor | None = None, max_change: float | None = None) -> torch.Tensor:
+        """Apply the τ floor in place (§4.3.1), after bounding the relative change from
+        ``previous`` to ``max_change`` if both are given (:func:`bound_relative_change`).
+
+        Returns:
+            The number of coordinates raised to the floor, ``[*B]``.
+        """
+        tau = self.tau
+        if previous is not None and max_change is not None:
+            tau = bound_relative_change(tau, previous, max_change)
+        tau, n = clamp_tau(tau, self.tau_floor)
         self.tau.copy_(tau)
         return n
 

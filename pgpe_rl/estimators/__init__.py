@@ -61,7 +61,14 @@ from pgpe_rl.estimators.scores import (
     policy_mean,
     policy_score,
 )
-from pgpe_rl.estimators.updates import DEFAULT_TAU_FLOOR, adaptive_step, clamp_tau, normalized_step_size
+from pgpe_rl.estimators.shaping import centered_ranks, natural_gradient_scale
+from pgpe_rl.estimators.updates import (
+    DEFAULT_TAU_FLOOR,
+    adaptive_step,
+    bound_relative_change,
+    clamp_tau,
+    normalized_step_size,
+)
 
 __all__ = [
     "DEFAULT_TAU_FLOOR",
@@ -69,6 +76,8 @@ __all__ = [
     "RhoGradient",
     "adaptive_step",
     "advantage_coefficients",
+    "bound_relative_change",
+    "centered_ranks",
     "clamp_tau",
     "effective_sample_size",
     "excess_variance",
@@ -86,6 +95,7 @@ __all__ = [
     "log_importance_weights",
     "log_importance_weight_range",
     "moving_average_baseline",
+    "natural_gradient_scale",
     "normalized_step_size",
     "ob_variance_upper_bounds",
     "optimal_constant_baseline",

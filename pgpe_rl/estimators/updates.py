@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["DEFAULT_TAU_FLOOR", "normalized_step_size", "clamp_tau", "adaptive_step"]
+__all__ = ["DEFAULT_TAU_FLOOR", "normalized_step_size", "clamp_tau", "bound_relative_change", "adaptive_step"]
 
 DEFAULT_TAU_FLOOR = 0.05
 
@@ -32,6 +32,15 @@ def clamp_tau(tau: torch.Tensor, floor: float = DEFAULT_TAU_FLOOR) -> tuple[torc
         raise ValueError(f"tau floor must be > 0; got {floor!r}")
     below = tau < floor
     return torch.where(below, torch.full_like(tau, floor), tau), below.sum(-1)
+
+
+def bound_relative_change(new: torch.Tensor, old: torch.Tensor, max_change: float) -> torch.Tensor:
+    """Keep each coordinate of ``new`` within old·(1 ± max_change): a bound on the relative change
+    of τ per update (evotorch's ``stdev_max_change``, 0.2 by default there; not in the thesis).
+    It stops one noisy τ-gradient from collapsing the exploration."""
+    if not max_change > 0:
+        raise ValueError(f"max_change must be > 0; got {max_change!r}")
+    return torch.minimum(torch.maximum(new, old * (1.0 - max_change)), old * (1.0 + max_change))
 
 
 def adaptive_step(

@@ -13,9 +13,11 @@ from tensordict.utils import NestedKey
 from pgpe_rl.distributions import GaussianHyperPolicy
 from pgpe_rl.estimators import (
     advantage_coefficients,
+    centered_ranks,
     hyper_log_prob_terms,
     hyper_score,
     log_importance_weights,
+    natural_gradient_scale,
     pgpe_optimal_baseline,
     pgpe_optimal_baseline_blockwise,
     pgpe_optimal_baseline_per_coordinate,
@@ -30,6 +32,7 @@ __all__ = ["PGPELoss"]
 
 Baseline = Literal["none", "moving", "optimal", "optimal_per_coordinate"]
 Weighting = Literal["none", "naive", "importance"]
+Shaping = Literal["none", "centered_rank"]
 
 
 class PGPELoss(SampleReuseLoss):
@@ -75,6 +78,11 @@ class PGPELoss(SampleReuseLoss):
         xi: ξ of the moving average (the thesis gives none; 0.1 as in Sehnke et al.).
         leave_one_out: estimate the optimal baseline of sample n from the other samples, which
             removes the O(1/N) bias of the thesis' plug-in estimate (not in the thesis).
+        shaping: ``"centered_rank"`` replaces the returns of the records used by their centered
+            ranks before anything else (not in the thesis; see :mod:`pgpe_rl.estimators.shaping`
+            for what the baseline then means).
+        natural: multiply the estimate by the inverse Fisher of p(θ|ρ), (τ², τ²/2) per coordinate
+            (not in the thesis; :func:`pgpe_rl.estimators.natural_gradient_scale`).
 
     The moving-average state (one value per trial) is the buffer ``moving_baseline``; each
     forward call is one update of it.
@@ -105,13 +113,19 @@ class PGPELoss(SampleReuseLoss):
         self_normalize: bool = False,
         xi: float = 0.1,
         leave_one_out: bool = False,
+        shaping: Shaping = "none",
+        natural: bool = False,
     ) -> None:
+        if shaping not in ("none", "centered_rank"):
+            raise ValueError(f"shaping must be 'none' or 'centered_rank'; got {shaping!r}")
         super().__init__(
             hyper_policy.batch_shape, hyper_policy.eta, baseline=baseline, weighting=weighting, truncation=truncation,
             self_normalize=self_normalize, xi=xi, leave_one_out=leave_one_out,
         )
         self.hyper_policy = hyper_policy
         self.symmetric = bool(symmetric)
+        self.shaping = shaping
+        self.natural = bool(natural)
 
     def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
@@ -122,6 +136,15 @@ class PGPELoss(SampleReuseLoss):
     # -- the estimator, without gradient -------------------------------------------------
     def coefficients(self, theta, returns, log_q, eta, tau):
         """(samples used, c_eta, c_tau, baseline, log_weights, truncated mask) — no gradient."""
+        if self.shaping == "centered_rank":
+            returns = centered_ranks(returns)
+        used, c_eta, c_tau, b, log_w, truncated = self._coefficients(theta, returns, log_q, eta, tau)
+        if self.natural:
+            s_eta, s_tau = natural_gradient_scale(tau)
+            c_eta, c_tau = c_eta * s_eta.unsqueeze(-2), c_tau * s_tau.unsqueeze(-2)
+        return used, c_eta, c_tau, b, log_w, truncated
+
+    def _coefficients(self, theta, returns, log_q, eta, tau):
         kind = self.baseline_type
         if self.symmetric and self.weighting == "none":
             plus, r_plus, r_minus = symmetric_split(theta, returns, eta, tau)

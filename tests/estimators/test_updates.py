@@ -72,3 +72,57 @@ def test_optimizer_validates_arguments():
         NormalizedGradientAscent([p], lr=0.0)
     with pytest.raises(ValueError, match="trial_dims"):
         NormalizedGradientAscent([p], lr=1.0, trial_dims=-1)
+
+
+def test_bound_relative_change():
+    from pgpe_rl.estimators import bound_relative_change
+
+    old = torch.tensor([1.0, 1.0, 2.0, 0.5])
+    new = torch.tensor([1.5, 0.1, 2.1, -1.0])
+    assert torch.allclose(bound_relative_change(new, old, 0.2), torch.tensor([1.2, 0.8, 2.1, 0.4]))
+    hp = GaussianHyperPolicy(torch.zeros(4), 1.0)
+    with torch.no_grad():
+        hp.tau.copy_(torch.tensor([0.01, 3.0, 1.1, 0.9]))
+    hp.clamp_tau_(previous=torch.ones(4), max_change=0.2)
+    assert torch.allclose(hp.tau.detach(), torch.tensor([0.8, 1.2, 1.1, 0.9]))
+
+
+def _clipup_reference(grads, lr, momentum, max_speed):
+    """evotorch's ClipUp on the ascent direction, one trial: v = clip(m v + lr ĝ/‖ĝ‖, s)."""
+    v = torch.zeros_like(grads[0])
+    xs = [torch.zeros_like(grads[0])]
+    for g in grads:
+        v = momentum * v + lr * g / g.norm()
+        if v.norm() > max_speed:
+            v = v * (max_speed / v.norm())
+        xs.append(xs[-1] + v)
+    return xs[1:]
+
+
+def test_clipup_matches_the_reference_per_trial(gen):
+    from pgpe_rl.optim import ClipUp
+
+    p = torch.nn.Parameter(torch.zeros(2, 3, dtype=D64))
+    opt = ClipUp([p], lr=0.1, momentum=0.9, max_speed=0.25, trial_dims=1)
+    ascent = [torch.randn(2, 3, generator=gen, dtype=D64) for _ in range(6)]
+    for g in ascent:
+        p.grad = -g  # the loss gradient is −∇J
+        opt.step()
+    for m in range(2):
+        ref = _clipup_reference([g[m] for g in ascent], 0.1, 0.9, 0.25)[-1]
+        torch.testing.assert_close(p.detach()[m], ref, rtol=0, atol=1e-12)
+    # the speed cap holds
+    assert opt.state[p]["velocity"].norm(dim=-1).max() <= 0.25 + 1e-12
+
+
+def test_clipup_zero_gradient_only_decays_the_velocity():
+    from pgpe_rl.optim import ClipUp
+
+    p = torch.nn.Parameter(torch.zeros(1, 2, dtype=D64))
+    opt = ClipUp([p], lr=0.1, momentum=0.5, trial_dims=1)
+    p.grad = torch.tensor([[-1.0, 0.0]], dtype=D64)
+    opt.step()
+    x1 = p.detach().clone()
+    p.grad = torch.zeros(1, 2, dtype=D64)
+    opt.step()
+    torch.testing.assert_close(p.detach() - x1, 0.5 * x1, rtol=0, atol=1e-15)

@@ -251,3 +251,23 @@ def test_high_dimensional_float32_importance_loss_is_finite(gen):
         assert torch.isfinite(hp.eta.grad).all() and torch.isfinite(hp.tau.grad).all()
         assert torch.isfinite(out["ess"]) and 1 <= out["ess"].item() <= n
         assert torch.isfinite(out["max_log_weight"])
+
+
+@pytest.mark.parametrize("weighting", ["none", "importance"])
+def test_shaping_and_natural_gradient_options(gen, weighting):
+    from pgpe_rl.estimators import centered_ranks, natural_gradient_scale
+
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    out = PGPELoss(hp, baseline="optimal", weighting=weighting, shaping="centered_rank", natural=True)(td)
+    out["loss_pgpe"].backward()
+    eta, tau = hp.eta.detach(), hp.tau.detach()
+    sel = td[..., td["iteration"][0] == ITERS - 1] if weighting == "none" else td
+    u = centered_ranks(sel["return"])
+    lw = log_importance_weights(sel["theta"], eta, tau, sel["sample_log_prob"]) if weighting == "importance" else None
+    g = pgpe_gradient(sel["theta"], u, eta, tau, pgpe_optimal_baseline(sel["theta"], u, eta, tau, lw), lw)
+    s_eta, s_tau = natural_gradient_scale(tau)
+    torch.testing.assert_close(-hp.eta.grad, s_eta * g.eta, rtol=0, atol=1e-10)
+    torch.testing.assert_close(-hp.tau.grad, s_tau * g.tau, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="shaping"):
+        PGPELoss(hp, shaping="ranks")
