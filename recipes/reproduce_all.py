@@ -1,0 +1,79 @@
+"""Regenerate every experiment of the thesis (EXPERIMENTS.md): one command.
+
+    python recipes/reproduce_all.py                    # thesis scale, one recipe after another
+    python recipes/reproduce_all.py --quick            # the seconds-long smoke versions
+    python recipes/reproduce_all.py --only fig4_1 table4_1
+    python recipes/reproduce_all.py --update-figures   # also copy each <id>.png to docs/figures/
+
+Each recipe runs as its own process (``recipes/<id>.py``) with its output in
+``outputs/reproduce/<id>/``; a table of wall times and outcomes is printed at the end and written
+to ``outputs/reproduce/summary.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NOT_EXPERIMENTS = {"train.py", "reproduce_all.py"}
+
+
+def recipes() -> list[str]:
+    return sorted(f[:-3] for f in os.listdir(os.path.join(REPO, "recipes")) if f.endswith(".py") and f not in NOT_EXPERIMENTS)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="run the smoke versions")
+    p.add_argument("--only", nargs="*", help="recipe ids to run (default: all)")
+    p.add_argument("--out", default=os.path.join("outputs", "reproduce"))
+    p.add_argument("--update-figures", action="store_true", help="copy each <id>.png to docs/figures/")
+    a = p.parse_args(argv)
+    ids = a.only or recipes()
+    unknown = sorted(set(ids) - set(recipes()))
+    if unknown:
+        p.error(f"unknown recipe ids {unknown}; known: {recipes()}")
+    rows, failed = [], []
+    for rid in ids:
+        out = os.path.abspath(os.path.join(a.out, rid))
+        cmd = [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), f"hydra.run.dir={out}"]
+        if a.quick:
+            cmd.append("quick=true")
+        print(f"== {rid}: {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=REPO)
+        wall = time.perf_counter() - t0
+        summary_path = os.path.join(out, f"{rid}.json")
+        if proc.returncode != 0 or not os.path.exists(summary_path):
+            failed.append(rid)
+            rows.append((rid, wall, "FAILED"))
+            continue
+        with open(summary_path) as f:
+            summary = json.load(f)
+        rows.append((rid, wall, f"{summary['wall_time_s']:.1f} s in the recipe"))
+        if a.update_figures:
+            os.makedirs(os.path.join(REPO, "docs", "figures"), exist_ok=True)
+            for name in os.listdir(out):
+                if name.endswith(".png") and name.startswith(rid):
+                    shutil.copy(os.path.join(out, name), os.path.join(REPO, "docs", "figures", name))
+    lines = ["| recipe | wall time (process) | outcome |", "| --- | --- | --- |"]
+    lines += [f"| {rid} | {wall:.1f} s | {outcome} |" for rid, wall, outcome in rows]
+    table = "\n".join(lines)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "summary.md"), "w") as f:
+        f.write(table + "\n")
+    print(table)
+    if failed:
+        print(f"failed: {failed}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
