@@ -14,7 +14,6 @@ Entry points: ``pgpe-train`` (console script) and ``recipes/train.py``, both Hyd
 from __future__ import annotations
 
 import glob
-import hashlib
 import math
 import os
 from dataclasses import dataclass
@@ -23,6 +22,8 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from pgpe_rl._seeding import derive_seed as _seed
+from pgpe_rl._seeding import derived_generator as _gen
 from pgpe_rl.checkpoint import latest_checkpoint, save_checkpoint
 from pgpe_rl.config import TrainConfig, from_yaml, register_configs, to_yaml, validate
 
@@ -40,15 +41,6 @@ class TrainResult:
     expected_return: torch.Tensor  # [E, M] mean return of θ ~ p(θ|ρ) on test episodes
     mean_policy_return: torch.Tensor  # [E, M] mean return of θ = η (PGPE) / the mean action (REINFORCE)
     params: dict[str, torch.Tensor]  # eta/tau or mu/sigma, [M, ...]
-
-
-def _seed(base: int, stream: str, iteration: int) -> int:
-    digest = hashlib.sha256(f"{base}:{stream}:{iteration}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") >> 1
-
-
-def _gen(base: int, stream: str, iteration: int) -> torch.Generator:
-    return torch.Generator().manual_seed(_seed(base, stream, iteration))
 
 
 # ---------------------------------------------------------------------------- builders

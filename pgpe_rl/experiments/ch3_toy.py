@@ -19,7 +19,6 @@ at these horizons (|s| ≲ 7¹⁹ for the μ the runs visit). PGPE keeps the cla
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from typing import Literal
 
 import torch
 
+from pgpe_rl._seeding import derive_seed
 from pgpe_rl.collectors import collect_gaussian, collect_linear, discounted_return
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 from pgpe_rl.envs import IdentityFeatures, ToyEnv
@@ -81,10 +81,9 @@ def one_thread() -> Iterator[None]:
 
 
 def stream_seed(seed: int, stream: str) -> int:
-    """A seed for one random stream of a run. The env and the θ/action sampler must never share a
-    seed: ``ToyEnv(seed=s)`` and ``Generator().manual_seed(s)`` draw the same normals, which would
-    make s₁ equal to the noise of θ (or of a₁) and bias every estimator."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{stream}".encode()).digest()[:8], "little") >> 1
+    """A seed for one random stream of a run (:func:`pgpe_rl._seeding.derive_seed`): the env and
+    the θ/action sampler must never share a seed."""
+    return derive_seed(seed, stream)
 
 
 def _toy_env(n: int, family: str, seed: int, stream: str = "env") -> ToyEnv:

@@ -47,12 +47,16 @@ def save_figure(fig, path: str) -> None:
 
 def toy_returns(theta: torch.Tensor, horizon: int, gamma: float, seed: int) -> torch.Tensor:
     """Discounted returns of the toy task (§3.4.1) for θ ``[*B, N, 1]``: one batched rollout of
-    prod(B)·N episodes through the collector. Returns ``[*B, N]`` in θ's dtype."""
+    prod(B)·N episodes through the collector. Returns ``[*B, N]`` in θ's dtype.
+
+    The env draws from its own stream ``derive_seed(seed, "toy_env")``, so passing the seed that
+    drew θ does not correlate the initial states with θ."""
+    from pgpe_rl._seeding import derive_seed
     from pgpe_rl.collectors import collect_linear
     from pgpe_rl.envs import IdentityFeatures, ToyEnv
 
     n_eps = theta[..., 0].numel()
-    env = ToyEnv(n_eps, dtype=theta.dtype, seed=seed)
+    env = ToyEnv(n_eps, dtype=theta.dtype, seed=derive_seed(seed, "toy_env"))
     return collect_linear(env, IdentityFeatures(1), theta, horizon=horizon, gamma=gamma).returns
 
 

@@ -20,6 +20,7 @@ from typing import Any, Optional
 import torch
 from omegaconf import DictConfig
 
+from pgpe_rl._seeding import derived_generator
 from pgpe_rl.estimators import (
     hyper_log_prob,
     iw_pgpe_ob_reduction_bounds,
@@ -57,7 +58,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     m, boot = (20, 200) if cfg.quick else (cfg.trials, cfg.bootstrap)
     n = cfg.n_samples
     dt = torch.float64
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = derived_generator(cfg.seed, "theta")  # its own stream: never the env's seed
     eta_p = torch.full((m, 1), cfg.sampler[0], dtype=dt)
     tau_p = torch.full((m, 1), cfg.sampler[1], dtype=dt)
     theta = eta_p.unsqueeze(-2) + tau_p.unsqueeze(-2) * torch.randn(m, n, 1, generator=gen, dtype=dt)

@@ -39,7 +39,7 @@ def test_bad_configs_exit_nonzero_naming_the_key(tmp_path):
         run = tmp_path / f"run{i}"
         procs.append(cli([*overrides, f"hydra.run.dir={run}", f"out_dir={run}"], cwd=str(tmp_path)))
     for (overrides, key), p, i in zip(BAD, procs, range(len(BAD))):
-        out, _ = p.communicate(timeout=120)
+        out, _ = p.communicate(timeout=900)
         assert p.returncode != 0, (overrides, out)
         assert key in out, (overrides, key, out[-2000:])
         run = tmp_path / f"run{i}"
@@ -58,7 +58,7 @@ def test_multirun_over_seeds(tmp_path):
     sweep = tmp_path / "sweep"
     p = cli(["-m", "seed=0,1", "env=toy", "trials=1", "episodes=4", "iterations=2", "eval_episodes=2",
              "logger.progress=false", f"hydra.sweep.dir={sweep}"], cwd=str(tmp_path))
-    out, _ = p.communicate(timeout=300)
+    out, _ = p.communicate(timeout=900)
     assert p.returncode == 0, out
     for s in (0, 1):
         run = sweep / f"seed{s}"

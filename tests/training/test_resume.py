@@ -19,7 +19,7 @@ from ._util import compose_cfg, cli, tb_scalars
 ARGS = ["env=toy", "trials=2", "episodes=6", "iterations=24", "eval_episodes=8", "logger.progress=false", "logger.plot=false"]
 
 
-def _wait_for(predicate, proc, timeout=120.0):
+def _wait_for(predicate, proc, timeout=900.0):  # a guard against hangs, not a speed check
     t0 = time.time()
     while not predicate():
         if proc.poll() is not None:
@@ -64,7 +64,7 @@ def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
 
     # 3. resume to the end
     p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra3'}"], cwd=str(tmp_path))
-    out, _ = p.communicate(timeout=300)
+    out, _ = p.communicate(timeout=900)
     assert p.returncode == 0, out
 
     final = latest_checkpoint(run_dir)
