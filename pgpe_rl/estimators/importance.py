@@ -7,6 +7,7 @@ truncation, self-normalisation and the effective sample size all work on log w.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 
@@ -16,6 +17,7 @@ from pgpe_rl.estimators._checks import (
     check_per_sample,
     check_samples,
 )
+from pgpe_rl.estimators._fused import fused_applicable, fused_iw_pgpe_ob
 from pgpe_rl.estimators.baselines import BaselineLike
 from pgpe_rl.estimators.pgpe import RhoGradient, pgpe_gradient, pgpe_optimal_baseline
 from pgpe_rl.estimators.scores import hyper_log_prob
@@ -29,6 +31,9 @@ __all__ = [
     "iw_pgpe_gradient",
     "iw_pgpe_ob_gradient",
 ]
+
+# N·d per trial from which method="auto" takes the fused path (see iw_pgpe_ob_gradient)
+_FUSED_MIN_ELEMENTS = 4096
 
 
 def log_importance_weights(
@@ -155,6 +160,8 @@ def iw_pgpe_ob_gradient(
     tau: torch.Tensor,
     sample_log_prob: torch.Tensor,
     truncation: float | None = None,
+    method: Literal["auto", "fused", "composed"] = "auto",
+    chunk_elements: int | None = None,
 ) -> tuple[RhoGradient, torch.Tensor]:
     """IW-PGPE with the optimal constant baseline (Thm 4.2): the thesis' proposed method.
 
@@ -162,9 +169,38 @@ def iw_pgpe_ob_gradient(
     With ``truncation=c`` the truncated weights min{w, c} are used in both (Truncated
     IW-PGPE-OB, §4.3.3).
 
+    Two implementations give the same numbers up to float rounding:
+
+    * ``"composed"``: :func:`log_importance_weights`, :func:`truncate_log_weights`,
+      :func:`pgpe_optimal_baseline`, :func:`pgpe_gradient` in turn (several ``[*B, N, d]``
+      temporaries, θ read three times). With ρ′ = ρ it equals PGPE-OB to the bit.
+    * ``"fused"``: one chunked pass over θ (:mod:`pgpe_rl.estimators._fused`): no ``[*B, N, d]``
+      temporaries, each weight shifted by its chunk's largest log-weight (so it also holds where
+      exp(log w) would under- or overflow), validation by one finiteness check of the outputs
+      (bad inputs then go to the composition, which raises its usual errors). 10–150× faster at
+      N·d ≥ 10⁴ (``benchmarks/estimator.py``).
+    * ``"auto"`` (default): ``"fused"`` from N·d ≥ 4096 per trial, ``"composed"`` below, where
+      both take a fraction of a millisecond of per-op overhead (the composition is then no
+      slower) and the exact identities of the composition hold. It also falls back to the
+      composition where autograd must flow through the inputs.
+
+    Args:
+        theta, returns, eta, tau, sample_log_prob: as :func:`iw_pgpe_gradient`.
+        truncation: c of min{w, c}, or ``None``.
+        method: see above.
+        chunk_elements: elements of one chunk buffer of the fused path, all trials together
+            (a tuning knob; ``None``: 512 KiB of the dtype).
+
     Returns:
         ``(gradient, baseline [*B])``.
     """
+    if method not in ("auto", "fused", "composed"):
+        raise ValueError(f"method must be 'auto', 'fused' or 'composed'; got {method!r}")
+    if method != "composed" and fused_applicable(theta, returns, eta, tau, sample_log_prob):
+        if method == "fused" or theta.shape[-2] * theta.shape[-1] >= _FUSED_MIN_ELEMENTS:
+            out = fused_iw_pgpe_ob(theta, returns, eta, tau, sample_log_prob, truncation, chunk_elements)
+            if out is not None:
+                return RhoGradient(out[0], out[1]), out[2]
     log_w = log_importance_weights(theta, eta, tau, sample_log_prob)
     log_w, _ = truncate_log_weights(log_w, truncation)
     b = pgpe_optimal_baseline(theta, returns, eta, tau, log_w)

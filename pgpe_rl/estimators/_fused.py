@@ -1,0 +1,277 @@
+"""IW-PGPE-OB (Thm 4.2) in one pass over the records, without ``[*B, N, d]`` temporaries.
+
+The composition behind :func:`pgpe_rl.estimators.iw_pgpe_ob_gradient` (log-weights, truncation,
+the optimal baseline, the gradient) materialises about ten ``[*B, N, d]`` tensors and reads θ
+three times. This module computes the same numbers, up to float rounding, reading θ once.
+
+With zₙ = (θₙ − η)/τ and yₙ = zₙ² − 1 (elementwise), the scores are ∇η log p = z/τ and
+∇τ log p = y/τ, so with coefficients cₙ = wₙ (Rₙ − b)
+
+    ∇η Ĵ = (1/N) (Σₙ cₙ zₙ) / τ,     ∇τ Ĵ = (1/N) (Σₙ cₙ yₙ) / τ,
+    log p(θₙ|ρ) = −½ Σᵢ yₙᵢ − Σᵢ log τᵢ − d (½ + ½ log 2π),
+    ‖∇ρ log p(θₙ|ρ)‖² = Σᵢ (yₙᵢ + yₙᵢ² + 1) / τᵢ²      (z² + y² = y + y² + 1).
+
+b* (Thm 4.2) needs every record before any coefficient is known, but the gradient is linear in
+b: Σ w (R − b) x = Σ w R x − b Σ w x. So one pass over chunks of records (z and y of a chunk stay
+in cache) accumulates the two rows (w R′, w)ᵀ [z | y] per chunk (two small GEMMs) and stores the
+per-record scalars log w and ‖f‖²; b* is then the softmax-weighted mean of R with logits
+2 log w + log ‖f‖² over all records (as :func:`weighted_mean_log_space`), applied at the end.
+Returns are centred, R′ = R − R₀ (the first record's), so that all-equal returns give b = R₀ and
+an exactly zero gradient, and so that Σ w R′ x and b′ Σ w x do not cancel a large common offset
+of the returns. Records that fit one chunk are done on whole tensors with the coefficients
+w (R − b) formed directly (:func:`_whole`: fewer ops, which is what counts at that size).
+
+Log space: each chunk's weights are exp(log w − mₖ) with mₖ its largest log-weight, the chunk
+sums are combined with exp(mₖ − m), m the overall largest, and exp(m)/N is applied last, so no
+weight is formed outside [0, 1] and the result under- or overflows only where the answer itself
+does (the composition forms each exp(log w), which can overflow on its own).
+
+Validation costs one synchronisation instead of passes over θ: a non-finite θ or η, τ ≤ 0, a
+non-finite return or log q each make the sum of the outputs and of the untruncated log-weights
+non-finite (y = z² − 1 ≥ −1, so an infinite z cannot cancel in Σ y). Where that sum is not
+finite, or the inputs do not fit the fused path (shapes, dtypes, autograd), the caller runs the
+composition instead: it raises its documented error, or returns its own result for valid inputs
+whose result overflows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["fused_iw_pgpe_ob", "fused_applicable", "DEFAULT_CHUNK_BYTES"]
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+# Bytes of one [*B, chunk, d] buffer: 512 KiB (2¹⁷ float32), so the two chunk buffers (z and y)
+# stay in a 2 MiB L2 cache while θ streams through. Measured on the 2-core Xeon this was written
+# on (float32, d = 10³): 2¹⁶–2¹⁸ elements are within noise; 2¹⁴ and below pay per-chunk overhead.
+DEFAULT_CHUNK_BYTES = 1 << 19
+
+# The broadcast ops (θ − η, · 1/τ) vectorise badly over a short last dim: for d < 256 a chunk is
+# viewed as [rows/k, k·d] against η and 1/τ tiled k times (3–4× faster at d = 12).
+_TILE_WIDTH = 256
+
+
+def fused_applicable(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+) -> bool:
+    """Whether the inputs fit the fused path: the shapes of ``docs/DESIGN.md``, one floating dtype
+    and device, and no autograd through them (the fused path writes into buffers)."""
+    tensors = (theta, returns, eta, tau, sample_log_prob)
+    if not all(type(t) is torch.Tensor or isinstance(t, torch.Tensor) for t in tensors):
+        return False
+    shape, ndim = theta.shape, theta.ndim
+    if eta.ndim != ndim - 1 or ndim < 2 or eta.shape != tau.shape or shape[-2] == 0:
+        return False
+    if shape[:-2] != eta.shape[:-1] or shape[-1] != eta.shape[-1]:
+        return False
+    if returns.shape != shape[:-1] or sample_log_prob.shape != shape[:-1]:
+        return False
+    dtype = theta.dtype
+    if not theta.is_floating_point() or any(t.dtype != dtype for t in tensors):
+        return False
+    if any(t.device != theta.device for t in tensors[1:]):
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    return True
+
+
+def fused_iw_pgpe_ob(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    truncation: float | None = None,
+    chunk_elements: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """One pass of IW-PGPE-OB (Thm 4.2; truncated, §4.3.3, with ``truncation=c``).
+
+    Inputs must satisfy :func:`fused_applicable`. ``chunk_elements`` is the size of one chunk
+    buffer (all trials together); ``None`` means ``DEFAULT_CHUNK_BYTES`` of the dtype.
+
+    Returns:
+        ``(grad_eta [*B, d], grad_tau [*B, d], baseline [*B], log_weights [*B, N])`` (the
+        log-weights after truncation), or ``None`` where an output or an input is not finite,
+        for the caller to run the composition (which raises for bad inputs).
+    """
+    if truncation is not None and truncation != math.inf and not truncation > 0:
+        raise ValueError(f"truncation c must be > 0 (or None for none); got {truncation!r}")
+    log_c = None if truncation is None or truncation == math.inf else math.log(truncation)
+    if chunk_elements is None:
+        chunk_elements = DEFAULT_CHUNK_BYTES // theta.element_size()
+    if not chunk_elements >= 1:
+        raise ValueError(f"chunk_elements must be ≥ 1; got {chunk_elements!r}")
+    if theta.numel() <= chunk_elements:
+        return _whole(theta, returns, eta, tau, sample_log_prob, log_c)
+    return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements)
+
+
+def _whole(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    log_c: float | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """The records fit one chunk: the same arithmetic on whole tensors, with as few ops as it takes
+    (at this size the time is per-op overhead), and the coefficients w (R − b) formed directly."""
+    n, d = theta.shape[-2:]
+    eta = eta.unsqueeze(-2)
+    tinv = tau.reciprocal().unsqueeze(-2)  # [*B, 1, d]
+    tinv2 = tinv.square()
+    z = (theta - eta).mul_(tinv)  # (θ − η)/τ
+    y = torch.addcmul(_minus_one(theta.dtype, theta.device), z, z)  # z² − 1
+    # log w = −½ Σ y − Σ log τ − d (½ + ½ log 2π) − log q   (NaN where some τ ≤ 0: checked below)
+    const = tau.log().sum(-1, keepdim=True).add_(d * (0.5 + _LOG_SQRT_2PI))
+    log_w = (y @ torch.ones(d, dtype=theta.dtype, device=theta.device)).mul_(-0.5).sub_(const).sub_(sample_log_prob)
+    check = log_w.sum()  # before truncation, which would hide log q = −inf
+    if log_c is not None:
+        log_w.clamp_(max=log_c)
+    # ‖f‖² = Σ (y + y² + 1)/τ²
+    sq_norm = (torch.addcmul(y, y, y) @ tinv2.transpose(-1, -2)).squeeze(-1).add_(tinv2.sum(-1))
+    # Thm 4.2, as weighted_mean_log_space around R₀ (its fallback cannot arise: see _chunked)
+    r_centred = returns - returns[..., :1]
+    b_centred = (torch.softmax(sq_norm.log_().add_(log_w, alpha=2.0), -1) * r_centred).sum(-1, keepdim=True)
+    m = log_w.amax(-1, keepdim=True)
+    # w (R − b)/N, as exp(log w − m) (R − b) exp(m)/N
+    coef = (log_w - m).exp_().mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n))).unsqueeze(-2)
+    g_eta = (coef @ z).mul_(tinv).squeeze(-2)
+    g_tau = (coef @ y).mul_(tinv).squeeze(-2)
+    # a non-finite b makes every coefficient, so g, non-finite
+    if not math.isfinite(float(check + g_eta.sum() + g_tau.sum())):
+        return None
+    return g_eta, g_tau, b_centred.squeeze(-1) + returns[..., 0], log_w
+
+
+def _chunked(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    log_c: float | None,
+    chunk_elements: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """One pass over chunks of records, as in the module docstring."""
+    batch, (n, d) = eta.shape[:-1], theta.shape[-2:]
+    dt, dev = theta.dtype, theta.device
+    th = theta.reshape(-1, n, d)
+    nb = th.shape[0]
+    if th.stride(-1) != 1 or th.stride(-2) != d:
+        th = th.contiguous()
+    r = returns.reshape(nb, n)
+    eta = eta.reshape(nb, 1, d)
+    tau = tau.reshape(nb, 1, d)
+    tinv = tau.reciprocal()
+    tinv2 = tinv.square()
+    # log w = a − ½ Σᵢ y with a = −Σ log τ − d (½ + ½ log 2π) − log q; Σ log τ is NaN or −inf
+    # where some τ ≤ 0, which the final check catches
+    a = torch.sub(tau.log().sum(-1).add_(d * (0.5 + _LOG_SQRT_2PI)).neg_(), sample_log_prob.reshape(nb, n))
+    r_centred = r - r[:, :1]
+
+    rows = max(1, chunk_elements // (nb * d))
+    # tile short rows (see _TILE_WIDTH) only where the chunks are long enough to gain from it
+    k = -(-_TILE_WIDTH // d) if d < _TILE_WIDTH and min(rows, n) >= 8 * -(-_TILE_WIDTH // d) else 1
+    rows = min(max(k, rows - rows % k), n)
+    n_chunks = -(-n // rows)
+    if k > 1:
+        eta_t = eta.expand(nb, k, d).reshape(nb, 1, k * d)
+        tinv_t = tinv.expand(nb, k, d).reshape(nb, 1, k * d)
+    single = nb == 1
+    ones_d = torch.ones(d, dtype=dt, device=dev)
+    minus_one = _minus_one(dt, dev)
+    sum_y = torch.empty(nb, n, dtype=dt, device=dev)
+    sq_norm = torch.empty(nb, n, dtype=dt, device=dev)
+    log_w = torch.empty(nb, n, dtype=dt, device=dev)
+    chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt, device=dev)
+    # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
+    acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
+    z_buf = torch.empty(nb, rows, d, dtype=dt, device=dev)
+    y_buf = torch.empty(nb, rows, d, dtype=dt, device=dev)
+    v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
+    pieces = zip(
+        th.split(rows, 1), a.split(rows, 1), r_centred.split(rows, 1), sum_y.split(rows, 1),
+        sq_norm.split(rows, 1), log_w.split(rows, 1), chunk_max.unbind(0), acc.unbind(0),
+    )
+    for src, a_j, r_j, sy_j, sq_j, lw_j, m_j, acc_j in pieces:
+        c = src.shape[1]
+        if c == rows:
+            z, y, v = z_buf, y_buf, v_buf
+        else:  # the last, shorter chunk: fresh contiguous buffers (the flat views need them)
+            z = torch.empty(nb, c, d, dtype=dt, device=dev)
+            y = torch.empty(nb, c, d, dtype=dt, device=dev)
+            v = torch.empty(nb, 2, c, dtype=dt, device=dev)
+        # z = (θ − η)/τ, difference first as in the composition (no cancellation when |η| ≫ τ)
+        main = c - c % k
+        if k > 1 and main:
+            zt = z[:, :main].view(nb, main // k, k * d)
+            torch.sub(src[:, :main].reshape(nb, main // k, k * d), eta_t, out=zt)
+            zt.mul_(tinv_t)
+        if k == 1:
+            torch.sub(src, eta, out=z)
+            z.mul_(tinv)
+        elif main < c:
+            torch.sub(src[:, main:], eta, out=z[:, main:])
+            z[:, main:].mul_(tinv)
+        torch.addcmul(minus_one, z, z, out=y)  # y = z² − 1
+        y_flat = y.view(nb * c, d)
+        if single:
+            torch.mv(y_flat, ones_d, out=sy_j[0])
+        else:
+            sy_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
+        torch.add(a_j, sy_j, alpha=-0.5, out=lw_j)
+        if log_c is not None:
+            lw_j.clamp_(max=log_c)
+        torch.amax(lw_j, -1, keepdim=True, out=m_j)
+        r_w, w = v.unbind(1)
+        torch.sub(lw_j, m_j, out=w).exp_()  # ŵ = exp(log w − mⱼ) ∈ [0, 1]
+        torch.mul(w, r_j, out=r_w)  # ŵ R′, R′ = R − R₀
+        torch.bmm(v, z, out=acc_j[:, :, :d])
+        torch.bmm(v, y, out=acc_j[:, :, d:])
+        y.addcmul_(y, y)  # y + y², for ‖f‖² = Σ (y + y² + 1)/τ²
+        if single:
+            torch.mv(y_flat, tinv2.view(d), out=sq_j[0])
+        else:
+            y.mul_(tinv2)
+            sq_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
+    sq_norm.add_(tinv2.sum(-1))
+    # Thm 4.2: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² as the softmax-weighted mean of R around R₀ (as
+    # weighted_mean_log_space; its all −inf fallback cannot arise here: finite inputs give finite
+    # log w and ‖f‖² ≥ ¾ Σ 1/τ² > 0, and anything else fails the final check)
+    logits = torch.add(sq_norm.log_(), log_w, alpha=2.0)
+    b_centred = (torch.softmax(logits, -1) * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
+    if n_chunks == 1:
+        m_all, sums = chunk_max[0], acc[0]  # exp(m₀ − m) = 1
+    else:
+        m_all = chunk_max.amax(0)  # [nb, 1]
+        sums = (acc * torch.exp(chunk_max - m_all).unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
+    g = torch.addcmul(sums[:, 0], b_centred, sums[:, 1], value=-1.0)
+    g.mul_(torch.exp(m_all - math.log(n)))
+    g_eta = g[:, :d] * tinv[:, 0]
+    g_tau = g[:, d:] * tinv[:, 0]
+    b = b_centred[:, 0] + r[:, 0]
+    # every bad input makes this non-finite (module docstring); a holds log q before truncation
+    if not math.isfinite(float(g.sum() + b_centred.sum() + log_w.sum() + a.sum())):
+        return None
+    return g_eta.reshape(*batch, d), g_tau.reshape(*batch, d), b.reshape(batch), log_w.reshape(*batch, n)
+
+
+_MINUS_ONE: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}
+
+
+def _minus_one(dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A cached 0-dim −1 (addcmul takes its input as a tensor; building one costs ~5 µs)."""
+    key = (dtype, device)
+    t = _MINUS_ONE.get(key)
+    if t is None:
+        t = _MINUS_ONE[key] = torch.tensor(-1.0, dtype=dtype, device=device)
+    return t

@@ -1,0 +1,235 @@
+"""The fused one-pass IW-PGPE-OB (``iw_pgpe_ob_gradient(method="fused")``) against the composition
+of log_importance_weights, truncate_log_weights, pgpe_optimal_baseline and pgpe_gradient."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from pgpe_rl.estimators import (
+    hyper_log_prob,
+    iw_pgpe_ob_gradient,
+    log_importance_weights,
+    pgpe_gradient,
+    pgpe_optimal_baseline,
+    truncate_log_weights,
+)
+from pgpe_rl.estimators._fused import fused_iw_pgpe_ob
+
+D64 = torch.float64
+
+
+def _reuse(gen, n, d, batch=(), dtype=D64, shift=0.3, scale=0.9, offset=0.0, eta_scale=1.0):
+    """Records drawn from ρ′, a target ρ away from it, returns with an optional common offset."""
+    eta_p = eta_scale * torch.randn(*batch, d, generator=gen, dtype=dtype)
+    tau_p = 0.5 + torch.rand(*batch, d, generator=gen, dtype=dtype)
+    theta = eta_p.unsqueeze(-2) + tau_p.unsqueeze(-2) * torch.randn(*batch, n, d, generator=gen, dtype=dtype)
+    log_q = hyper_log_prob(theta, eta_p, tau_p)
+    eta = eta_p + shift * tau_p * torch.randn(*batch, d, generator=gen, dtype=dtype)
+    tau = tau_p * scale
+    returns = offset + torch.randn(*batch, n, generator=gen, dtype=dtype) - (theta - eta_p.unsqueeze(-2)).square().mean(-1)
+    return theta, returns, eta, tau, log_q
+
+
+def _assert_same(fast, ref, rtol=1e-10):
+    (g, b), (g_ref, b_ref) = fast, ref
+    for x, x_ref in ((g.eta, g_ref.eta), (g.tau, g_ref.tau)):
+        scale = x_ref.abs().amax().clamp_min(1e-300)
+        torch.testing.assert_close(x, x_ref, rtol=rtol, atol=rtol * scale.item())
+    torch.testing.assert_close(b, b_ref, rtol=rtol, atol=rtol * (1.0 + b_ref.abs().amax().item()))
+
+
+# chunk_elements: None = the default (one chunk for these sizes: the whole-tensor path); small
+# values force the chunked path with several chunks, a shorter last chunk, and (d = 12, 13 with
+# 4096) the tiling of short rows with a tail.
+SHAPES = [(1, 3, ()), (7, 1, ()), (50, 12, ()), (1000, 12, ()), (5000, 12, ()), (300, 5, (2,)), (257, 13, (2, 3)), (40, 300, (2,))]
+
+
+@pytest.mark.parametrize("n,d,batch", SHAPES)
+@pytest.mark.parametrize("truncation", [None, 2.0])
+@pytest.mark.parametrize("chunk", [None, 4096, 97])
+def test_fused_equals_the_composition(gen, n, d, batch, truncation, chunk):
+    theta, returns, eta, tau, log_q = _reuse(gen, n, d, batch)
+    ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, truncation, method="composed")
+    fast = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, truncation, method="fused", chunk_elements=chunk)
+    _assert_same(fast, ref)
+    out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, truncation, chunk)
+    lw_ref, _ = truncate_log_weights(log_importance_weights(theta, eta, tau, log_q), truncation)
+    torch.testing.assert_close(out[3], lw_ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("chunk", [None, 512])
+def test_fused_is_accurate_where_the_composition_cancels(gen, chunk):
+    """Returns with a large common offset (the decomposition Σ wR′x − b′Σ wx centres them), and
+    η far from 0 with small τ (z is formed from the difference θ − η, never from θ/τ − η/τ)."""
+    theta, returns, eta, tau, log_q = _reuse(gen, 400, 6, (2,), offset=-1e4, eta_scale=300.0)
+    ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed")
+    _assert_same(iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk), ref, 1e-9)
+
+
+def test_float32_fused_is_close_to_float64(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 3000, 100, shift=0.05, scale=0.98)
+    ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed")
+    args32 = [x.float() for x in (theta, returns, eta, tau, log_q)]
+    for chunk in (None, 20_000):
+        g, b = iw_pgpe_ob_gradient(*args32, 2.0, method="fused", chunk_elements=chunk)
+        assert g.eta.dtype == torch.float32
+        for x, x_ref in ((g.eta, ref[0].eta), (g.tau, ref[0].tau)):
+            assert ((x.double() - x_ref).abs().max() / x_ref.abs().max()).item() < 1e-3
+        assert abs(b.item() - ref[1].item()) < 1e-3 * (1 + abs(ref[1].item()))
+
+
+def test_auto_takes_the_composition_below_the_threshold_and_the_fused_path_above(gen):
+    small = _reuse(gen, 20, 12, (3,))
+    ref = iw_pgpe_ob_gradient(*small, 2.0, method="composed")
+    auto = iw_pgpe_ob_gradient(*small, 2.0)
+    assert torch.equal(auto[0].eta, ref[0].eta) and torch.equal(auto[0].tau, ref[0].tau) and torch.equal(auto[1], ref[1])
+    big = _reuse(gen, 1000, 12)
+    auto, fused = iw_pgpe_ob_gradient(*big, 2.0), iw_pgpe_ob_gradient(*big, 2.0, method="fused")
+    assert torch.equal(auto[0].eta, fused[0].eta) and torch.equal(auto[1], fused[1])
+    with pytest.raises(ValueError, match="method must be"):
+        iw_pgpe_ob_gradient(*big, method="fast")
+
+
+def test_rho_prime_equal_rho_gives_pgpe_ob(gen):
+    theta, returns, _, _, _ = _reuse(gen, 2000, 12, (2,))
+    eta, tau = theta.mean(-2), theta.std(-2)
+    log_q = hyper_log_prob(theta, eta, tau)
+    (g, b), lw = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="fused"), None
+    b_ref = pgpe_optimal_baseline(theta, returns, eta, tau)
+    _assert_same((g, b), (pgpe_gradient(theta, returns, eta, tau, b_ref), b_ref))
+    lw = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q)[3]
+    assert lw.abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("chunk", [None, 300])
+def test_all_equal_returns_give_an_exactly_zero_gradient(gen, chunk):
+    theta, returns, eta, tau, log_q = _reuse(gen, 500, 12, (2,), dtype=torch.float32)
+    returns = torch.full_like(returns, -17.43)
+    g, b = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk)
+    assert torch.equal(g.eta, torch.zeros_like(g.eta)) and torch.equal(g.tau, torch.zeros_like(g.tau))
+    assert torch.equal(b, torch.full_like(b, -17.43))
+
+
+@pytest.mark.parametrize("chunk", [None, 40_000])
+@pytest.mark.parametrize("shift,scale", [(0.2, 0.97), (0.02, 0.995)])
+def test_high_dimensional_float32_weights_stay_finite(gen, chunk, shift, scale):
+    """d = 10⁴, float32 (RELIABILITY.md): log q ≈ −1.4·10⁴, a density ratio would be 0/0; the
+    fused path stays finite and agrees with float64. With the larger move of ρ (log w ≈ −200 ±
+    50) the gradient itself, of size exp(max log w), is below float32's range and comes out as
+    (finite) zeros in both forms, while b*, a ratio, is still right."""
+    d, n = 10_000, 20
+    eta_p, tau_p = torch.zeros(d, dtype=D64), torch.ones(d, dtype=D64)
+    theta = eta_p + tau_p * torch.randn(n, d, generator=gen, dtype=D64)
+    log_q = hyper_log_prob(theta, eta_p, tau_p)
+    eta, tau = eta_p + shift, tau_p * scale
+    returns = torch.randn(n, generator=gen, dtype=D64)
+    args32 = [x.float() for x in (theta, returns, eta, tau, log_q)]
+    lw64 = log_importance_weights(theta, eta, tau, log_q)
+    for truncation in (None, 2.0):
+        ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, truncation, method="composed")
+        g, b = iw_pgpe_ob_gradient(*args32, truncation, method="fused", chunk_elements=chunk)
+        assert torch.isfinite(g.eta).all() and torch.isfinite(g.tau).all() and torch.isfinite(b)
+        # float32 log-weights of magnitude ~10⁴ carry errors of ~10⁻³: compare at that level
+        assert abs(b.item() - ref[1].item()) < 2e-2 * (1 + abs(ref[1].item()))
+        if lw64.max() > -60:  # the gradient is representable in float32
+            for x, x_ref in ((g.eta, ref[0].eta), (g.tau, ref[0].tau)):
+                assert ((x.double() - x_ref).abs().max() / x_ref.abs().max()).item() < 2e-2
+        else:
+            assert g.eta.abs().max() < 1e-30 and ref[0].eta.abs().max() < 1e-30
+
+
+def test_stale_sample_with_huge_log_weight(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 600, 12, (2,))
+    log_q = log_q.clone()
+    log_q[0, 3] -= 5000.0  # a stale θ whose recorded density is tiny: log w ≈ +5000
+    for chunk in (None, 1000):
+        # truncated: finite, and the same as the composition
+        fast = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk)
+        assert torch.isfinite(fast[0].eta).all() and torch.isfinite(fast[0].tau).all()
+        _assert_same(fast, iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed"))
+        # untruncated: exp(5000) overflows in any form; the fused path defers to the composition
+        g, b = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="fused", chunk_elements=chunk)
+        g_ref, b_ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="composed")
+        torch.testing.assert_close(g.eta, g_ref.eta, equal_nan=True, rtol=0, atol=0)
+        torch.testing.assert_close(b, b_ref, equal_nan=True, rtol=0, atol=0)
+
+
+def _corrupt(theta, returns, eta, tau, log_q, what):
+    theta, returns, eta, tau, log_q = (x.clone() for x in (theta, returns, eta, tau, log_q))
+    if what == "theta_nan":
+        theta[1, 5, 2] = math.nan
+    elif what == "theta_inf":
+        theta[0, 7, 0] = math.inf
+    elif what == "eta_nan":
+        eta[1, 3] = math.nan
+    elif what == "tau_zero":
+        tau[0, 4] = 0.0
+    elif what == "tau_negative":
+        tau[1, 0] = -0.3
+    elif what == "return_nan":
+        returns[1, 9] = math.nan
+    elif what == "return_inf":
+        returns[0, 0] = -math.inf
+    elif what == "log_q_inf":
+        log_q[1, 2] = math.inf
+    elif what == "log_q_minus_inf":
+        log_q[0, 11] = -math.inf
+    return theta, returns, eta, tau, log_q
+
+
+@pytest.mark.parametrize(
+    "what,match",
+    [
+        ("theta_nan", r"theta contains a non-finite value nan at index \(1, 5, 2\)"),
+        ("theta_inf", r"theta contains a non-finite value inf at index \(0, 7, 0\)"),
+        ("eta_nan", r"eta contains a non-finite value nan at index \(1, 3\)"),
+        ("tau_zero", r"tau must be > 0 everywhere"),
+        ("tau_negative", r"tau must be > 0 everywhere"),
+        ("return_nan", r"returns contains a non-finite value nan at index \(1, 9\)"),
+        ("return_inf", r"returns contains a non-finite value -inf at index \(0, 0\)"),
+        ("log_q_inf", r"sample_log_prob contains a non-finite value inf at index \(1, 2\)"),
+        ("log_q_minus_inf", r"sample_log_prob contains a non-finite value -inf at index \(0, 11\)"),
+    ],
+)
+@pytest.mark.parametrize("truncation", [None, 2.0])
+@pytest.mark.parametrize("chunk", [None, 500])
+def test_bad_inputs_raise_the_composition_errors(gen, what, match, truncation, chunk):
+    """The fused path skips the passes that check θ; every bad input still ends in the same error."""
+    args = _corrupt(*_reuse(gen, 300, 12, (2,)), what)
+    with pytest.raises(ValueError, match=match):
+        iw_pgpe_ob_gradient(*args, truncation, method="composed")
+    with pytest.raises(ValueError, match=match):
+        iw_pgpe_ob_gradient(*args, truncation, method="fused", chunk_elements=chunk)
+
+
+def test_shape_errors_and_bad_truncation_are_those_of_the_composition(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 300, 12, (2,))
+    with pytest.raises(ValueError, match=r"sample_log_prob must have shape \[\*B, N\] = \[2, 300\]"):
+        iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q[:, :7], method="fused")
+    with pytest.raises(ValueError, match=r"returns must have shape \[\*B, N\] = \[2, 300\]"):
+        iw_pgpe_ob_gradient(theta, returns[0], eta, tau, log_q, method="fused")
+    with pytest.raises(ValueError, match="eta and tau must have the same shape"):
+        iw_pgpe_ob_gradient(theta, returns, eta, tau[0], log_q, method="fused")
+    with pytest.raises(ValueError, match="truncation c must be > 0"):
+        iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 0.0, method="fused")
+
+
+def test_inputs_that_need_autograd_or_mixed_dtypes_take_the_composition(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 1000, 12)
+    ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed")
+    eta_g = eta.clone().requires_grad_()
+    g, b = iw_pgpe_ob_gradient(theta, returns, eta_g, tau, log_q, 2.0, method="fused")
+    assert torch.equal(g.eta.detach(), ref[0].eta) and torch.equal(b.detach(), ref[1])
+    g, b = iw_pgpe_ob_gradient(theta, returns.float(), eta, tau, log_q, 2.0, method="fused")
+    torch.testing.assert_close(g.eta, ref[0].eta, rtol=1e-5, atol=1e-7)
+
+
+def test_non_contiguous_records(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 600, 12, (2,))
+    ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed")
+    theta_t = theta.transpose(-1, -2).contiguous().transpose(-1, -2)  # same values, column-major
+    for chunk in (None, 1000):
+        _assert_same(iw_pgpe_ob_gradient(theta_t, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk), ref)
