@@ -12,7 +12,7 @@ run:
   ``pgpe_gradient`` (the library's implementation before the fused path, for scale);
 * ``bare_direct``: the fastest whole-tensor expression written here: z = (θ − η)/τ and
   y = z² − 1 once, row sums by matrix-vector products, the coefficients w (R − b), two
-  vector-matrix products; no checks;
+  vector-matrix products, constants hoisted out of the call; no checks;
 * ``bare_chunked``: the same arithmetic in one pass over chunks of 2¹⁷ elements (z and y stay in
   cache), accumulating Σ wR [z|y] and Σ w [z|y] per chunk and applying b at the end
   (Σ w (R − b) x = Σ w R x − b Σ w x), short rows tiled for the broadcast ops; no checks.
@@ -65,22 +65,24 @@ def make_records(m: int, d: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     return theta, returns, eta, tau, log_q
 
 
+_MINUS_ONE = torch.tensor(-1.0)
+
+
 def bare_direct(theta, returns, eta, tau, log_q, c: float = TRUNCATION) -> Grad:
-    """Whole-tensor form: two [M, d] temporaries (z, y), everything else vectors."""
+    """Whole-tensor form: two [M, d] temporaries (z, y), everything else vectors, constants hoisted."""
     m, d = theta.shape
     tinv = tau.reciprocal()
     tinv2 = tinv.square()
     z = (theta - eta).mul_(tinv)
-    y = torch.addcmul(torch.tensor(-1.0), z, z)
-    a = -(tau.log().sum() + d * (0.5 + _LOG_SQRT_2PI)) - log_q
-    log_w = torch.add(a, y @ torch.ones(d), alpha=-0.5).clamp_(max=math.log(c))
-    sq_norm = torch.addcmul(y, y, y) @ tinv2 + tinv2.sum()
-    r0 = returns[0]
-    b = r0 + (torch.softmax(2.0 * log_w + sq_norm.log(), 0) * (returns - r0)).sum()
+    y = torch.addcmul(_MINUS_ONE, z, z)
+    a = (tau.log().sum() + d * (0.5 + _LOG_SQRT_2PI)).neg_() - log_q
+    log_w = torch.addmv(a, y, torch.full((d,), -0.5)).clamp_(max=math.log(c))
+    sq_norm = torch.addcmul(y, y, y).mv(tinv2).add_(tinv2.sum())
+    rc = returns - returns[0]
+    b_c = torch.softmax(sq_norm.log_().add_(log_w, alpha=2.0), 0).dot(rc)
     mx = log_w.max()
-    coef = (log_w - mx).exp_().mul_(returns - b)
-    scale = tinv * (mx.exp() / m)
-    return (coef @ z) * scale, (coef @ y) * scale, b
+    coef = (log_w - mx).exp_().mul_(rc - b_c).mul_(mx.exp() / m)
+    return (coef @ z).mul_(tinv), (coef @ y).mul_(tinv), b_c + returns[0]
 
 
 def bare_chunked(theta, returns, eta, tau, log_q, c: float = TRUNCATION, chunk: int = 1 << 17) -> Grad:
@@ -94,7 +96,6 @@ def bare_chunked(theta, returns, eta, tau, log_q, c: float = TRUNCATION, chunk: 
     eta_t, tinv_t = eta.repeat(k), tinv.repeat(k)
     tinv2 = tinv.square()
     ones = torch.ones(d)
-    minus_one = torch.tensor(-1.0)
     a = -(tau.log().sum() + d * (0.5 + _LOG_SQRT_2PI)) - log_q
     rc = returns - returns[0]
     log_w = torch.empty(m)
@@ -110,7 +111,7 @@ def bare_chunked(theta, returns, eta, tau, log_q, c: float = TRUNCATION, chunk: 
             torch.sub(theta[s : s + main].view(-1, k * d), eta_t, out=zt).mul_(tinv_t)
         if main < e - s:
             torch.sub(theta[s + main : e], eta, out=z[main:]).mul_(tinv)
-        torch.addcmul(minus_one, z, z, out=y)
+        torch.addcmul(_MINUS_ONE, z, z, out=y)
         lw = torch.add(a[s:e], y @ ones, alpha=-0.5, out=log_w[s:e]).clamp_(max=math.log(c))
         mx = lw.max()
         torch.sub(lw, mx, out=v[1]).exp_()

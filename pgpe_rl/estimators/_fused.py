@@ -50,7 +50,7 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 DEFAULT_CHUNK_BYTES = 1 << 19
 
 # The broadcast ops (θ − η, · 1/τ) vectorise badly over a short last dim: for d < 256 a chunk is
-# viewed as [rows/k, k·d] against η and 1/τ tiled k times (3–4× faster at d = 12).
+# viewed as [rows/k, k·d] against η and 1/τ tiled k times (~3× faster for those two ops at d = 12).
 _TILE_WIDTH = 256
 
 
@@ -64,19 +64,17 @@ def fused_applicable(
     """Whether the inputs fit the fused path: the shapes of ``docs/DESIGN.md``, one floating dtype
     and device, and no autograd through them (the fused path writes into buffers)."""
     tensors = (theta, returns, eta, tau, sample_log_prob)
-    if not all(type(t) is torch.Tensor or isinstance(t, torch.Tensor) for t in tensors):
+    if not all(isinstance(t, torch.Tensor) for t in tensors):
         return False
-    shape, ndim = theta.shape, theta.ndim
-    if eta.ndim != ndim - 1 or ndim < 2 or eta.shape != tau.shape or shape[-2] == 0:
+    shape, eta_shape = theta.shape, eta.shape
+    if len(shape) < 2 or len(eta_shape) != len(shape) - 1 or tau.shape != eta_shape or shape[-2] == 0:
         return False
-    if shape[:-2] != eta.shape[:-1] or shape[-1] != eta.shape[-1]:
+    if shape[:-2] != eta_shape[:-1] or shape[-1] != eta_shape[-1]:
         return False
     if returns.shape != shape[:-1] or sample_log_prob.shape != shape[:-1]:
         return False
-    dtype = theta.dtype
-    if not theta.is_floating_point() or any(t.dtype != dtype for t in tensors):
-        return False
-    if any(t.device != theta.device for t in tensors[1:]):
+    dtype, device = theta.dtype, theta.device
+    if not dtype.is_floating_point or any(t.dtype is not dtype or t.device != device for t in tensors[1:]):
         return False
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
@@ -124,6 +122,8 @@ def _whole(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
     """The records fit one chunk: the same arithmetic on whole tensors, with as few ops as it takes
     (at this size the time is per-op overhead), and the coefficients w (R − b) formed directly."""
+    if eta.ndim == 1:
+        return _whole_single(theta, returns, eta, tau, sample_log_prob, log_c)
     n, d = theta.shape[-2:]
     eta = eta.unsqueeze(-2)
     tinv = tau.reciprocal().unsqueeze(-2)  # [*B, 1, d]
@@ -150,6 +150,38 @@ def _whole(
     if not math.isfinite(float(check + g_eta.sum() + g_tau.sum())):
         return None
     return g_eta, g_tau, b_centred.squeeze(-1) + returns[..., 0], log_w
+
+
+def _whole_single(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    log_c: float | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """:func:`_whole` for one trial (*B = ()), with the matrix-vector ops of 1-D vectors."""
+    n, d = theta.shape
+    dt, dev = theta.dtype, theta.device
+    tinv = tau.reciprocal()
+    tinv2 = tinv.square()
+    z = (theta - eta).mul_(tinv)
+    y = torch.addcmul(_minus_one(dt, dev), z, z)
+    a = torch.sub(tau.log().sum().add_(d * (0.5 + _LOG_SQRT_2PI)).neg_(), sample_log_prob)
+    log_w = torch.addmv(a, y, torch.full((d,), -0.5, dtype=dt, device=dev))
+    check = log_w.sum()
+    if log_c is not None:
+        log_w.clamp_(max=log_c)
+    sq_norm = torch.addcmul(y, y, y).mv(tinv2).add_(tinv2.sum())
+    r_centred = returns - returns[0]
+    b_centred = torch.softmax(sq_norm.log_().add_(log_w, alpha=2.0), 0).dot(r_centred)
+    m = log_w.max()
+    coef = (log_w - m).exp_().mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n)))
+    g_eta = (coef @ z).mul_(tinv)
+    g_tau = (coef @ y).mul_(tinv)
+    if not math.isfinite(float(check + g_eta.sum() + g_tau.sum())):
+        return None
+    return g_eta, g_tau, b_centred + returns[0], log_w
 
 
 def _chunked(

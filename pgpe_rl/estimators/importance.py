@@ -172,17 +172,18 @@ def iw_pgpe_ob_gradient(
     Two implementations give the same numbers up to float rounding:
 
     * ``"composed"``: :func:`log_importance_weights`, :func:`truncate_log_weights`,
-      :func:`pgpe_optimal_baseline`, :func:`pgpe_gradient` in turn (several ``[*B, N, d]``
+      :func:`pgpe_optimal_baseline`, :func:`pgpe_gradient` in turn (about ten ``[*B, N, d]``
       temporaries, θ read three times). With ρ′ = ρ it equals PGPE-OB to the bit.
-    * ``"fused"``: one chunked pass over θ (:mod:`pgpe_rl.estimators._fused`): no ``[*B, N, d]``
-      temporaries, each weight shifted by its chunk's largest log-weight (so it also holds where
-      exp(log w) would under- or overflow), validation by one finiteness check of the outputs
-      (bad inputs then go to the composition, which raises its usual errors). 10–150× faster at
-      N·d ≥ 10⁴ (``benchmarks/estimator.py``).
-    * ``"auto"`` (default): ``"fused"`` from N·d ≥ 4096 per trial, ``"composed"`` below, where
-      both take a fraction of a millisecond of per-op overhead (the composition is then no
-      slower) and the exact identities of the composition hold. It also falls back to the
-      composition where autograd must flow through the inputs.
+    * ``"fused"``: one pass over θ in chunks (:mod:`pgpe_rl.estimators._fused`): no
+      ``[*B, N, d]`` temporaries, each weight shifted by its chunk's largest log-weight, the
+      baseline applied at the end through Σ w (R − b) x = Σ w R x − b Σ w x, inputs validated by
+      one finiteness check of the results (bad inputs then go to the composition, which raises
+      its usual errors). 3× (N·d = 10⁴) to 35× (N·d ≥ 10⁷) faster than the composition, within
+      ~1.3× of the fastest bare torch expression (``benchmarks/estimator.py``).
+    * ``"auto"`` (default): ``"fused"`` from N·d ≥ 4096 per trial, ``"composed"`` below. Below,
+      the composition is ~2.5× slower but only by ~0.2 ms a call, and it keeps its exact
+      identities (ρ′ = ρ gives PGPE-OB to the bit), which small-problem tests rely on. It also
+      takes the composition where autograd must flow through the inputs or their dtypes differ.
 
     Args:
         theta, returns, eta, tau, sample_log_prob: as :func:`iw_pgpe_gradient`.
