@@ -169,7 +169,7 @@ def iw_pgpe_ob_gradient(
     With ``truncation=c`` the truncated weights min{w, c} are used in both (Truncated
     IW-PGPE-OB, §4.3.3).
 
-    Two implementations give the same numbers up to float rounding:
+    Two implementations, which give the same numbers up to float rounding, and a rule between them:
 
     * ``"composed"``: :func:`log_importance_weights`, :func:`truncate_log_weights`,
       :func:`pgpe_optimal_baseline`, :func:`pgpe_gradient` in turn (about ten ``[*B, N, d]``
