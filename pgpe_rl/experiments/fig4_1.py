@@ -85,6 +85,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     n, dt = cfg.n_samples, torch.float64
     if cfg.update_blocks not in ("rho", "eta"):
         raise ValueError(f"update_blocks must be 'rho' or 'eta'; got {cfg.update_blocks!r}")
+    # η₁ ~ N(0, 1): one draw, shared by all trials (one run, as in the figure)
     eta0 = torch.randn(1, 1, generator=generator(cfg.seed, "eta0"), dtype=dt) if cfg.eta0 is None else torch.full((1, 1), cfg.eta0, dtype=dt)
     eta, tau = eta0, torch.full((1, 1), cfg.tau0, dtype=dt)
     methods = [TOY_METHODS[k] for k in cfg.methods]
@@ -94,6 +95,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     logq_all = torch.empty(m, iters * n, dtype=dt)
     rows = []
     for it in range(iters):
+        # bias reference: the thesis' plain PGPE from fresh on-policy samples; ref_var is its noise
         ref, ref_var = true_gradient(eta, tau, n_true, cfg.horizon, cfg.gamma, stream_seed(cfg.seed, "true", it))
         e_m, t_m = eta.expand(m, 1), tau.expand(m, 1)
         th = draw_theta(e_m, t_m, n, generator(cfg.seed, "theta", it))

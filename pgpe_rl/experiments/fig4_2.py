@@ -57,7 +57,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     tau0 = torch.full((runs, 1), cfg.tau0, dtype=dt)
     kw = dict(n=cfg.n_samples, iterations=iters, horizon=cfg.horizon, gamma=cfg.gamma, step=cfg.step, tau_floor=cfg.tau_floor)
     series: dict[str, torch.Tensor] = {}
-    for name in cfg.methods:
+    for name in cfg.methods:  # learning runs: each method follows its own estimate (one panel each)
         series[name] = learn(TOY_METHODS[name], eta0, tau0, seed=stream_seed(cfg.seed, "learn", 0), **kw).max_weight
     series[TRUE_PATH] = learn(
         TOY_METHODS["IW-PGPE"], eta0, tau0, seed=stream_seed(cfg.seed, "true_path", 0), follow_true_gradient=n_true, **kw

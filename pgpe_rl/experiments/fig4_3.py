@@ -87,7 +87,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     j_star, j_min = J.max().item(), J.min().item()
     k = int(J.argmax())
     rho_star = (eta_axis[k // J.shape[1]].item(), tau_axis[k % J.shape[1]].item())
-    threshold = j_star - cfg.vicinity * (j_star - j_min)
+    threshold = j_star - cfg.vicinity * (j_star - j_min)  # "the vicinity of the maximum" (our definition)
     E, T = torch.meshgrid(eta_axis, tau_axis, indexing="ij")
     near = J >= threshold
 

@@ -70,7 +70,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     for name in cfg.methods:
         # every sample is off-policy, so n_new = N′: the reuse methods use all of them
         g, _ = method_gradient(TOY_METHODS[name], theta, returns, log_q, eta, tau, cfg.n_samples)
-        a = signed_angle_deg(g, ref_b)
+        a = signed_angle_deg(g, ref_b)  # signed: from the true gradient to g, counter-clockwise > 0
         angles[name] = a
         norm = g.norm().clamp_min(torch.finfo(dt).tiny)
         dirs[name] = (g.eta[:, 0] / norm, g.tau[:, 0] / norm)

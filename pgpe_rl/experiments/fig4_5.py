@@ -39,7 +39,7 @@ class Fig45Config:
     seed: int = 0
     out_dir: Optional[str] = None
     runs: int = 20
-    iterations: int = 20
+    iterations: int = 20  # the thesis gives none; 20 as in Figs. 4.1–4.3 with N = 10
     episodes: int = 10  # N per iteration
     eval_episodes: int = 100
     methods: list[str] = field(default_factory=lambda: list(ALGOS))
