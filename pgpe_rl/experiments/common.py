@@ -49,14 +49,14 @@ def toy_returns(theta: torch.Tensor, horizon: int, gamma: float, seed: int) -> t
     """Discounted returns of the toy task (§3.4.1) for θ ``[*B, N, 1]``: one batched rollout of
     prod(B)·N episodes through the collector. Returns ``[*B, N]`` in θ's dtype.
 
-    The env draws from its own stream ``derive_seed(seed, "toy_env")``, so passing the seed that
-    drew θ does not correlate the initial states with θ."""
-    from pgpe_rl._seeding import derive_seed
+    ``seed`` seeds the env and must not be the seed of the generator that drew θ: both would
+    draw the same normals, making the initial states θ's noise (use
+    :func:`pgpe_rl._seeding.derive_seed` for one stream each)."""
     from pgpe_rl.collectors import collect_linear
     from pgpe_rl.envs import IdentityFeatures, ToyEnv
 
     n_eps = theta[..., 0].numel()
-    env = ToyEnv(n_eps, dtype=theta.dtype, seed=derive_seed(seed, "toy_env"))
+    env = ToyEnv(n_eps, dtype=theta.dtype, seed=seed)
     return collect_linear(env, IdentityFeatures(1), theta, horizon=horizon, gamma=gamma).returns
 
 

@@ -20,7 +20,7 @@ from typing import Any, Optional
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl._seeding import derived_generator
+from pgpe_rl._seeding import derive_seed, derived_generator
 from pgpe_rl.estimators import (
     hyper_log_prob,
     iw_pgpe_ob_reduction_bounds,
@@ -62,7 +62,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     eta_p = torch.full((m, 1), cfg.sampler[0], dtype=dt)
     tau_p = torch.full((m, 1), cfg.sampler[1], dtype=dt)
     theta = eta_p.unsqueeze(-2) + tau_p.unsqueeze(-2) * torch.randn(m, n, 1, generator=gen, dtype=dt)
-    returns = toy_returns(theta, cfg.horizon, cfg.gamma, seed=cfg.seed)
+    returns = toy_returns(theta, cfg.horizon, cfg.gamma, seed=derive_seed(cfg.seed, "env"))
     log_q = hyper_log_prob(theta, eta_p, tau_p)
     idx = torch.randint(0, m, (boot, m), generator=gen)
     rows, headline = [], {}

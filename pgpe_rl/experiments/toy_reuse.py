@@ -23,7 +23,6 @@ iteration is one batched call of :func:`~pgpe_rl.experiments.common.toy_returns`
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from typing import Literal
 
@@ -38,6 +37,7 @@ from pgpe_rl.estimators import (
     pgpe_gradient,
     pgpe_optimal_baseline,
 )
+from pgpe_rl._seeding import derive_seed, derived_generator
 from pgpe_rl.experiments.common import toy_returns
 
 __all__ = [
@@ -85,13 +85,13 @@ METHOD_STYLE: dict[str, tuple[str, str]] = {
 
 
 def stream_seed(base: int, stream: str, index: int = 0) -> int:
-    """A 63-bit seed from (base seed, stream name, index): independent streams per use."""
-    digest = hashlib.sha256(f"{base}:{stream}:{index}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") >> 1
+    """A 63-bit seed from (base seed, stream name, index): independent streams per use
+    (:func:`pgpe_rl._seeding.derive_seed`)."""
+    return derive_seed(base, stream, index)
 
 
 def generator(base: int, stream: str, index: int = 0) -> torch.Generator:
-    return torch.Generator().manual_seed(stream_seed(base, stream, index))
+    return derived_generator(base, stream, index)
 
 
 def draw_theta(eta: torch.Tensor, tau: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
