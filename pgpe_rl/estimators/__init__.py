@@ -33,6 +33,7 @@ from pgpe_rl.estimators.importance import (
     self_normalize_log_weights,
     truncate_log_weights,
 )
+from pgpe_rl.estimators.nac import DEFAULT_RIDGE, enac_gradient, enac_regression, flat_trajectory_scores
 from pgpe_rl.estimators.pgpe import (
     RhoGradient,
     pgpe_gradient,
@@ -52,6 +53,7 @@ from pgpe_rl.estimators.reinforce import (
     trajectory_log_weights,
     trajectory_scores,
 )
+from pgpe_rl.estimators.rwr import RewardTransform, rwr_return_log_weights, rwr_update
 from pgpe_rl.estimators.scores import (
     hyper_log_prob,
     hyper_log_prob_terms,
@@ -63,15 +65,20 @@ from pgpe_rl.estimators.scores import (
 from pgpe_rl.estimators.updates import DEFAULT_TAU_FLOOR, adaptive_step, clamp_tau, normalized_step_size
 
 __all__ = [
+    "DEFAULT_RIDGE",
     "DEFAULT_TAU_FLOOR",
     "PolicyGradient",
+    "RewardTransform",
     "RhoGradient",
     "adaptive_step",
     "advantage_coefficients",
     "clamp_tau",
     "effective_sample_size",
+    "enac_gradient",
+    "enac_regression",
     "excess_variance",
     "expected_sq_score_norm",
+    "flat_trajectory_scores",
     "hyper_log_prob",
     "hyper_log_prob_terms",
     "hyper_score",
@@ -100,6 +107,8 @@ __all__ = [
     "reinforce_ob_reduction_bounds",
     "reinforce_optimal_baseline",
     "reinforce_variance_bounds",
+    "rwr_return_log_weights",
+    "rwr_update",
     "score_gradient",
     "self_normalize_log_weights",
     "symmetric_coefficients",

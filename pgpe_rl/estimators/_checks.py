@@ -14,6 +14,7 @@ __all__ = [
     "check_samples",
     "check_returns",
     "check_per_sample",
+    "check_log_weights",
 ]
 
 
@@ -78,3 +79,12 @@ def check_returns(returns: torch.Tensor, batch: torch.Size, n: int) -> None:
     """Check returns have shape ``[*B, N]`` and are finite (NaN returns are a bug upstream)."""
     check_per_sample("returns", returns, batch, n)
     check_finite("returns", returns)
+
+
+def check_log_weights(log_weights: torch.Tensor, batch: torch.Size, n: int) -> None:
+    """Log-weights ``[*B, N]``: −inf (weight 0) is allowed, NaN and +inf are not."""
+    check_per_sample("log_weights", log_weights, batch, n)
+    bad = torch.isnan(log_weights) | torch.isposinf(log_weights)
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"log_weights contains {log_weights[idx].item()!r} at index {idx} (shape {tuple(log_weights.shape)})")

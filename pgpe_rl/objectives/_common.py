@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["check_record_batch", "read_per_record", "newest_iteration", "summarize_baseline"]
+__all__ = ["check_record_batch", "read_per_record", "read_gaussian_records", "newest_iteration", "summarize_baseline"]
 
 
 def check_record_batch(td: TensorDictBase, batch: torch.Size) -> int:
@@ -72,3 +72,21 @@ def summarize_baseline(b, batch: torch.Size, like: torch.Tensor) -> torch.Tensor
     if b.ndim > nb:
         b = b.reshape(*batch, -1).mean(-1)
     return b
+
+
+def read_gaussian_records(
+    td: TensorDictBase, keys, batch: torch.Size, ell: int, k: int, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(features [*B, n, T, ℓ], action [*B, n, T, k], return [*B, n])`` of REINFORCE-family
+    records, checked against the policy's ℓ and k (``keys``: a loss's ``tensor_keys``)."""
+    check_record_batch(td, batch)
+    raw = td.get(keys.features, None)
+    if raw is None:
+        raise KeyError(f"records have no entry {keys.features!r} (features)")
+    if raw.ndim != len(batch) + 3:
+        raise ValueError(f"records entry {keys.features!r} must have shape [*B, n, T, ℓ]; got {list(raw.shape)}")
+    t_len = raw.shape[-2]
+    features = read_per_record(td, keys.features, batch, (t_len, ell), "features", dtype)
+    action = read_per_record(td, keys.action, batch, (t_len, k), "action", dtype)
+    returns = read_per_record(td, keys.returns, batch, (), "return", dtype)
+    return features, action, returns

@@ -1,0 +1,141 @@
+"""The episodic natural actor-critic (eNAC, §2.3.2) and TIW-eNAC (§4.3.2) as a TorchRL
+``LossModule`` whose gradient is minus the natural gradient."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from pgpe_rl.distributions import LinearGaussianPolicyParams
+from pgpe_rl.estimators import (
+    DEFAULT_RIDGE,
+    effective_sample_size,
+    enac_gradient,
+    trajectory_log_weights,
+    truncate_log_weights,
+)
+from pgpe_rl.objectives._common import newest_iteration, read_gaussian_records, read_per_record
+
+__all__ = ["EpisodicNACLoss"]
+
+
+class EpisodicNACLoss(LossModule):
+    """Loss whose gradient with respect to the Gaussian policy's (M, σ) is minus the eNAC
+    natural-gradient estimate g (:func:`pgpe_rl.estimators.enac_gradient`).
+
+    ========  ================================================================================
+    eNAC      ``weighting="none"`` (on-policy, the newest iteration; Peters & Schaal 2008)
+    TIW-eNAC  ``weighting="importance", truncation=2.0`` (§4.3.2): every stored record, weighted
+              by its trajectory weight min{Πₜ π(aₜ|sₜ; θ)/π(aₜ|sₜ; θ′), 2} (Wawrzynski 2009)
+    ========  ================================================================================
+
+    ``loss_enac`` = −Σ_trials ⟨g, θ⟩ with g computed without gradient, so −∇θ loss = g exactly;
+    with :class:`pgpe_rl.optim.NormalizedGradientAscent` the step is θ ← θ + ε g/‖g‖ (the thesis'
+    rule, ε = c/‖g‖). The regression's constant (eNAC's baseline, an estimate of J(θ)) is
+    reported as ``baseline``; the other outputs are the diagnostics of
+    :class:`pgpe_rl.objectives.GaussianReinforceLoss`.
+
+    Args:
+        policy: holds M ``[*B, ℓ, k]`` and σ ``[*B, k]``.
+        weighting: ``"none"`` (newest iteration only), ``"naive"`` (all records, w ≡ 1) or
+            ``"importance"``.
+        truncation: w ← min{w, c} (importance weighting only); ``None`` for none.
+        ridge: λ of the relative ridge on the regression (see :mod:`pgpe_rl.estimators.nac`).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Record keys read by the loss (see ``docs/DESIGN.md``)."""
+
+        features: NestedKey = "features"
+        action: NestedKey = "action"
+        returns: NestedKey = "return"
+        sample_log_prob: NestedKey = "sample_log_prob"
+        iteration: NestedKey = "iteration"
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_enac", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
+
+    def __init__(
+        self,
+        policy: LinearGaussianPolicyParams,
+        *,
+        weighting: Literal["none", "naive", "importance"] = "none",
+        truncation: float | None = None,
+        ridge: float = DEFAULT_RIDGE,
+    ) -> None:
+        if weighting not in ("none", "naive", "importance"):
+            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
+        if truncation is not None and weighting != "importance":
+            raise ValueError("truncation applies to weighting='importance'")
+        if truncation is not None and not truncation > 0:
+            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
+        if not ridge >= 0:
+            raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
+        super().__init__()
+        self.policy = policy
+        self.weighting = weighting
+        self.truncation = truncation
+        self.ridge = float(ridge)
+        self._in_keys = None
+
+    def _set_in_keys(self) -> None:
+        k = self.tensor_keys
+        keys = [k.features, k.action, k.returns]
+        if self.weighting == "importance":
+            keys.append(k.sample_log_prob)
+        self._in_keys = keys
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        pol, keys = self.policy, self.tensor_keys
+        batch = pol.batch_shape
+        td = newest_iteration(tensordict, keys.iteration, batch) if self.weighting == "none" else tensordict
+        ell, k = pol.mu.shape[-2:]
+        dt = pol.mu.dtype
+        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        with torch.no_grad():
+            mu_d, sigma_d = pol.mu.detach(), pol.sigma.detach()
+            log_w = None
+            zeros = torch.zeros(batch, dtype=dt, device=mu_d.device)
+            ess = torch.full(batch, float(returns.shape[-1]), dtype=dt, device=mu_d.device)
+            max_lw, frac = zeros, zeros
+            if self.weighting == "importance":
+                log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
+                log_w = trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
+                log_w, truncated = truncate_log_weights(log_w, self.truncation)
+                ess, max_lw, frac = effective_sample_size(log_w), log_w.amax(-1), truncated.to(dt).mean(-1)
+            g, baseline = enac_gradient(action, features, mu_d, sigma_d, returns, log_w, self.ridge)
+        surrogate = (g.mu * pol.mu).sum((-1, -2)) + (g.sigma * pol.sigma).sum(-1)  # [*B]
+        return TensorDict(
+            {
+                "loss_enac": -surrogate.sum(),
+                "baseline": baseline,
+                "ess": ess,
+                "max_log_weight": max_lw,
+                "max_weight": max_lw.exp(),
+                "frac_truncated": frac,
+                "grad_norm": g.norm(),
+                "n_records": torch.tensor(returns.shape[-1]),
+            },
+            batch_size=[],
+        )
