@@ -31,6 +31,8 @@ FAMILIES = ("pgpe", "reinforce")
 BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
 WEIGHTINGS = ("none", "naive", "importance")
 OPTIMIZERS = ("normalized", "sgd", "adam")
+UPDATES = ("gradient", "natural", "em")
+REWARD_TRANSFORMS = ("shift", "exp", "none")
 ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9dof", "gym")
 FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
 POLICIES = ("linear", "mlp")
@@ -62,6 +64,25 @@ class AlgoConfig:
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
+    # How the REINFORCE family updates (M, σ): gradient (the loss module + optimizer: REINFORCE,
+    # -OB, IW-REINFORCE-OB) | natural (eNAC / TIW-eNAC, §2.3.2: the loss's gradient is the
+    # natural gradient, stepped by the optimizer) | em (RWR / R³, §2.3.4: a closed-form EM
+    # replacement of (M, σ); optimizer and lr are not used).
+    update_rule: str = "gradient"
+    # λ of the relative ridge λ·tr(A)/dim·I on the eNAC and RWR regressions (the thesis has none;
+    # it only guards singular systems, e.g. N = 10 < 14 unknowns in eNAC's first iteration).
+    ridge: float = 1e-6
+    # RWR / R³ only. The EM bound needs weights ≥ 0 and mountain car's returns are < 0 (§2.3.4
+    # weights by R): shift (R − min R, the default) | exp (exp(β(R − max R)/(max R − min R))) |
+    # none (R itself, refused if negative); reward_beta is that β.
+    reward_transform: str = "shift"
+    reward_beta: float = 10.0
+    # R³: ν of the flattened importance weights wᵛ (Hachiya et al. 2011 choose ν by
+    # importance-weighted cross-validation; fixed here, 1 = plain weights).
+    iw_flatten: float = 1.0
+    # RWR / R³: σ² = Σ u Σₜ resid² / (T Σ u), the EM maximiser; false: the printed formula of
+    # §2.3.4, which lacks the 1/T (an erratum).
+    sigma_per_step: bool = True
 
 
 @dataclass
@@ -156,6 +177,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     choice("algo.baseline", a.baseline, BASELINES)
     choice("algo.weighting", a.weighting, WEIGHTINGS)
     choice("algo.optimizer", a.optimizer, OPTIMIZERS)
+    choice("algo.update_rule", a.update_rule, UPDATES)
+    choice("algo.reward_transform", a.reward_transform, REWARD_TRANSFORMS)
     choice("env.name", e.name, ENVS)
     choice("env.features", e.features, FEATURES)
     choice("env.dtype", e.dtype, DTYPES)
@@ -182,6 +205,20 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("algo.weighting", a.weighting, "algo.truncation / algo.self_normalize need algo.weighting=importance")
     if a.leave_one_out and a.baseline not in ("optimal", "optimal_per_coordinate"):
         _fail("algo.leave_one_out", a.leave_one_out, "applies to the optimal baselines only")
+    if not a.ridge >= 0:
+        _fail("algo.ridge", a.ridge, "must be ≥ 0")
+    if not a.reward_beta > 0:
+        _fail("algo.reward_beta", a.reward_beta, "must be > 0")
+    if not 0 <= a.iw_flatten <= 1:
+        _fail("algo.iw_flatten", a.iw_flatten, "must be in [0, 1]")
+    if a.update_rule != "gradient":
+        method = "eNAC" if a.update_rule == "natural" else "the EM update (RWR, R³)"
+        if a.family != "reinforce":
+            _fail("algo.update_rule", a.update_rule, f"{method} is a method of the Gaussian policy (algo.family=reinforce)")
+        if a.baseline != "none":
+            _fail("algo.baseline", a.baseline, f"{method} takes no baseline (eNAC fits its own constant); set algo.baseline=none")
+        if a.self_normalize:
+            _fail("algo.self_normalize", a.self_normalize, f"{method} is invariant to the scale of the weights; self-normalising does nothing")
     if a.family == "reinforce":
         if a.symmetric:
             _fail("algo.symmetric", a.symmetric, "symmetric sampling is a PGPE method (algo.family=pgpe)")

@@ -100,6 +100,24 @@ def _action_dim(env) -> int:
     return int(env.full_action_spec["action"].shape[-1])
 
 
+def _reinforce_update(a: DictConfig, policy) -> torch.nn.Module:
+    """The update module of the REINFORCE family for ``algo.update_rule``: a loss module (gradient:
+    REINFORCE, -OB, IW-REINFORCE-OB; natural: eNAC, TIW-eNAC) or the EM updater (RWR, R³)."""
+    from pgpe_rl.objectives import EpisodicNACLoss, GaussianReinforceLoss, RewardWeightedRegression
+
+    if a.update_rule == "natural":
+        return EpisodicNACLoss(policy, weighting=a.weighting, truncation=a.truncation, ridge=a.ridge)
+    if a.update_rule == "em":
+        return RewardWeightedRegression(
+            policy, weighting=a.weighting, transform=a.reward_transform, beta=a.reward_beta, flatten=a.iw_flatten,
+            truncation=a.truncation, ridge=a.ridge, sigma_per_step=a.sigma_per_step,
+        )
+    return GaussianReinforceLoss(
+        policy, baseline=a.baseline, weighting=a.weighting, truncation=a.truncation,
+        self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
+    )
+
+
 # ---------------------------------------------------------------------------- the run
 class _Run:
     """Everything built from one config; the loop lives in :meth:`iterate`."""
@@ -107,7 +125,7 @@ class _Run:
     def __init__(self, cfg: DictConfig, run_dir: str):
         from pgpe_rl.data import EpisodeStore
         from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
-        from pgpe_rl.objectives import GaussianReinforceLoss, PGPELoss
+        from pgpe_rl.objectives import PGPELoss
         from pgpe_rl.optim import NormalizedGradientAscent
         from pgpe_rl.policies import LinearPolicy, MLPPolicy
 
@@ -140,13 +158,12 @@ class _Run:
         else:
             mu0 = a.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
             self.params = LinearGaussianPolicyParams(mu0, a.tau0, sigma_floor=a.tau_floor)
-            self.loss = GaussianReinforceLoss(
-                self.params, baseline=a.baseline, weighting=a.weighting, truncation=a.truncation,
-                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
-            )
+            self.loss = _reinforce_update(a, self.params)
             tensors = [self.params.mu, self.params.sigma]
             self.store = EpisodeStore(a.window)
-        if a.optimizer == "normalized":
+        if a.update_rule == "em":
+            self.opt = None  # RWR / R³: the updater replaces (M, σ) in closed form
+        elif a.optimizer == "normalized":
             self.opt = NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
         elif a.optimizer == "sgd":
             self.opt = torch.optim.SGD(tensors, lr=lr)
@@ -179,9 +196,11 @@ class _Run:
     def update(self, records) -> dict[str, torch.Tensor]:
         self.store.add(records)
         window = self.store.read()
+        if self.opt is None:  # a closed-form EM update (RWR, R³): it writes (M, σ) and clamps σ
+            return dict(self.loss.step(window).items())
         self.opt.zero_grad(set_to_none=True)
         out = self.loss(window)
-        loss = out["loss_pgpe" if self.family == "pgpe" else "loss_reinforce"]
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))  # TorchRL's convention
         loss.backward()
         grads = [p.grad for g in self.opt.param_groups for p in g["params"]]
         if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
@@ -247,7 +266,7 @@ class _Run:
         return {
             "config_yaml": to_yaml(self.cfg),
             "loss": dict(self.loss.state_dict()),
-            "optimizer": self.opt.state_dict(),
+            "optimizer": self.opt.state_dict() if self.opt is not None else {},
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
             "history": [[t, s, v] for t, s, v in history],
@@ -260,7 +279,8 @@ class _Run:
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.loss.load_state_dict(state["loss"])
-        self.opt.load_state_dict(state["optimizer"])
+        if self.opt is not None:
+            self.opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"]["torch"])
         self.store.load_state_dict(state["store"], where="checkpoint")
         ev = state["eval"]

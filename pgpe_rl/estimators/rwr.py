@@ -127,8 +127,6 @@ def rwr_update(
         raise ValueError("no records (N = 0)")
     if not ridge >= 0:
         raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
-    check_finite("action", action)
-    check_finite("features", features)
     if log_weights is not None:
         check_log_weights(log_weights, features.shape[:-3], n)
     s = _normalized_weights(log_weights, features[..., 0, 0])  # [*B, N]
@@ -147,6 +145,11 @@ def rwr_update(
         mu = torch.cholesky_solve(cross, factor)
     resid = action - features @ mu.unsqueeze(-3)  # [*B, N, T, k]
     var = (s[..., None] * resid.square().sum(-2)).sum(-2)  # Σₙ sₙ Σₜ (a − M̂ᵀφ)², [*B, k]
+    if not (bool(torch.isfinite(mu).all()) and bool(torch.isfinite(var).all())):
+        # a NaN or inf in the inputs reaches the result; name where it came from (checking the
+        # inputs up front would cost two passes over [*B, N, T, ·] on every update)
+        check_finite("features", features)
+        check_finite("action", action)
     if sigma_per_step:
         var = var / t_len
     return mu, var.sqrt()

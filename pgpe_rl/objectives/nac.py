@@ -15,11 +15,14 @@ from torchrl.objectives import LossModule
 from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
     DEFAULT_RIDGE,
+    PolicyGradient,
     effective_sample_size,
-    enac_gradient,
+    enac_regression,
+    flat_trajectory_scores,
     trajectory_log_weights,
     truncate_log_weights,
 )
+from pgpe_rl.estimators.reinforce import _validate
 from pgpe_rl.objectives._common import newest_iteration, read_gaussian_records, read_per_record
 
 __all__ = ["EpisodicNACLoss"]
@@ -124,7 +127,12 @@ class EpisodicNACLoss(LossModule):
                 log_w = trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
                 log_w, truncated = truncate_log_weights(log_w, self.truncation)
                 ess, max_lw, frac = effective_sample_size(log_w), log_w.amax(-1), truncated.to(dt).mean(-1)
-            g, baseline = enac_gradient(action, features, mu_d, sigma_d, returns, log_w, self.ridge)
+            else:
+                _validate(action, features, mu_d, sigma_d, returns)  # trajectory_log_weights does it above
+            # = enac_gradient, without a second validation pass over the records
+            scores = flat_trajectory_scores(action, features, mu_d, sigma_d)
+            flat, baseline = enac_regression(scores, returns, log_w, self.ridge)
+            g = PolicyGradient(flat[..., : ell * k].unflatten(-1, (ell, k)), flat[..., ell * k :])
         surrogate = (g.mu * pol.mu).sum((-1, -2)) + (g.sigma * pol.sigma).sum(-1)  # [*B]
         return TensorDict(
             {

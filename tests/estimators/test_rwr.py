@@ -130,3 +130,15 @@ def test_shapes_without_trial_dims_and_errors(gen):
         rwr_update(a, f, torch.full_like(u, math.inf))
     with pytest.raises(ValueError, match="features must have shape"):
         rwr_update(a[..., :3, :], f)
+
+
+def test_non_finite_records_are_named(gen):
+    a, f, u = _records(gen)
+    bad = f.clone()
+    bad[1, 2, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"features contains a non-finite value nan at index \(1, 2, 0, 3\)"):
+        rwr_update(a, bad, u.log())
+    bad = a.clone()
+    bad[0, 4, 1, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"action contains a non-finite value inf at index \(0, 4, 1, 1\)"):
+        rwr_update(bad, f, u.log())

@@ -64,3 +64,19 @@ def test_multirun_over_seeds(tmp_path):
         run = sweep / f"seed{s}"
         assert (run / "checkpoints").is_dir() and (run / "learning_curve.png").exists(), sorted(os.listdir(sweep))
         assert f"seed: {s}" in (run / "config.yaml").read_text()
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["algo.update_rule=newton"], r"algo\.update_rule='newton': must be one of gradient, natural, em"),
+    (["algo.update_rule=natural"], r"algo\.update_rule='natural': eNAC is a method of the Gaussian policy"),
+    (["algo=tiw_enac", "algo.baseline=optimal"], r"algo\.baseline='optimal': eNAC takes no baseline"),
+    (["algo=r3", "algo.self_normalize=true"], r"algo\.self_normalize=True: the EM update .* invariant to the scale"),
+    (["algo=r3", "algo.reward_transform=square"], r"algo\.reward_transform='square': must be one of shift, exp, none"),
+    (["algo=r3", "algo.iw_flatten=1.5"], r"algo\.iw_flatten=1\.5: must be in \[0, 1\]"),
+    (["algo=rwr", "algo.reward_beta=0"], r"algo\.reward_beta=0\.0: must be > 0"),
+    (["algo=tiw_enac", "algo.ridge=-1"], r"algo\.ridge=-1\.0: must be ≥ 0"),
+    (["algo=rwr", "algo.truncation=2"], r"algo\.weighting='none': algo\.truncation"),
+])
+def test_comparator_options_are_validated_in_process(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(compose_cfg(*overrides))

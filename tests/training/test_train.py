@@ -117,3 +117,20 @@ def test_nan_from_the_env_stops_before_any_update(tmp_path, monkeypatch):
         train(cfg, run_dir=str(tmp_path))
     ckpt = latest_checkpoint(str(tmp_path))
     assert ckpt["iteration"] == 0 and ckpt["store"]["groups"] == []  # nothing entered the store
+
+
+@pytest.mark.parametrize("algo", ["tiw_enac", "r3"])
+def test_comparators_resume_bit_identical(tmp_path, algo):
+    """A natural-gradient and an EM method (no optimizer state) through checkpoint and resume:
+    drop the last checkpoint of a finished run, resume, and the final policy is the same."""
+    import glob
+
+    cfg = compose_cfg(f"algo={algo}", "env=toy", "trials=2", "episodes=4", "iterations=4", "eval_episodes=4", "logger=none")
+    ref = train(cfg, run_dir=str(tmp_path))
+    last = sorted(glob.glob(str(tmp_path / "checkpoints" / "ckpt_*.pt")))[-1]
+    os.unlink(last)
+    assert latest_checkpoint(str(tmp_path))["iteration"] == 3
+    res = train(compose_cfg(f"resume={tmp_path}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
+    assert torch.equal(ref.expected_return, res.expected_return)
