@@ -25,8 +25,11 @@ to non-negative weights first (:func:`rwr_return_log_weights`, a choice the thes
   Peters & Schaal (2007), with the temperature scaled to the range of the returns;
 * ``"none"``: uₙ = Rₙ (the printed formula; refuses negative returns).
 
-Where every weight is 0 (all returns equal under ``"shift"``) the update falls back to equal
-weights: the maximum-likelihood refit of the behaviour policy.
+Where every weight is 0 (all returns equal under ``"shift"``) :func:`rwr_update` falls back to
+equal weights: the maximum-likelihood refit of the data. The updater
+(:class:`pgpe_rl.objectives.RewardWeightedRegression`) does not update a trial whose returns are
+all equal at all: the returns then carry no information, and the refit would only add sampling
+noise (as the gradient methods, whose gradient is then exactly 0; ``../shared/RELIABILITY.md``).
 
 **R³.** With sample reuse the EM bound at the current θ is estimated from records drawn by
 earlier policies θ′: Q(θ) ∝ Σₙ wₙ uₙ Σₜ log π(aₜⁿ|sₜⁿ; θ), with the trajectory importance weight

@@ -53,7 +53,9 @@ class RewardWeightedRegression(nn.Module):
     * ``grad_norm``: the length ‖θ̂ − θ‖ of the update (there is no gradient);
     * ``n_records``; ``clamped``: σ entries set to the floor ``[*B]``.
 
-    Nothing is written if the update is not finite (a ``FloatingPointError`` is raised).
+    A trial whose returns are all equal is left unchanged bit for bit (no information in the
+    reward weights; see :mod:`pgpe_rl.estimators.rwr`). Nothing is written if the update is not
+    finite (a ``FloatingPointError`` is raised).
 
     Args:
         policy: holds M ``[*B, ℓ, k]`` and σ ``[*B, k]``.
@@ -146,8 +148,11 @@ class RewardWeightedRegression(nn.Module):
         mu, sigma = rwr_update(action, features, log_total, self.ridge, self.sigma_per_step)
         if not (bool(torch.isfinite(mu).all()) and bool(torch.isfinite(sigma).all())):
             raise FloatingPointError("the reward-weighted regression is not finite; the policy was not updated")
-        pol.mu.copy_(mu)
-        pol.sigma.copy_(sigma)
+        # All returns equal: no information in the reward weights; the trial keeps (M, σ) bit
+        # for bit (a choice: EM's bound is then flat or, under "exp", the plain refit).
+        informative = returns.amax(-1) > returns.amin(-1)  # [*B]
+        pol.mu.copy_(torch.where(informative[..., None, None], mu, mu0))
+        pol.sigma.copy_(torch.where(informative[..., None], sigma, sigma0))
         clamped = pol.clamp_sigma_()
         step_len = torch.sqrt((pol.mu - mu0).square().sum((-1, -2)) + (pol.sigma - sigma0).square().sum(-1))
         dead = torch.isneginf(log_total).all(-1)

@@ -66,16 +66,18 @@ def test_sigma_floor_is_applied_and_counted(gen):
     assert torch.equal(out["clamped"], torch.full((2,), 2))
 
 
-def test_all_equal_returns_refit_the_behaviour(gen):
-    """Under 'shift' every weight is 0 when all returns are equal: the documented fallback is the
-    unweighted maximum-likelihood fit, not NaN."""
+def test_trials_with_all_returns_equal_are_left_unchanged(gen):
+    """No information in the reward weights: that trial keeps (M, σ) bit for bit (under 'shift'
+    every weight would be 0), the other trial is updated."""
     pol = gaussian_policy(gen)
     td = gaussian_records(gen, pol)
-    td["return"] = torch.full_like(td["return"], -17.43)
+    td["return"][0] = -17.43
+    before = [p.detach().clone() for p in (pol.mu, pol.sigma)]
     out = RewardWeightedRegression(pol, weighting="naive").step(td)
-    mu, _ = rwr_update(td["action"], td["features"], None)
-    torch.testing.assert_close(pol.mu.detach(), mu, rtol=0, atol=1e-12)
-    assert torch.equal(out["ess"], torch.full((2,), 18.0, dtype=D64))
+    assert torch.equal(pol.mu[0], before[0][0]) and torch.equal(pol.sigma[0], before[1][0])
+    mu, _ = rwr_update(td["action"][1], td["features"][1], rwr_return_log_weights(td["return"][1])[0])
+    torch.testing.assert_close(pol.mu.detach()[1], mu, rtol=0, atol=1e-12)
+    assert out["ess"][0] == 18.0 and out["grad_norm"][0] == 0
 
 
 def test_a_non_finite_update_changes_nothing(gen, monkeypatch):
