@@ -10,9 +10,9 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["recipe_main", "write_csv", "save_figure", "toy_returns", "experiment_figure"]
+__all__ = ["recipe_main", "write_csv", "save_figure", "toy_returns", "experiment_figure", "compose_train_config"]
 
 
 def write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
@@ -90,3 +90,27 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         _app()
 
     return main
+
+
+def compose_train_config(*overrides: str) -> DictConfig:
+    """The training config ``configs/config.yaml`` with Hydra overrides (``"algo=r3"``,
+    ``"trials=10"``, ...), composed as ``pgpe-train`` would (``hydra:`` removed), for a recipe
+    that calls :func:`pgpe_rl.train.train` once per method.
+
+    Works inside a recipe's Hydra app (whose search path already holds ``pkg://pgpe_rl.configs``)
+    and outside one (tests, notebooks).
+    """
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from pgpe_rl.config import register_configs
+
+    register_configs()
+    if GlobalHydra.instance().is_initialized():
+        cfg = compose("config", overrides=list(overrides))
+    else:
+        with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+            cfg = compose("config", overrides=list(overrides))
+    with open_dict(cfg):
+        cfg.pop("hydra", None)
+    return cfg
