@@ -55,14 +55,14 @@ def analyse(run_dir: str) -> None:
         curves[name] = last["eval"]["expected"].to(torch.float64)  # [E, M]
         print(f"| {name} | {int(moved.sum())}/{moved.numel()} | {spread.mean():.3f} | "
               f"{', '.join(f'{v:.2f}' for v in final.tolist())} |")
-    if "iw_pgpe_ob" in curves:
-        ref = curves["iw_pgpe_ob"].mean(0)  # per trial: mean over evaluations
-        print("\n| method | IW-PGPE-OB minus method: mean return over evaluations, paired over trials (± se) |")
-        print("|---|---|")
-        for name, c in curves.items():
-            if name != "iw_pgpe_ob":
-                d = ref - c.mean(0)
-                print(f"| {name} | {d.mean():+.3f} ± {d.std() / d.numel() ** 0.5:.3f} |")
+    pairs = [("iw_pgpe_ob", n) for n in curves if n != "iw_pgpe_ob"] + [("iw_reinforce_ob", "tiw_enac")]
+    print("\n| A − B | mean return over evaluations, paired over trials (± se) | final return, paired (± se) |")
+    print("|---|---|---|")
+    for a, b in pairs:
+        if a in curves and b in curves:
+            d, e = curves[a].mean(0) - curves[b].mean(0), curves[a][-1] - curves[b][-1]
+            se = lambda x: x.std() / x.numel() ** 0.5  # noqa: E731
+            print(f"| {a} − {b} | {d.mean():+.3f} ± {se(d):.3f} | {e.mean():+.3f} ± {se(e):.3f} |")
 
 
 VARIANTS = {
@@ -75,7 +75,8 @@ VARIANTS = {
 }
 
 
-def _reward_plus_one() -> None:
+def _reward_plus_one():
+    """Shift every mountain-car reward by +1 until the returned undo() is called."""
     from pgpe_rl.envs import MountainCarEnv
 
     original = MountainCarEnv._transition
@@ -86,6 +87,11 @@ def _reward_plus_one() -> None:
 
     MountainCarEnv._transition = shifted
 
+    def undo() -> None:
+        MountainCarEnv._transition = original
+
+    return undo
+
 
 def variants(out_dir: str, names: list[str]) -> None:
     tags = ["eval/expected_return", "diag/tau_mean", "diag/ess", "diag/max_log_weight"]
@@ -93,10 +99,12 @@ def variants(out_dir: str, names: list[str]) -> None:
         run = os.path.join(out_dir, name)
         cfg = compose_train_config(*VARIANTS[name], "trials=10", "iterations=100", "eval_every=10", "logger=none",
                                    "logger.csv=true", "checkpoint_every=100")
-        if name.endswith("reward_plus_1"):
-            _reward_plus_one()
+        undo = _reward_plus_one() if name.endswith("reward_plus_1") else (lambda: None)
         t0 = time.perf_counter()
-        res = train(cfg, run_dir=run)
+        try:
+            res = train(cfg, run_dir=run)
+        finally:
+            undo()
         wall = time.perf_counter() - t0
         by: dict[int, dict[str, float]] = {}
         with open(os.path.join(run, "scalars.csv")) as f:
