@@ -92,6 +92,24 @@ def _action_dim(env) -> int:
     return int(env.full_action_spec["action"].shape[-1])
 
 
+def _reinforce_update(a: DictConfig, policy) -> torch.nn.Module:
+    """The update module of the REINFORCE family for ``algo.update_rule``: a loss module (gradient:
+    REINFORCE, -OB, IW-REINFORCE-OB; natural: eNAC, TIW-eNAC) or the EM updater (RWR, R³)."""
+    from pgpe_rl.objectives import EpisodicNACLoss, GaussianReinforceLoss, RewardWeightedRegression
+
+    if a.update_rule == "natural":
+        return EpisodicNACLoss(policy, weighting=a.weighting, truncation=a.truncation, ridge=a.ridge)
+    if a.update_rule == "em":
+        return RewardWeightedRegression(
+            policy, weighting=a.weighting, transform=a.reward_transform, beta=a.reward_beta, flatten=a.iw_flatten,
+            truncation=a.truncation, ridge=a.ridge, sigma_per_step=a.sigma_per_step,
+        )
+    return GaussianReinforceLoss(
+        policy, baseline=a.baseline, weighting=a.weighting, truncation=a.truncation,
+        self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
+    )
+
+
 # ---------------------------------------------------------------------------- the run
 class _Run:
     """Everything built from one config; the loop lives in :meth:`iterate`."""
@@ -99,7 +117,7 @@ class _Run:
     def __init__(self, cfg: DictConfig, run_dir: str):
         from pgpe_rl.data import EpisodeStore
         from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
-        from pgpe_rl.objectives import GaussianReinforceLoss, PGPELoss
+        from pgpe_rl.objectives import PGPELoss
         from pgpe_rl.policies import LinearPolicy, MLPPolicy
 
         self.cfg, self.run_dir = cfg, run_dir
@@ -131,17 +149,16 @@ class _Run:
         else:
             mu0 = a.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
             self.params = LinearGaussianPolicyParams(mu0, a.tau0, sigma_floor=a.tau_floor)
-            self.loss = GaussianReinforceLoss(
-                self.params, baseline=a.baseline, weighting=a.weighting, truncation=a.truncation,
-                self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out,
-            )
+            self.loss = _reinforce_update(a, self.params)
             tensors = [self.params.mu, self.params.sigma]
             self.store = EpisodeStore(a.window)
         # One optimizer over (location, scale), as the thesis steps ρ jointly; with algo.tau_lr the
-        # scale gets its own plain ascent step (as evotorch's PGPE does for its stdev).
+        # scale gets its own plain ascent step (as evotorch's PGPE does for its stdev). RWR and R³
+        # have none: their updater replaces (M, σ) in closed form.
+        self.em = a.update_rule == "em"
         main, scale = (tensors, None) if a.tau_lr is None else (tensors[:1], tensors[1:])
-        self.opts = [self._optimizer(a, main, lr)]
-        if scale is not None:
+        self.opts = [] if self.em else [self._optimizer(a, main, lr)]
+        if scale is not None and not self.em:
             self.opts.append(torch.optim.SGD(scale, lr=a.tau_lr))
         self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(o, gamma=a.lr_decay) for o in self.opts] if a.lr_decay < 1 else []
         self.eval_steps: list[int] = []
@@ -183,10 +200,12 @@ class _Run:
     def update(self, records) -> dict[str, torch.Tensor]:
         self.store.add(records)
         window = self.store.read()
+        if self.em:  # a closed-form EM update (RWR, R³): it writes (M, σ) and clamps σ
+            return dict(self.loss.step(window).items())
         for opt in self.opts:
             opt.zero_grad(set_to_none=True)
         out = self.loss(window)
-        loss = out["loss_pgpe" if self.family == "pgpe" else "loss_reinforce"]
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))  # TorchRL's convention
         loss.backward()
         grads = [p.grad for o in self.opts for g in o.param_groups for p in g["params"]]
         if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
