@@ -17,7 +17,7 @@ from pgpe_rl.estimators.baselines import (
     leave_one_out_weighted_mean_log_space,
     weighted_mean_log_space,
 )
-from pgpe_rl.estimators.scores import policy_log_prob, policy_score
+from pgpe_rl.estimators.scores import policy_log_prob, policy_mean
 
 __all__ = [
     "PolicyGradient",
@@ -72,10 +72,21 @@ def trajectory_scores(
     """Σₜ ∇θ log π(aₜ|sₜ, θ) per trajectory (the eligibility of Eq. 2.2).
 
     Returns:
-        ``(score_mu [*B, N, ℓ, k], score_sigma [*B, N, k])``.
+        ``(score_mu [*B, N, ℓ, k], score_sigma [*B, N, k])``: Σₜ φ(sₜ) ((aₜ − Mᵀφ(sₜ))/σ²)ᵀ and
+        Σₜ ((aₜ − Mᵀφ(sₜ))² − σ²)/σ³, the sums over t of
+        :func:`~pgpe_rl.estimators.scores.policy_score`.
+
+    The sum over t of the outer products is one matmul Φᵀ(resid/σ²) per trajectory, so the
+    per-step scores ``[*B, N, T, ℓ, k]`` are never formed: with all previous data reused
+    (IW-REINFORCE-OB, 9-DoF reaching: 10 trials × 1200 records × T = 100 × 18 × 9) they would
+    take 1.5 GB and most of an update's time.
     """
-    s_mu, s_sigma = policy_score(action, features, mu, sigma)
-    return s_mu.sum(-3), s_sigma.sum(-2)
+    sigma = sigma.unsqueeze(-2).unsqueeze(-2)  # [*B, 1, 1, k]
+    sigma2 = sigma.square()
+    resid = action - policy_mean(features, mu)  # [*B, N, T, k]
+    s_mu = features.transpose(-1, -2) @ (resid / sigma2)  # [*B, N, ℓ, k]
+    s_sigma = ((resid.square() - sigma2) / (sigma2 * sigma)).sum(-2)
+    return s_mu, s_sigma
 
 
 def reinforce_gradient(
