@@ -13,9 +13,9 @@ iterations: 400
 episodes: 3
 trials: 10
 eval_episodes: 50
-# 17 evaluations: each is 10^5 MuJoCo steps, 30 training iterations' worth; every 25 keeps the
-# recipe near its 10-minute budget on 2 cores
-eval_every: 25
+# 9 evaluations (0, 50, ..., 400): each is 10^5 MuJoCo steps, 30 training iterations' worth;
+# the training alone is 6·10^6 steps (5 methods × 400 iterations × 30 episodes × 100 steps)
+eval_every: 50
 film_method: truncated_iw_pgpe_ob
 film_steps: [0, 1, 2, 3, 4, 6, 10, 20, 100]
 camera: front

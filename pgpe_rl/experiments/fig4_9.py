@@ -24,6 +24,7 @@ from pgpe_rl.experiments.common import write_csv
 from pgpe_rl.experiments.reaching import (
     ReachingConfig,
     curve_rows,
+    trial_rows,
     final_summary,
     learned_policy_film,
     mean_policy_rollout,
@@ -66,10 +67,11 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     its = size["iterations"]
     runs = train_methods(cfg, out, size)
     write_csv(f"{out}/fig4_9.csv", curve_rows(runs))
+    write_csv(f"{out}/fig4_9_trials.csv", trial_rows(runs))
     m = size["trials"]
     plot_learning_curves(runs, f"{out}/fig4_9.png", f"Fig 4.9: reaching with 2 DoF ({m} trials, N = {cfg.episodes}, mean ± se)",
                          size["eval_episodes"])
-    headline: dict[str, Any] = {"methods": final_summary(runs)}
+    headline: dict[str, Any] = {"methods": final_summary(runs, focus=cfg.film_method)}
 
     # Fig 4.10: the film method's (IW-PGPE-OB's) policies at 0, the trace iterations, and the end
     film = runs[cfg.film_method]

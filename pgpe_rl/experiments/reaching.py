@@ -30,7 +30,8 @@ Choices the thesis leaves open, made here:
   sphere is drawn with radius 4 cm).
 * **Checkpoints** of the training runs are deleted after each run (``keep_checkpoints=false``):
   with all data reused, the store of IW-REINFORCE-OB holds every trajectory (≈ 260 MB on
-  9-DoF); the runs' ``scalars.csv`` (ESS, max weight, τ, ...) and ``config.yaml`` are kept.
+  9-DoF); the runs' ``scalars.csv`` (ESS, max weight, τ, ...), ``config.yaml`` and the final
+  parameters ``params.pt`` are kept.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ __all__ = [
     "compose_train_config",
     "train_methods",
     "curve_rows",
+    "trial_rows",
     "plot_learning_curves",
     "final_summary",
     "mean_policy_theta",
@@ -93,6 +95,9 @@ class ReachingConfig:
     frame_height: int = 200
     reach_radius: float = 0.05  # [m]: the hand "reaches" the target below this distance
     keep_checkpoints: bool = False
+    # Extra Hydra overrides of every training run (diagnostics, e.g. ["algo.eta0_std=0"]); the
+    # thesis' setup is the empty list.
+    train_overrides: list[str] = field(default_factory=list)
     # Only for fig4_9 (Fig 4.10): the iterations whose policies the traces show besides the
     # initial and the final one (the thesis: 20 and 50).
     trace_iterations: list[int] = field(default_factory=list)
@@ -148,13 +153,14 @@ def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, i
         f"seed={cfg.seed}", f"iterations={iterations}", f"episodes={cfg.episodes}",
         f"trials={size['trials']}", f"eval_episodes={size['eval_episodes']}",
         f"eval_every={eval_every}", f"checkpoint_every={max(iterations, 1)}",
-        f"out_dir={run_dir}",
+        f"out_dir={run_dir}", *cfg.train_overrides,
     ])
     t0 = time.perf_counter()
     res = train(tcfg, run_dir)
     wall = time.perf_counter() - t0
     if not cfg.keep_checkpoints:
         shutil.rmtree(os.path.join(run_dir, "checkpoints"), ignore_errors=True)
+    torch.save(res.params, os.path.join(run_dir, "params.pt"))  # the final ρ (or M, σ), [M, ...]
     return MethodRun(algo, str(tcfg.algo.name), res, wall, tcfg)
 
 
@@ -210,6 +216,20 @@ def curve_rows(runs: dict[str, MethodRun]) -> list[dict[str, Any]]:
     return rows
 
 
+def trial_rows(runs: dict[str, MethodRun]) -> list[dict[str, Any]]:
+    """One CSV row per (method, evaluation, trial): the per-trial numbers behind ``curve_rows``
+    (trial m of every method starts from the same Θ₀, so differences can be paired)."""
+    rows = []
+    for run in runs.values():
+        r = run.result
+        for i, it in enumerate(r.eval_steps.tolist()):
+            for m in range(r.expected_return.shape[-1]):
+                rows.append({"method": run.label, "iteration": int(it), "trial": m,
+                             "expected_return": float(r.expected_return[i, m]),
+                             "mean_policy_return": float(r.mean_policy_return[i, m])})
+    return rows
+
+
 def plot_learning_curves(runs: dict[str, MethodRun], path: str, title: str, eval_episodes: int) -> None:
     """Average expected return over trials against iterations (mean ± se), one line per method
     (the thesis' Figs 4.9, 4.12, 4.14), beside the mean policy's return."""
@@ -230,9 +250,11 @@ def plot_learning_curves(runs: dict[str, MethodRun], path: str, title: str, eval
     save_figure(fig, path)
 
 
-def final_summary(runs: dict[str, MethodRun]) -> dict[str, Any]:
+def final_summary(runs: dict[str, MethodRun], focus: Optional[str] = None) -> dict[str, Any]:
     """Headline numbers: each method's final and average (over evaluations) expected return,
-    mean ± se over trials, its wall time, and which method is best by each."""
+    mean ± se over trials, its wall time, which method is best by each, and the paired
+    differences (same Θ₀ per trial) of the final expected return of ``focus`` (a key of
+    ``runs``: the method of the claim) minus each other method, mean ± se over trials."""
     out: dict[str, Any] = {}
     final, area = {}, {}
     for run in runs.values():
@@ -248,6 +270,14 @@ def final_summary(runs: dict[str, MethodRun]) -> dict[str, Any]:
         }
     best = max(final, key=final.get)
     second = max((k for k in final if k != best), key=final.get, default=None)
+    if focus is not None:
+        mine = runs[focus].result.expected_return[-1].to(torch.float64)
+        paired = {}
+        for algo, run in runs.items():
+            if algo != focus:
+                dm, dse = _mean_se(mine - run.result.expected_return[-1].to(torch.float64))
+                paired[run.label] = {"mean": float(dm), "se": float(dse)}
+        out[f"paired_final_difference_{runs[focus].label}_minus"] = paired
     out["best_final"] = best
     out["best_mean_over_evaluations"] = max(area, key=area.get)
     if second is not None:
@@ -339,6 +369,7 @@ def learned_policy_film(cfg: DictConfig, size: dict[str, Any], run: MethodRun, p
         "final_distance": float(d[i, -1]),
         "final_distance_per_trial": [round(float(x), 4) for x in d[:, -1]],
         "reach_step_per_trial": reach,
-        "returns_equal_train_eval": bool(torch.equal(returns, run.result.mean_policy_return[-1].to(returns.dtype))),
+        # the train loop's last evaluation of θ = η averaged 50 copies of this same episode
+        "max_abs_diff_to_train_eval": float((returns - run.result.mean_policy_return[-1].to(returns.dtype)).abs().max()),
     }
     return {"env": env, "rollout": td, "returns": returns, "distance": d, "trial": i, "qpos": qpos, "summary": summary}

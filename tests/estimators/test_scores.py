@@ -139,3 +139,23 @@ def test_reinforce_per_step_score_equals_autograd(gen):
     resid = action[..., 0] - features @ mu[:, 0]
     torch.testing.assert_close(s_mu[..., 0], (resid / sigma**2)[..., None] * features, rtol=0, atol=1e-12)
     torch.testing.assert_close(s_sigma[..., 0], (resid**2 - sigma**2) / sigma**3, rtol=0, atol=1e-12)
+
+
+def test_trajectory_scores_equal_autograd_of_the_trajectory_log_prob(gen):
+    """Σₜ ∇ log π per trajectory (Eq. 2.2's eligibility), computed as one matmul Φᵀ(resid/σ²)
+    without the per-step scores, equals autograd of Σₜ log π and the sum of the per-step scores,
+    with trial dims and k > 1 (the 9-DoF reach's shape)."""
+    from pgpe_rl.estimators import trajectory_scores
+
+    action, features, mu, sigma = _policy_inputs(gen, batch=(2, 3), n=4, t=7, ell=5, k=3)
+    s_mu, s_sigma = trajectory_scores(action, features, mu, sigma)
+    assert s_mu.shape == (2, 3, 4, 5, 3) and s_sigma.shape == (2, 3, 4, 3)
+    p_mu, p_sigma = policy_score(action, features, mu, sigma)
+    torch.testing.assert_close(s_mu, p_mu.sum(-3), rtol=0, atol=1e-12)
+    torch.testing.assert_close(s_sigma, p_sigma.sum(-2), rtol=0, atol=1e-12)
+    mu_r, sigma_r = mu.clone().requires_grad_(), sigma.clone().requires_grad_()
+    logp = policy_log_prob(action, features, mu_r, sigma_r).sum(-1)  # [*B, n]
+    for n in range(4):
+        g_mu, g_sigma = torch.autograd.grad(logp[..., n].sum(), (mu_r, sigma_r), retain_graph=True)
+        torch.testing.assert_close(s_mu[..., n, :, :], g_mu, rtol=0, atol=1e-12)
+        torch.testing.assert_close(s_sigma[..., n, :], g_sigma, rtol=0, atol=1e-12)
