@@ -1,4 +1,5 @@
 # The training system's root config. Groups: algo/ (the method), env/ (the task), logger/,
+# collector/ (where episodes are collected: local processes or Ray; docs/scaling_out.md),
 # experiment/ (overrides for one thesis experiment). The schema (types, key names) is
 # pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate before anything
 # is built.
@@ -8,6 +9,7 @@ defaults:
   - algo: iw_pgpe_ob
   - env: mountain_car
   - logger: default
+  - collector: local
   - optional experiment: null   # last: an experiment overrides everything above
 
 seed: 0

@@ -19,6 +19,7 @@ __all__ = [
     "EnvConfig",
     "PolicyConfig",
     "LoggerConfig",
+    "CollectorConfig",
     "TrainConfig",
     "ConfigError",
     "register_configs",
@@ -35,6 +36,7 @@ ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9d
 FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
 POLICIES = ("linear", "mlp")
 DTYPES = ("float32", "float64")
+COLLECTOR_BACKENDS = ("local", "ray")
 
 
 class ConfigError(ValueError):
@@ -98,6 +100,26 @@ class LoggerConfig:
 
 
 @dataclass
+class CollectorConfig:
+    """Where the episodes are collected (``pgpe_rl.collectors.parallel``, ``docs/scaling_out.md``).
+
+    The bits of a run depend on ``shards`` (the units of randomness), never on ``workers`` or
+    ``backend``; without random draws inside the rollout (mountain car, the reach tasks) not on
+    ``shards`` either.
+    """
+
+    workers: int = 1  # K: worker processes (backend=local) or Ray actors (backend=ray); 1 = here
+    backend: str = "local"  # local (TorchRL ParallelEnv on this machine) | ray (pgpe_rl[ray])
+    # S: each iteration's episodes in S contiguous shards, each with its own env/action seeds;
+    # null = workers. Fix it to compare runs with different numbers of workers on a task whose
+    # rollouts draw random numbers (toy, cart-pole, the REINFORCE family).
+    shards: Optional[int] = None
+    retries: int = 1  # a collection whose worker died is rerun this often, then the run fails
+    ray_address: Optional[str] = None  # backend=ray: null = a local instance; "auto" = the cluster
+    ray_cpus_per_worker: float = 1.0
+
+
+@dataclass
 class TrainConfig:
     """Everything a run needs; ``pgpe-train`` / ``recipes/train.py`` take it from Hydra."""
 
@@ -105,6 +127,7 @@ class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     seed: int = 0
     iterations: int = 100
     episodes: int = 10  # N per iteration and trial
@@ -214,6 +237,32 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:
         _fail("policy.action_scale", p.action_scale, "must be > 0")
+    _validate_collector(c)
+
+
+def _validate_collector(c: DictConfig) -> None:
+    col = c.collector
+    if col.backend not in COLLECTOR_BACKENDS:
+        _fail("collector.backend", col.backend, f"must be one of {', '.join(COLLECTOR_BACKENDS)}")
+    if col.workers < 1:
+        _fail("collector.workers", col.workers, "must be ≥ 1")
+    if col.shards is not None and col.shards < col.workers:
+        _fail("collector.shards", col.shards, f"must be ≥ collector.workers ({col.workers}) or null")
+    shards = col.workers if col.shards is None else col.shards
+    eval_batch = c.trials * c.eval_episodes
+    if shards > c.trials * c.episodes or shards > eval_batch:
+        key = "collector.shards" if col.shards is not None else "collector.workers"
+        _fail(key, shards, f"more shards than episodes in a collection (trials·episodes = {c.trials * c.episodes}, "
+              f"trials·eval_episodes = {eval_batch})")
+    if col.retries < 0:
+        _fail("collector.retries", col.retries, "must be ≥ 0")
+    if not col.ray_cpus_per_worker > 0:
+        _fail("collector.ray_cpus_per_worker", col.ray_cpus_per_worker, "must be > 0")
+    if col.backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            _fail("collector.backend", col.backend, "needs Ray, the optional extra: pip install 'pgpe_rl[ray]'")
 
 
 def to_yaml(cfg: DictConfig | TrainConfig) -> str:

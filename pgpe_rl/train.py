@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from pgpe_rl.checkpoint import latest_checkpoint, save_checkpoint
 from pgpe_rl.config import TrainConfig, from_yaml, register_configs, to_yaml, validate
 
-__all__ = ["TrainResult", "train", "main", "build_env", "build_features"]
+__all__ = ["TrainResult", "train", "main", "build_env", "build_features", "build_sharded_collector"]
 
 DTYPE = torch.float64  # ρ, θ and the records; the envs run in env.dtype
 
@@ -100,6 +100,53 @@ def _action_dim(env) -> int:
     return int(env.full_action_spec["action"].shape[-1])
 
 
+# ---------------------------------------------------------------------------- parallel collection
+def _worker_policy(cfg_policy: DictConfig, features: torch.nn.Module, k: int):
+    """The PGPE policy of ``policy`` over φ, built where a collection worker runs."""
+    from pgpe_rl.policies import LinearPolicy, MLPPolicy
+
+    if cfg_policy.kind == "mlp":
+        return MLPPolicy(features, list(cfg_policy.hidden), action_dim=k, action_scale=cfg_policy.action_scale)
+    return LinearPolicy(features, action_dim=k)
+
+
+def _shard_count(cfg: DictConfig) -> int:
+    col = cfg.collector
+    return col.workers if col.shards is None else col.shards
+
+
+def build_sharded_collector(cfg: DictConfig, family: str):
+    """The :class:`~pgpe_rl.collectors.ShardedCollector` of ``collector`` for this run, or
+    ``None`` when one shard is collected in this process (``collector.workers=1``, the default).
+
+    Its kinds: ``"train"`` (M·N episodes) and ``"eval"`` (M·2E, θ ~ p(θ|ρ) then θ = η) for PGPE;
+    ``"train"``, ``"eval"`` (M·E, Gaussian) and ``"eval_mean"`` (M·E, the mean action) for
+    REINFORCE. Everything it sends to its workers is picklable: partials over the env's config.
+    """
+    import functools
+
+    from pgpe_rl.collectors import CollectionKind, ShardedCollector
+
+    col, shards = cfg.collector, _shard_count(cfg)
+    if shards == 1:
+        return None
+    m, n, e, t = cfg.trials, cfg.episodes, cfg.eval_episodes, cfg.env.horizon
+    if family == "pgpe":
+        policy = functools.partial(_worker_policy, cfg.policy)
+        kinds = {"train": CollectionKind("linear", m * n, t, policy), "eval": CollectionKind("linear", m * 2 * e, t, policy)}
+    else:
+        kinds = {
+            "train": CollectionKind("gaussian", m * n, t),
+            "eval": CollectionKind("gaussian", m * e, t),
+            "eval_mean": CollectionKind("linear", m * e, t),
+        }
+    return ShardedCollector(
+        functools.partial(build_env, cfg.env), functools.partial(build_features, cfg.env), kinds,
+        shards=shards, workers=col.workers, backend="serial" if col.workers == 1 else col.backend,
+        retries=col.retries, ray_address=col.ray_address, ray_cpus_per_worker=col.ray_cpus_per_worker,
+    )
+
+
 # ---------------------------------------------------------------------------- the run
 class _Run:
     """Everything built from one config; the loop lives in :meth:`iterate`."""
@@ -155,22 +202,46 @@ class _Run:
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []
+        # collector.workers > 1 (or shards > 1): the collections go through it, else the envs above
+        self.sharded = build_sharded_collector(cfg, self.family)
+
+    def shard_seeds(self, stream: str, it: int) -> list[int]:
+        """One seed per shard of the collections. One shard: the stream's own seed (the envs above
+        draw exactly what they drew before parallel collection existed); S shards: shard s of S has
+        the stream ``"{stream}/{s}of{S}"``."""
+        s = _shard_count(self.cfg)
+        if s == 1:
+            return [_seed(self.cfg.seed, stream, it)]
+        return [_seed(self.cfg.seed, f"{stream}/{i}of{s}", it) for i in range(s)]
+
+    def close(self) -> None:
+        """Stop the collection workers, if any."""
+        if self.sharded is not None:
+            self.sharded.close()
 
     # -- one iteration ---------------------------------------------------------------------
     def collect(self, it: int):
         from pgpe_rl.collectors import collect_gaussian, collect_linear
 
         c = self.cfg
-        self.train_env.set_seed(_seed(c.seed, "env", it))
+        sharded = self.sharded
+        if sharded is None:
+            self.train_env.set_seed(_seed(c.seed, "env", it))
         if self.family == "pgpe":
             g = _gen(c.seed, "theta", it)
             hp = self.params
             theta = hp.sample_symmetric(self.n // 2, g) if c.algo.symmetric else hp.sample(self.n, g)
+            if sharded is not None:
+                return sharded.linear("train", theta, env_seeds=self.shard_seeds("env", it), gamma=c.env.gamma,
+                                      iteration=it, eta=hp.eta.detach(), tau=hp.tau.detach())
             return collect_linear(
                 self.train_env, self.features, theta, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it,
                 eta=hp.eta.detach(), tau=hp.tau.detach(), policy=self.policy,
             )
         pol = self.params
+        if sharded is not None:
+            return sharded.gaussian("train", pol.mu.detach(), pol.sigma.detach(), env_seeds=self.shard_seeds("env", it),
+                                    action_seeds=self.shard_seeds("action", it), gamma=c.env.gamma, iteration=it)
         return collect_gaussian(
             self.train_env, self.features, pol.mu.detach(), pol.sigma.detach(), horizon=c.env.horizon, gamma=c.env.gamma,
             iteration=it, generator=_gen(c.seed, "action", it),
@@ -197,18 +268,28 @@ class _Run:
         from pgpe_rl.collectors import collect_gaussian, collect_linear
 
         c = self.cfg
-        self.eval_env.set_seed(_seed(c.seed, "eval_env", it))
+        sharded = self.sharded
+        if sharded is None:
+            self.eval_env.set_seed(_seed(c.seed, "eval_env", it))
         if self.family == "pgpe":
             hp = self.params
             theta = hp.sample(self.e, _gen(c.seed, "eval_theta", it))
             both = torch.cat([theta, hp.eta.detach().unsqueeze(-2).expand_as(theta)], -2)
-            r = collect_linear(self.eval_env, self.features, both, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it, policy=self.policy).returns
+            if sharded is not None:
+                r = sharded.linear("eval", both, env_seeds=self.shard_seeds("eval_env", it), gamma=c.env.gamma, iteration=it).returns
+            else:
+                r = collect_linear(self.eval_env, self.features, both, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it, policy=self.policy).returns
             return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
         pol = self.params
+        theta = pol.mu.flatten(-2).unsqueeze(-2).expand(self.m, self.e, self.ell * self.k)
+        if sharded is not None:
+            r = sharded.gaussian("eval", pol.mu, pol.sigma, env_seeds=self.shard_seeds("eval_env", it),
+                                 action_seeds=self.shard_seeds("eval_action", it), gamma=c.env.gamma, iteration=it).returns
+            rm = sharded.linear("eval_mean", theta, env_seeds=self.shard_seeds("eval_env_mean", it), gamma=c.env.gamma, iteration=it).returns
+            return r.mean(-1), rm.mean(-1)
         self.eval_env_mean.set_seed(_seed(c.seed, "eval_env_mean", it))
         r = collect_gaussian(self.eval_env, self.features, pol.mu, pol.sigma, horizon=c.env.horizon, gamma=c.env.gamma,
                              iteration=it, generator=_gen(c.seed, "eval_action", it)).returns
-        theta = pol.mu.flatten(-2).unsqueeze(-2).expand(self.m, self.e, self.ell * self.k)
         rm = collect_linear(self.eval_env_mean, self.features, theta, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it).returns
         return r.mean(-1), rm.mean(-1)
 
@@ -379,6 +460,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
             bar.close()
     finally:
         logger.close()
+        run.close()
     if lg.plot:
         _plot(run, os.path.join(run_dir, "learning_curve.png"))
     return run.result()

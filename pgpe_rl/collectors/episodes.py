@@ -53,6 +53,8 @@ __all__ = [
     "collect_gaussian",
     "collect_linear",
     "discounted_return",
+    "gaussian_batch",
+    "linear_batch",
     "rollout_fixed_horizon",
 ]
 
@@ -360,6 +362,26 @@ def collect_linear(
         policy = LinearPolicy(feature_map, action_dim=k)
     policy.set_theta(theta.reshape(total, d).to(obs_dtype))
     data = rollout_fixed_horizon(env, policy, horizon, engine=engine)
+    return linear_batch(data, theta, gamma=gamma, iteration=iteration, eta=eta, tau=tau)
+
+
+def linear_batch(
+    data: TensorDictBase,
+    theta: torch.Tensor,
+    *,
+    gamma: float,
+    iteration: int = 0,
+    eta: torch.Tensor | None = None,
+    tau: torch.Tensor | None = None,
+) -> EpisodeBatch:
+    """The :class:`EpisodeBatch` of a rollout ``data`` ``[prod(B)·N, T]`` run with θ ``[*B, N, d]``.
+
+    The second half of :func:`collect_linear`: the non-finite check, the discounted returns and
+    the records. Parallel collection (:mod:`pgpe_rl.collectors.parallel`) gathers the rollouts of
+    its workers into one ``data`` and finishes it here, so records are built the same way
+    whatever collected them.
+    """
+    batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
     check_finite_rollout(data, iteration=iteration, batch_shape=batch_shape)
 
     trajectories = data.unflatten(0, (*batch_shape, n))
@@ -429,6 +451,23 @@ def collect_gaussian(
         feature_map, mu.to(obs_dtype), sigma.to(obs_dtype), generator=generator
     )
     data = rollout_fixed_horizon(env, policy, horizon, engine=engine)
+    return gaussian_batch(data, mu, sigma, gamma=gamma, iteration=iteration)
+
+
+def gaussian_batch(
+    data: TensorDictBase,
+    mu: torch.Tensor,
+    sigma: torch.Tensor,
+    *,
+    gamma: float,
+    iteration: int = 0,
+) -> EpisodeBatch:
+    """The :class:`EpisodeBatch` of a rollout ``data`` ``[prod(B)·N, T]`` of the Gaussian policy
+    (M ``[*B, ℓ, k]``, σ ``[*B, k]``): the second half of :func:`collect_gaussian`, shared with
+    parallel collection like :func:`linear_batch`."""
+    batch_shape = tuple(mu.shape[:-2])
+    k = int(mu.shape[-1])
+    n = data.batch_size[0] // math.prod(batch_shape)
     check_finite_rollout(data, iteration=iteration, batch_shape=batch_shape)
 
     trajectories = data.unflatten(0, (*batch_shape, n))
