@@ -24,3 +24,22 @@ def standard_error_check(samples: torch.Tensor, truth: torch.Tensor, k: float = 
     m = samples.shape[0]
     se = samples.std(0) / m**0.5
     return (samples.mean(0) - truth).abs() / se, se
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray instance (2 CPUs) for every Ray test; skips them without the ``ray`` extra.
+
+    Its actors import the test package by name (picklable env factories), so the repository goes
+    on their path. After ``ray.shutdown()`` no process started here may be left.
+    """
+    ray = pytest.importorskip("ray", reason="Ray is not installed (the optional extra: pip install 'pgpe_rl[ray]')")
+    from tests.collectors._workers import descendants, wait_for_no_descendants
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    before = descendants()
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=200 * 2**20,
+             runtime_env={"env_vars": {"PYTHONPATH": repo}}, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+    assert not wait_for_no_descendants(before), "Ray processes outlived ray.shutdown()"

@@ -15,21 +15,8 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (the optional extr
 from pgpe_rl.collectors import WorkerDiedError  # noqa: E402
 
 from . import _workers as W  # noqa: E402
-from .test_parallel import _gaussian, _linear, _toy_collector, assert_same_batch  # noqa: E402
 from .test_collect import assert_same_tensordict  # noqa: E402
-
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    before = W.descendants()
-    # The actors import this test package by name (the env factories): the repository on their path.
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=200 * 2**20,
-             runtime_env={"env_vars": {"PYTHONPATH": REPO}}, logging_level="WARNING")
-    yield
-    ray.shutdown()
-    assert not W.wait_for_no_descendants(before), "Ray processes outlived ray.shutdown()"
+from .test_parallel import _gaussian, _linear, _toy_collector, assert_same_batch  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +26,7 @@ def reference():
 
 
 def test_ray_actors_return_the_serial_bits(local_ray, reference):
+    """Two actors on ``ray.init(num_cpus=2)``; exceptions come back with the actor named."""
     with _toy_collector(4, 2, "ray") as sc:
         pids = sc.worker_pids()
         assert len(set(pids)) == 2 and os.getpid() not in pids
