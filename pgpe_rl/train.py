@@ -215,9 +215,13 @@ class _Run:
         return [_seed(self.cfg.seed, f"{stream}/{i}of{s}", it) for i in range(s)]
 
     def close(self) -> None:
-        """Stop the collection workers, if any."""
+        """Stop the collection workers, if any, and close the envs (a Gymnasium vector env keeps
+        one process per episode until it is closed)."""
         if self.sharded is not None:
             self.sharded.close()
+        for env in (self.train_env, self.eval_env, self.eval_env_mean):
+            if env is not None and not env.is_closed:
+                env.close()
 
     # -- one iteration ---------------------------------------------------------------------
     def collect(self, it: int):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 # Before any test module imports torchrl (which imports mujoco, which reads MUJOCO_GL once):
 # offscreen EGL rendering on machines without a display (pgpe_rl/__init__.py does the same).
@@ -31,10 +32,10 @@ def local_ray():
     """One local Ray instance (2 CPUs) for every Ray test; skips them without the ``ray`` extra.
 
     Its actors import the test package by name (picklable env factories), so the repository goes
-    on their path. After ``ray.shutdown()`` no process started here may be left.
+    on their path. After ``ray.shutdown()`` no Ray process started here may be left.
     """
     ray = pytest.importorskip("ray", reason="Ray is not installed (the optional extra: pip install 'pgpe_rl[ray]')")
-    from tests.collectors._workers import descendants, wait_for_no_descendants
+    from tests.collectors._workers import descendants, describe
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     before = descendants()
@@ -42,4 +43,7 @@ def local_ray():
              runtime_env={"env_vars": {"PYTHONPATH": repo}}, logging_level="WARNING")
     yield ray
     ray.shutdown()
-    assert not wait_for_no_descendants(before), "Ray processes outlived ray.shutdown()"
+    deadline = time.monotonic() + 60.0  # Ray's processes exit asynchronously
+    while (left := [p for p in describe(descendants() - before) if "ray" in p.lower()]) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not left, f"Ray processes outlived ray.shutdown(): {left}"

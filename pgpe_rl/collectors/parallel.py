@@ -460,7 +460,9 @@ class _RayActors:
         self.workers = workers
         self.owns_ray = False
         if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING)
+            # a local instance without its dashboard; a cluster as it is configured
+            extra = {"include_dashboard": False} if address is None else {}
+            ray.init(address=address, logging_level=logging.WARNING, **extra)
             self.owns_ray = True
         actor = ray.remote(num_cpus=cpus_per_worker, max_restarts=0)(_RayShard)
         self.actors = [actor.remote(w) for w in workers]
@@ -664,10 +666,11 @@ class ShardedCollector:
         one env seed and one action-noise seed per shard."""
         if mu.ndim < 2 or sigma.shape != (*mu.shape[:-2], mu.shape[-1]):
             raise ValueError(f"need mu [*B, ℓ, k] and sigma [*B, k]; got {tuple(mu.shape)}, {tuple(sigma.shape)}")
-        trials = math.prod(mu.shape[:-2])
-        episodes = self.kinds[kind].episodes if kind in self.kinds else 0
+        if kind not in self.kinds:
+            raise KeyError(f"unknown collection kind {kind!r}; have {sorted(self.kinds)}")
+        trials, episodes = math.prod(mu.shape[:-2]), self.kinds[kind].episodes
         if trials == 0 or episodes % trials:
-            raise ValueError(f"kind {kind!r}: {episodes} episodes cannot be split into {trials} trials")
+            raise ValueError(f"kind {kind!r}: its {episodes} episodes cannot be split into {trials} trials")
         n = episodes // trials
         self._check_kind(kind, "gaussian", trials * n)
         ell, k = mu.shape[-2:]

@@ -13,6 +13,7 @@ from pgpe_rl.envs import IdentityFeatures, MountainCarEnv, MountainCarKernels, T
 __all__ = [
     "blocking_toy",
     "descendants",
+    "describe",
     "identity",
     "kernels",
     "mountain_car",
@@ -119,6 +120,19 @@ def wait_for_no_descendants(before: set[int], timeout: float = 60.0) -> set[int]
         if not left or time.monotonic() > deadline:
             return left
         time.sleep(0.1)
+
+
+def describe(pids: set[int]) -> list[str]:
+    """``pid: command line`` of each process, for an assertion message."""
+    out = []
+    for pid in sorted(pids):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace")
+            out.append(f"{pid}: {cmdline[:200]}")
+        except OSError:
+            out.append(f"{pid}: (gone)")
+    return out
 
 
 def theta_for(m: int, n: int, d: int, seed: int = 0) -> torch.Tensor:

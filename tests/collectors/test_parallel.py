@@ -96,6 +96,16 @@ def test_deterministic_tasks_do_not_depend_on_the_number_of_shards():
     ref = collect_linear(MountainCarEnv(M * N), MountainCarKernels(), theta, horizon=T, gamma=GAMMA)
     assert_same_batch(batches[0], ref)
 
+    from pgpe_rl.policies import MLPPolicy
+
+    mlp = {"lin": CollectionKind("linear", M * N, T, lambda phi, k: MLPPolicy(phi, [5], action_dim=k))}
+    theta = 0.5 * W.theta_for(M, N, MLPPolicy(MountainCarKernels(), [5]).param_dim)
+    out = []
+    for shards in (1, 5):
+        with ShardedCollector(W.mountain_car, W.kernels, mlp, shards=shards, workers=1, backend="serial") as sc:
+            out.append(sc.linear("lin", theta, env_seeds=[0] * shards, gamma=GAMMA))
+    assert_same_batch(out[0], out[1])
+
     from pgpe_rl.envs import HumanoidReachEnv
 
     reach = functools.partial(HumanoidReachEnv, "reach-4dof")
@@ -149,7 +159,7 @@ def local_pool():
     sc = _toy_collector(4, 2, "local")
     yield sc
     sc.close()
-    assert not W.wait_for_no_descendants(before)
+    assert not (left := W.wait_for_no_descendants(before)), W.describe(left)
 
 
 def test_two_worker_processes_return_the_serial_bits(local_pool, reference):
@@ -207,4 +217,4 @@ def test_a_worker_killed_mid_collection_is_replaced_or_the_collection_fails_whol
             assert killed[0] not in sc.worker_pids()
     finally:
         sc.close()
-    assert not W.wait_for_no_descendants(before)
+    assert not (left := W.wait_for_no_descendants(before)), W.describe(left)

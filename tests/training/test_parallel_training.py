@@ -14,6 +14,8 @@ from pgpe_rl.checkpoint import latest_checkpoint
 from pgpe_rl.collectors import WorkerDiedError
 from pgpe_rl.train import _Run, train
 
+from tests.collectors._workers import descendants, describe, wait_for_no_descendants
+
 from ._util import compose_cfg
 
 # IW-PGPE-OB on mountain car: every iteration reuses all earlier records (the store matters)
@@ -56,8 +58,10 @@ def _kill_a_worker_before(iteration, monkeypatch, killed):
 
 def test_two_workers_give_the_rho_trajectory_of_one_even_when_a_worker_is_killed(mc_reference, tmp_path, monkeypatch):
     ref, ref_dir = mc_reference
+    before = descendants()
     res = train(compose_cfg(*MC, "collector.workers=2"), run_dir=str(tmp_path / "w2"))
     _assert_same_run(ref, res, ref_dir, tmp_path / "w2")
+    assert not (left := wait_for_no_descendants(before)), describe(left)  # the workers stop with the run
 
     killed: list[int] = []
     _kill_a_worker_before(2, monkeypatch, killed)
@@ -82,6 +86,15 @@ def test_without_retries_the_run_stops_with_whole_iterations_only_and_resumes_bi
     monkeypatch.undo()
     res = train(compose_cfg(*MC, f"resume={run_dir}"))
     _assert_same_run(ref, res, ref_dir, run_dir)
+
+
+def test_a_gymnasium_run_leaves_no_process_behind(tmp_path):
+    """torchrl's GymEnv keeps a vector env of one process per episode until closed; train() closes
+    its envs (it did not: 16 processes outlived every such run)."""
+    before = descendants()
+    train(compose_cfg("env=gym_pendulum", "env.horizon=5", "trials=2", "episodes=4", "iterations=1", "eval_episodes=2",
+                      "logger=none"), run_dir=str(tmp_path))
+    assert not (left := wait_for_no_descendants(before)), describe(left)
 
 
 def test_reinforce_on_a_stochastic_task_depends_on_the_shards_not_the_workers(tmp_path):
