@@ -11,17 +11,19 @@ machine's load hits every column alike:
 * ``update``: ``_Run.update`` (store, loss, gradient, step), which runs in the training process
   whatever K is;
 
-and prints the medians, the speed-up t(1)/t(K) of an iteration and of its collection, the
-one-off start of the workers, and whether every run drew the same returns (these tasks draw
-nothing inside a rollout, so any split gives the same bits). The method is PGPE-OB by default
-(``--algo``): without sample reuse the update costs the same every iteration.
+and prints the medians, the ratio t(1 worker)/t(K workers) of an iteration and of its collection
+(> 1: the workers are faster), the one-off start of the workers (spawning K processes that import
+torch), and whether every run drew the same returns (these tasks draw nothing inside a rollout,
+so any split gives the same bits). The method is PGPE-OB by default (``--algo``): without sample
+reuse the update costs the same every iteration.
 
-With K = 1 the run collects in-process, and it already uses the machine's cores where the
-engines do (torch's intra-op threads for N = 10⁴, MuJoCo's thread pool for the 64 simulations);
-with K workers each worker has one thread. On a machine shared with other jobs the ratios are
-the meaningful numbers.
+Each variant is timed with the training process at its own torch thread count and at 1 thread
+(``--threads``); a worker always has one. With 1 worker the run collects in-process and already
+uses the cores where the engines parallelise internally (torch's intra-op threads at N = 10⁴,
+MuJoCo's thread pool for the 64 simulations). On a machine shared with other jobs, torch's
+intra-op threads can be much slower than one thread, so compare rows of the same thread count.
 
-    python benchmarks/scale.py [--repeats 5] [--workers 1 2] [--tasks reach_9dof mountain_car]
+    python benchmarks/scale.py [--repeats 5] [--workers 1 2] [--threads 2 1] [--tasks reach_9dof mountain_car]
 """
 
 from __future__ import annotations
@@ -59,47 +61,49 @@ def _cfg(task: str, episodes: int, workers: int, algo: str):
         ])
 
 
-def bench(task: str, episodes: int, workers: list[int], repeats: int, algo: str) -> list[dict]:
+def bench(task: str, episodes: int, variants: list[tuple[int, int]], repeats: int, algo: str) -> list[dict]:
+    """Time each (workers, training-process threads) variant, interleaved iteration by iteration."""
     from pgpe_rl.train import _Run
 
     tmp = tempfile.mkdtemp(prefix="pgpe_scale_")
-    runs = {k: _Run(_cfg(task, episodes, k, algo), os.path.join(tmp, f"w{k}")) for k in workers}
-    times = {k: {"collect": [], "update": []} for k in workers}
+    threads0 = torch.get_num_threads()
+    runs = {v: _Run(_cfg(task, episodes, v[0], algo), os.path.join(tmp, f"w{v[0]}t{v[1]}")) for v in variants}
+    times = {v: {"collect": [], "update": []} for v in variants}
     startup, same = {}, True
     try:
         for it in range(repeats + 1):  # iteration 0: the workers start (timed apart), caches warm
             returns = {}
-            for k, run in runs.items():
+            for v, run in runs.items():
+                torch.set_num_threads(v[1])
                 t0 = time.perf_counter()
                 batch = run.collect(it)
                 t1 = time.perf_counter()
                 run.update(batch.records)
                 t2 = time.perf_counter()
-                returns[k] = batch.returns
+                returns[v] = batch.returns
                 if it == 0:
-                    startup[k] = t1 - t0
+                    startup[v] = t1 - t0
                 else:
-                    times[k]["collect"].append(t1 - t0)
-                    times[k]["update"].append(t2 - t1)
-            first = returns[workers[0]]
+                    times[v]["collect"].append(t1 - t0)
+                    times[v]["update"].append(t2 - t1)
+            first = returns[variants[0]]
             same = same and all(torch.equal(first, r) for r in returns.values())
     finally:
+        torch.set_num_threads(threads0)
         for run in runs.values():
             run.close()
         shutil.rmtree(tmp, ignore_errors=True)
-    base = workers[0]
     rows = []
-    for k in workers:
-        c, u = statistics.median(times[k]["collect"]), statistics.median(times[k]["update"])
-        it = statistics.median([a + b for a, b in zip(times[k]["collect"], times[k]["update"])])
-        rows.append({"task": task, "N": episodes, "K": k, "startup": startup[k], "collect": c, "update": u, "iteration": it})
-    it0 = rows[0]["iteration"]
-    c0 = rows[0]["collect"]
-    for r in rows:
-        r["speedup"] = it0 / r["iteration"]
-        r["collect_speedup"] = c0 / r["collect"]
-        r["same"] = same
-    assert rows[0]["K"] == base
+    for v in variants:
+        c, u = statistics.median(times[v]["collect"]), statistics.median(times[v]["update"])
+        it = statistics.median([a + b for a, b in zip(times[v]["collect"], times[v]["update"])])
+        rows.append({"task": task, "N": episodes, "K": v[0], "threads": v[1], "startup": startup[v], "collect": c,
+                     "update": u, "iteration": it, "same": same})
+    one = {r["threads"]: r for r in rows if r["K"] == 1}
+    for r in rows:  # against 1 worker with the same threads in the training process
+        base = one.get(r["threads"], rows[0])
+        r["speedup"] = base["iteration"] / r["iteration"]
+        r["collect_speedup"] = base["collect"] / r["collect"]
     return rows
 
 
@@ -109,17 +113,25 @@ def main() -> None:
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     p.add_argument("--algo", default="pgpe_ob")
+    p.add_argument("--threads", type=int, nargs="+", default=None,
+                   help="torch threads of the training process to time each K with (default: its own "
+                        "count and 1; each worker always has 1)")
     args = p.parse_args()
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-    print(f"{os.cpu_count()} CPUs, torch threads in the training process: {torch.get_num_threads()}; "
-          f"algo={args.algo}; medians of {args.repeats} iterations, interleaved")
-    header = f"{'task':<13} {'N':>6} {'workers':>7} {'start s':>8} {'collect s':>10} {'update s':>9} {'iter s':>8} {'iter t1/tK':>10} {'collect t1/tK':>13} {'same bits':>9}"
+    t0 = torch.get_num_threads()
+    threads = args.threads or sorted({t0, 1}, reverse=True)
+    variants = [(k, t) for k in args.workers for t in threads]
+    print(f"{os.cpu_count()} CPUs; torch threads of the training process: {t0} (each worker: 1); algo={args.algo}; "
+          f"medians of {args.repeats} iterations, interleaved; ratio = t(1 worker) / t(K workers), same threads")
+    header = (f"{'task':<13} {'N':>6} {'workers':>7} {'threads':>7} {'start s':>8} {'collect s':>10} {'update s':>9} "
+              f"{'iter s':>8} {'iter t1/tK':>10} {'collect t1/tK':>13} {'same bits':>9}")
     print(header)
     print("-" * len(header))
     for task in args.tasks:
-        for r in bench(task, TASKS[task], args.workers, args.repeats, args.algo):
-            print(f"{r['task']:<13} {r['N']:>6} {r['K']:>7} {r['startup']:>8.2f} {r['collect']:>10.3f} {r['update']:>9.3f} "
-                  f"{r['iteration']:>8.3f} {r['speedup']:>10.2f} {r['collect_speedup']:>13.2f} {'yes' if r['same'] else 'NO':>9}")
+        for r in bench(task, TASKS[task], variants, args.repeats, args.algo):
+            print(f"{r['task']:<13} {r['N']:>6} {r['K']:>7} {r['threads']:>7} {r['startup']:>8.2f} {r['collect']:>10.3f} "
+                  f"{r['update']:>9.3f} {r['iteration']:>8.3f} {r['speedup']:>10.2f} {r['collect_speedup']:>13.2f} "
+                  f"{'yes' if r['same'] else 'NO':>9}")
 
 
 if __name__ == "__main__":

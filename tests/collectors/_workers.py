@@ -11,11 +11,13 @@ import torch
 from pgpe_rl.envs import IdentityFeatures, MountainCarEnv, MountainCarKernels, ToyEnv
 
 __all__ = [
+    "blocking_task_env",
     "blocking_toy",
     "descendants",
     "describe",
     "identity",
     "kernels",
+    "kill_first_blocked",
     "mountain_car",
     "theta_for",
     "toy",
@@ -137,3 +139,21 @@ def describe(pids: set[int]) -> list[str]:
 
 def theta_for(m: int, n: int, d: int, seed: int = 0) -> torch.Tensor:
     return torch.randn(m, n, d, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def blocking_task_env(cfg_env, num_envs: int) -> BlockingToy:
+    """``pgpe_rl.train.build_env``'s signature: the toy task of ``cfg_env``, blocking (as
+    :class:`BlockingToy`) while ``$PGPE_RL_TEST_FLAG_DIR/arm`` exists. Workers spawned after the
+    variable is set see it."""
+    assert cfg_env.name == "toy", cfg_env.name
+    return BlockingToy(os.environ["PGPE_RL_TEST_FLAG_DIR"], num_envs)
+
+
+def kill_first_blocked(flag_dir: str, killed: list[int]) -> None:
+    """SIGKILL the first worker that entered a blocked rollout, then release the others."""
+    import signal
+
+    pid = wait_for_pid_file(flag_dir)
+    os.kill(pid, signal.SIGKILL)
+    killed.append(pid)
+    os.unlink(os.path.join(flag_dir, "arm"))

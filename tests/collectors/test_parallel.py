@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import os
-import signal
 import threading
 
 import pytest
@@ -178,13 +177,6 @@ def test_an_exception_in_a_worker_is_raised_here_and_the_worker_lives_on(local_p
     assert_same_batch(_linear(local_pool), reference[0])
 
 
-def _kill_first_blocked_worker(flag_dir, killed: list):
-    pid = W.wait_for_pid_file(flag_dir)
-    os.kill(pid, signal.SIGKILL)
-    killed.append(pid)
-    os.unlink(os.path.join(flag_dir, "arm"))  # release the other worker
-
-
 @pytest.mark.parametrize("retries", [1, 0])
 def test_a_worker_killed_mid_collection_is_replaced_or_the_collection_fails_whole(tmp_path, reference, retries, caplog):
     before = W.descendants()
@@ -194,7 +186,7 @@ def test_a_worker_killed_mid_collection_is_replaced_or_the_collection_fails_whol
         pids = sc.worker_pids()
         (tmp_path / "arm").touch()
         killed: list[int] = []
-        killer = threading.Thread(target=_kill_first_blocked_worker, args=(str(tmp_path), killed))
+        killer = threading.Thread(target=W.kill_first_blocked, args=(str(tmp_path), killed))
         killer.start()
         try:
             if retries:

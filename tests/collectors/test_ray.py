@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 import os
-import signal
 import threading
 
 import pytest
@@ -38,13 +37,6 @@ def test_ray_actors_return_the_serial_bits(local_ray, reference):
     assert ray.is_initialized()  # a Ray instance the collector did not start stays up
 
 
-def _kill_first_blocked_actor(flag_dir, killed):
-    pid = W.wait_for_pid_file(flag_dir)
-    os.kill(pid, signal.SIGKILL)
-    killed.append(pid)
-    os.unlink(os.path.join(flag_dir, "arm"))
-
-
 @pytest.mark.parametrize("retries", [1, 0])
 def test_an_actor_killed_mid_collection_is_replaced_or_the_collection_fails_whole(local_ray, reference, tmp_path, retries):
     make_env = functools.partial(W.blocking_toy, str(tmp_path))
@@ -52,7 +44,7 @@ def test_an_actor_killed_mid_collection_is_replaced_or_the_collection_fails_whol
         pids = sc.worker_pids()
         (tmp_path / "arm").touch()
         killed: list[int] = []
-        killer = threading.Thread(target=_kill_first_blocked_actor, args=(str(tmp_path), killed))
+        killer = threading.Thread(target=W.kill_first_blocked, args=(str(tmp_path), killed))
         killer.start()
         try:
             if retries:

@@ -1,11 +1,11 @@
 """Training with parallel collection: the same seed gives the same ρ trajectory (every logged
-scalar, bit for bit) whatever ``collector.workers``; a worker killed during a run is replaced, or
-the run stops with only whole iterations in its store and resumes to the same bits."""
+scalar, bit for bit) whatever ``collector.workers``; a worker killed in the middle of a
+collection is replaced, or the run stops with only whole iterations in its store and resumes to
+the same bits."""
 
 from __future__ import annotations
 
-import os
-import signal
+import threading
 
 import pytest
 import torch
@@ -13,13 +13,15 @@ import torch
 from pgpe_rl.checkpoint import latest_checkpoint
 from pgpe_rl.collectors import WorkerDiedError
 from pgpe_rl.train import _Run, train
-
+from tests.collectors import _workers as W
 from tests.collectors._workers import descendants, describe, wait_for_no_descendants
 
 from ._util import compose_cfg
 
 # IW-PGPE-OB on mountain car: every iteration reuses all earlier records (the store matters)
 MC = ["trials=2", "episodes=6", "iterations=4", "eval_episodes=4", "logger=none"]
+# The toy draws noise inside its rollouts: two shards, whatever the number of workers.
+TOY = ["env=toy", "trials=2", "episodes=6", "iterations=4", "eval_episodes=4", "logger=none", "collector.shards=2"]
 
 
 def _history(run_dir):
@@ -41,42 +43,62 @@ def mc_reference(tmp_path_factory):
     return train(compose_cfg(*MC), run_dir=str(d)), d
 
 
-def _kill_a_worker_before(iteration, monkeypatch, killed):
-    """SIGKILL worker 1 just before the training collection of ``iteration`` (after the
-    evaluation of the iteration before): the collection finds it dead."""
-    original = _Run.collect
-
-    def collect(self, it):
-        if it == iteration and not killed:
-            pid = self.sharded.worker_pids()[1]
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
-        return original(self, it)
-
-    monkeypatch.setattr(_Run, "collect", collect)
+@pytest.fixture(scope="module")
+def toy_reference(tmp_path_factory):
+    """collector.workers=1 with two shards: both collected in this process, one after the other."""
+    d = tmp_path_factory.mktemp("toy_reference")
+    return train(compose_cfg(*TOY), run_dir=str(d)), d
 
 
-def test_two_workers_give_the_rho_trajectory_of_one_even_when_a_worker_is_killed(mc_reference, tmp_path, monkeypatch):
+def test_two_workers_give_the_rho_trajectory_of_one(mc_reference, tmp_path):
+    """The mountain car draws nothing inside a rollout: the default shards (one per worker) do."""
     ref, ref_dir = mc_reference
     before = descendants()
     res = train(compose_cfg(*MC, "collector.workers=2"), run_dir=str(tmp_path / "w2"))
     _assert_same_run(ref, res, ref_dir, tmp_path / "w2")
     assert not (left := wait_for_no_descendants(before)), describe(left)  # the workers stop with the run
 
+
+def _kill_mid_collection(iteration, monkeypatch, flag_dir, killed):
+    """The workers' envs block in the training collection of ``iteration``; a thread SIGKILLs
+    the first worker that blocked, then releases the other."""
+    import pgpe_rl.train as training
+
+    monkeypatch.setenv("PGPE_RL_TEST_FLAG_DIR", str(flag_dir))
+    monkeypatch.setattr(training, "build_env", W.blocking_task_env)  # what the workers build
+    original = _Run.collect
+
+    def collect(self, it):
+        if it != iteration or killed:
+            return original(self, it)
+        (flag_dir / "arm").touch()
+        killer = threading.Thread(target=W.kill_first_blocked, args=(str(flag_dir), killed))
+        killer.start()
+        try:
+            return original(self, it)
+        finally:
+            killer.join()
+
+    monkeypatch.setattr(_Run, "collect", collect)
+
+
+def test_a_worker_killed_mid_collection_is_replaced_and_the_run_keeps_its_bits(toy_reference, tmp_path, monkeypatch):
+    ref, ref_dir = toy_reference
     killed: list[int] = []
-    _kill_a_worker_before(2, monkeypatch, killed)
-    res = train(compose_cfg(*MC, "collector.workers=2", "collector.retries=1"), run_dir=str(tmp_path / "killed"))
+    _kill_mid_collection(2, monkeypatch, tmp_path, killed)
+    res = train(compose_cfg(*TOY, "collector.workers=2", "collector.retries=1"), run_dir=str(tmp_path / "run"))
     assert killed
-    _assert_same_run(ref, res, ref_dir, tmp_path / "killed")
+    _assert_same_run(ref, res, ref_dir, tmp_path / "run")
 
 
-def test_without_retries_the_run_stops_with_whole_iterations_only_and_resumes_bit_identical(mc_reference, tmp_path, monkeypatch):
-    ref, ref_dir = mc_reference
+def test_without_retries_the_run_stops_with_whole_iterations_only_and_resumes_bit_identical(toy_reference, tmp_path, monkeypatch):
+    ref, ref_dir = toy_reference
     run_dir = tmp_path / "run"
     killed: list[int] = []
-    _kill_a_worker_before(2, monkeypatch, killed)
+    _kill_mid_collection(2, monkeypatch, tmp_path, killed)
     with pytest.raises(WorkerDiedError, match=r"killed by SIGKILL.* while collecting 'train' of iteration 2; gave up after 0 retries"):
-        train(compose_cfg(*MC, "collector.workers=2", "collector.retries=0"), run_dir=str(run_dir))
+        train(compose_cfg(*TOY, "collector.workers=2", "collector.retries=0"), run_dir=str(run_dir))
+    assert killed
     ckpt = latest_checkpoint(str(run_dir))
     assert ckpt["iteration"] == 2
     store = ckpt["store"]
@@ -84,7 +106,7 @@ def test_without_retries_the_run_stops_with_whole_iterations_only_and_resumes_bi
     assert [it for it, _ in store["groups"]] == [0, 1]
     assert sorted(store["data"]["iteration"].flatten().tolist()) == [0] * 12 + [1] * 12
     monkeypatch.undo()
-    res = train(compose_cfg(*MC, f"resume={run_dir}"))
+    res = train(compose_cfg(*TOY, f"resume={run_dir}"))
     _assert_same_run(ref, res, ref_dir, run_dir)
 
 
