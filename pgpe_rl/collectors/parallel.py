@@ -44,6 +44,7 @@ import base64
 import functools
 import logging
 import math
+import multiprocessing
 import os
 import pickle
 import signal
@@ -364,15 +365,26 @@ class _Processes:
 
         self.workers = workers
         self.kind_names = sorted(workers[0].kinds)
-        self.env = ParallelEnv(
-            len(workers),
-            [functools.partial(ShardEnv, w) for w in workers],
-            metadata_from_workers=True,  # the workers build their envs; the master builds none
-            use_buffers=False,  # whole TensorDicts through the pipes (module docstring)
-            num_threads=torch.get_num_threads(),  # leave this process' threads as they are
-            num_sub_threads=1,
-            mp_start_method="spawn",
-        )
+        # A spawned child first sets the parent's *global* start method. Inside a joblib/loky
+        # worker (hydra/launcher=joblib) that is "loky", unknown to a fresh interpreter, and the
+        # children die before they start: spawn them with the global method set to "spawn".
+        method = multiprocessing.get_start_method(allow_none=True)
+        foreign = method not in (None, "spawn", "fork", "forkserver")
+        if foreign:
+            multiprocessing.set_start_method("spawn", force=True)
+        try:
+            self.env = ParallelEnv(
+                len(workers),
+                [functools.partial(ShardEnv, w) for w in workers],
+                metadata_from_workers=True,  # the workers build their envs (started here, eagerly)
+                use_buffers=False,  # whole TensorDicts through the pipes (module docstring)
+                num_threads=torch.get_num_threads(),  # leave this process' threads as they are
+                num_sub_threads=1,
+                mp_start_method="spawn",
+            )
+        finally:
+            if foreign:
+                multiprocessing.set_start_method(method, force=True)
         self.env.reset()
 
     def _dead(self) -> list[str]:

@@ -20,29 +20,35 @@ RUN = ["env=toy", "trials=2", "episodes=4", "iterations=3", "eval_episodes=3", "
 
 
 def _need(module: str, what: str):
-    if importlib.util.find_spec(module) is None:
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # not even the namespace package hydra_plugins
+        found = False
+    if not found:
         pytest.skip(f"{what} is not installed (the optional extra: pip install 'pgpe_rl[launchers]')")
 
 
-def _same_as_in_process(sweep, seeds, tmp_path):
+def _same_as_in_process(sweep, seeds, tmp_path, *extra):
     for s in seeds:
         run = sweep / f"seed{s}"
         ckpt = latest_checkpoint(str(run))
         assert ckpt is not None and ckpt["iteration"] == 3, sorted(os.listdir(sweep))
         ref_dir = tmp_path / f"ref{s}"
-        train(compose_cfg(*RUN, f"seed={s}"), run_dir=str(ref_dir))
+        train(compose_cfg(*RUN, *extra, f"seed={s}"), run_dir=str(ref_dir))
         assert ckpt["history"] == latest_checkpoint(str(ref_dir))["history"], s  # every scalar, bit for bit
 
 
 def test_joblib_launcher_runs_seeds_in_parallel_with_the_bits_of_sequential_runs(tmp_path):
+    """Each job also collects with two worker processes, spawned from inside joblib's (loky)
+    worker; the references collect the same two shards in this process."""
     _need("hydra_plugins.hydra_joblib_launcher", "hydra-joblib-launcher")
     sweep = tmp_path / "sweep"
-    p = cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1", *RUN, f"hydra.sweep.dir={sweep}"],
-            cwd=str(tmp_path))
+    p = cli(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1", *RUN, "collector.workers=2",
+             f"hydra.sweep.dir={sweep}"], cwd=str(tmp_path))
     out, _ = p.communicate(timeout=600)
     assert p.returncode == 0, out[-3000:]
     assert "Joblib.Parallel(n_jobs=2" in out, out[-3000:]
-    _same_as_in_process(sweep, (0, 1), tmp_path)
+    _same_as_in_process(sweep, (0, 1), tmp_path, "collector.shards=2")
 
 
 def test_slurm_launcher_config_through_submitit_local_executor(tmp_path):
