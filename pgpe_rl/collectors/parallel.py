@@ -24,10 +24,11 @@ Backends (the engines, not ours):
 * ``"local"``: TorchRL's :class:`~torchrl.envs.ParallelEnv`, one process per worker. Each
   worker's :class:`ShardEnv` is an ``EnvBase`` whose one ``step`` is one collection of its
   shards, so an iteration costs one round trip per worker instead of one per time step, and
-  the workers run the fused tensor loop of our tasks (``pgpe_rl.envs.BatchedTaskEnv``). Specs
-  are fixed per env while our episode dimension varies between workers and kinds, so
-  ParallelEnv runs with ``use_buffers=False``: whole TensorDicts through its pipes. (Its
-  shared-buffer mode would also spin-poll a core of the master for the whole rollout.);
+  the workers run the fused tensor loop of our tasks (``pgpe_rl.envs.BatchedTaskEnv``).
+  ParallelEnv's shared buffers need shapes fixed by the specs, and the episode dimension varies
+  between workers and kinds, so it runs with ``use_buffers=False``: whole TensorDicts through
+  its pipes, tensors in shared memory. (The buffered mode would also have the master spin-poll
+  a core for the whole rollout.);
 * ``"ray"``: one Ray actor per worker (``pip install 'pgpe_rl[ray]'``), on a local instance or
   a cluster (``ray.init(address=...)``).
 
@@ -389,14 +390,14 @@ class _Processes:
 
     def _dead(self) -> list[str]:
         dead = []
-        for i, proc in enumerate(getattr(self.env, "_workers", None) or []):
+        for i, proc in enumerate(getattr(self.env, "_workers", None) or []):  # ParallelEnv's processes
             try:
-                alive = proc.is_alive()
+                if proc.is_alive():
+                    continue
+                code = proc.exitcode
             except ValueError:  # the process object was closed by ParallelEnv's shutdown
-                alive = False
-            if not alive:
-                code = getattr(proc, "_popen", None) and proc._popen.returncode
-                dead.append(f"worker {i} (pid {proc.pid}, {_exit_reason(code)})")
+                code = None
+            dead.append(f"worker {i} (pid {proc.pid}, {_exit_reason(code)})")
         return dead
 
     def run(self, kind: str, inputs: list[TensorDict], seeds: list[torch.Tensor]) -> list[TensorDict]:
@@ -418,7 +419,7 @@ class _Processes:
                 raise _WorkerLost(f"{', '.join(dead)} died ({type(err).__name__}: {err})") from err
             raise
         results = []
-        for w, (worker, reply) in enumerate(zip(self.workers, out.get("next").unbind(0))):
+        for worker, reply in zip(self.workers, out.get("next").unbind(0)):
             error = reply.get_non_tensor("error")
             if error:
                 _raise_from_worker(error, reply.get_non_tensor("exception"), worker.describe(kind))
@@ -452,8 +453,8 @@ class _Processes:
 class _RayShard:
     """The body of a Ray actor: a :class:`ShardWorker`."""
 
-    def __init__(self, worker: ShardWorker) -> None:
-        torch.set_num_threads(1)  # as ParallelEnv's workers: one actor per CPU
+    def __init__(self, worker: ShardWorker, threads: int) -> None:
+        torch.set_num_threads(threads)  # the CPUs the actor reserved (1 by default, as a process worker)
         self.worker = worker
 
     def run(self, kind: str, inputs: TensorDict, seeds: torch.Tensor) -> TensorDict:
@@ -477,7 +478,7 @@ class _RayActors:
             ray.init(address=address, logging_level=logging.WARNING, **extra)
             self.owns_ray = True
         actor = ray.remote(num_cpus=cpus_per_worker, max_restarts=0)(_RayShard)
-        self.actors = [actor.remote(w) for w in workers]
+        self.actors = [actor.remote(w, max(1, int(cpus_per_worker))) for w in workers]
 
     def run(self, kind: str, inputs: list[TensorDict], seeds: list[torch.Tensor]) -> list[TensorDict]:
         import ray
