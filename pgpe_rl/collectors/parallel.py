@@ -26,8 +26,8 @@ Backends (the engines, not ours):
   shards, so an iteration costs one round trip per worker instead of one per time step, and
   the workers run the fused tensor loop of our tasks (``pgpe_rl.envs.BatchedTaskEnv``).
   ParallelEnv's shared buffers need shapes fixed by the specs, and the episode dimension varies
-  between workers and kinds, so it runs with ``use_buffers=False``: whole TensorDicts through
-  its pipes, tensors in shared memory. (The buffered mode would also have the master spin-poll
+  between workers and kinds, so it runs with ``use_buffers=False``: whole (consolidated)
+  TensorDicts through its pipes. (The buffered mode would also have the master spin-poll
   a core for the whole rollout.);
 * ``"ray"``: one Ray actor per worker (``pip install 'pgpe_rl[ray]'``), on a local instance or
   a cluster (``ray.init(address=...)``).
