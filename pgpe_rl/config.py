@@ -30,7 +30,7 @@ __all__ = [
 FAMILIES = ("pgpe", "reinforce")
 BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
 WEIGHTINGS = ("none", "naive", "importance")
-OPTIMIZERS = ("normalized", "sgd", "adam", "clipup")
+OPTIMIZERS = ("normalized", "sgd", "adam", "clipup", "trust_region")
 SHAPINGS = ("none", "centered_rank")
 ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9dof", "gym")
 FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
@@ -58,7 +58,9 @@ class AlgoConfig:
     # Sehnke et al.'s PGPE implementation.
     xi: float = 0.1
     window: Optional[int] = None  # iterations of records reused (K); None keeps all
-    optimizer: str = "normalized"  # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam | clipup
+    # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam | clipup | trust_region (the same step,
+    # measured in the Fisher metric of p(θ|ρ): KL ≈ lr²/2 per step; PGPE only, natural=false)
+    optimizer: str = "normalized"
     lr: Optional[float] = None  # None: the task's env.default_lr (the thesis' c per task)
     # Beyond the thesis (off by default), from modern ES practice:
     momentum: float = 0.9  # ClipUp's momentum
@@ -68,6 +70,14 @@ class AlgoConfig:
     lr_decay: float = 1.0  # step size × lr_decay after every iteration
     shaping: str = "none"  # none | centered_rank (fitness shaping of the returns)
     natural: bool = False  # natural gradient of p(θ|ρ): (τ², τ²/2) per coordinate
+    # Beyond the thesis, what importance weighting allows (off by default): K steps per iteration
+    # on the same window, each re-weighted at the current ρ; a trial stops when its ESS < min_ess·n.
+    updates_per_iteration: int = 1
+    min_ess: Optional[float] = None
+    # Beyond the thesis (off by default): where every return used is equal (a plateau, zero
+    # gradient), τ ← min(explore_growth·τ, explore_tau_max) after the update.
+    explore_growth: Optional[float] = None
+    explore_tau_max: float = 8.0
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
@@ -187,6 +197,17 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail(f"algo.{key}", a[key], "must be > 0 or null")
     if not 0 < a.lr_decay <= 1:
         _fail("algo.lr_decay", a.lr_decay, "must be in (0, 1]")
+    if a.updates_per_iteration < 1:
+        _fail("algo.updates_per_iteration", a.updates_per_iteration, "must be ≥ 1")
+    if a.updates_per_iteration > 1 and a.weighting != "importance":
+        _fail("algo.updates_per_iteration", a.updates_per_iteration,
+              f"steps beyond the first reuse the records at a new ρ: they need algo.weighting=importance, not {a.weighting}")
+    if a.explore_growth is not None and not a.explore_growth > 1:
+        _fail("algo.explore_growth", a.explore_growth, "must be > 1 or null")
+    if not a.explore_tau_max > 0:
+        _fail("algo.explore_tau_max", a.explore_tau_max, "must be > 0")
+    if a.min_ess is not None and not 0 < a.min_ess <= 1:
+        _fail("algo.min_ess", a.min_ess, "must be in (0, 1] (a fraction of the records) or null")
     if not 0 < a.xi <= 1:
         _fail("algo.xi", a.xi, "must be in (0, 1]")
     if a.truncation is not None and not a.truncation > 0:
@@ -206,9 +227,13 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail("algo.baseline", a.baseline, "REINFORCE supports none | moving | optimal")
         if p.kind != "linear":
             _fail("policy.kind", p.kind, "REINFORCE uses the linear Gaussian policy")
+        if a.optimizer == "trust_region":
+            _fail("algo.optimizer", a.optimizer, "the Fisher metric is that of p(θ|ρ): a PGPE option (algo.family=pgpe)")
         if a.shaping != "none" or a.natural:
             _fail("algo.shaping" if a.shaping != "none" else "algo.natural", a.shaping if a.shaping != "none" else a.natural,
                   "fitness shaping and the natural gradient are options of the PGPE family")
+    if a.optimizer == "trust_region" and a.natural:
+        _fail("algo.natural", a.natural, "optimizer=trust_region applies the inverse Fisher itself; set algo.natural=false")
     if c.episodes < 1:
         _fail("episodes", c.episodes, "must be ≥ 1")
     if a.symmetric and c.episodes % 2:

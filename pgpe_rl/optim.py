@@ -12,9 +12,9 @@ from collections.abc import Iterable
 
 import torch
 
-from pgpe_rl.estimators.updates import normalized_step_size
+from pgpe_rl.estimators.updates import fisher_normalized_step, normalized_step_size
 
-__all__ = ["NormalizedGradientAscent", "ClipUp"]
+__all__ = ["NormalizedGradientAscent", "ClipUp", "FisherNormalizedAscent"]
 
 
 def _trial_norms(params: list[torch.Tensor], k: int) -> tuple[torch.Size, torch.Tensor]:
@@ -125,4 +125,49 @@ class ClipUp(torch.optim.Optimizer):
                 v = v * _per_trial(ratio, batch, p)
                 self.state[p]["velocity"] = v
                 p.add_(v)
+        return loss
+
+
+class FisherNormalizedAscent(torch.optim.Optimizer):
+    """ρ ← ρ + c · F⁻¹g/√(gᵀF⁻¹g) per trial: the thesis' normalised step in the Fisher metric of
+    p(θ|ρ) (:func:`pgpe_rl.estimators.fisher_normalized_step`; not in the thesis).
+
+    Every step moves p(θ|ρ) by the same KL divergence ≈ c²/2, so the step in θ-units scales
+    with τ. Give it the plain gradient (``PGPELoss(natural=False)``): it applies F⁻¹ itself.
+
+    Args:
+        eta: the hyper-policy's η parameter; tau: its τ parameter (read for the metric, and
+            stepped too unless ``step_tau=False``, e.g. when τ has its own optimizer).
+        lr: c. trial_dims: leading dims indexing independent trials (each its own norm).
+    """
+
+    def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int = 0, step_tau: bool = True):
+        if not lr > 0:
+            raise ValueError(f"lr (the step length c in the Fisher metric) must be > 0; got {lr!r}")
+        if eta.shape != tau.shape:
+            raise ValueError(f"eta and tau must have the same shape; got {tuple(eta.shape)} and {tuple(tau.shape)}")
+        if trial_dims != eta.ndim - 1:
+            raise ValueError(f"trial_dims must be eta.ndim - 1 = {eta.ndim - 1} (one norm per trial); got {trial_dims!r}")
+        self._tau = tau
+        self.step_tau = bool(step_tau)
+        super().__init__([eta, tau] if step_tau else [eta], {"lr": lr})
+
+    @torch.no_grad()
+    def step(self, closure=None):  # noqa: D102 - torch.optim contract
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            eta = group["params"][0]
+            if eta.grad is None:
+                continue
+            tau = self._tau
+            g_tau = None
+            if self.step_tau:
+                g_tau = torch.zeros_like(tau) if tau.grad is None else -tau.grad
+            d_eta, d_tau = fisher_normalized_step(tau.detach(), -eta.grad, g_tau, group["lr"])
+            eta.add_(d_eta)
+            if d_tau is not None:
+                tau.add_(d_tau)
         return loss

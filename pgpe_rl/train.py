@@ -148,7 +148,7 @@ class _Run:
         # One optimizer over (location, scale), as the thesis steps ρ jointly; with algo.tau_lr the
         # scale gets its own plain ascent step (as evotorch's PGPE does for its stdev).
         main, scale = (tensors, None) if a.tau_lr is None else (tensors[:1], tensors[1:])
-        self.opts = [self._optimizer(a, main, lr)]
+        self.opts = [self._optimizer(a, main, lr, tensors)]
         if scale is not None:
             self.opts.append(torch.optim.SGD(scale, lr=a.tau_lr))
         self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(o, gamma=a.lr_decay) for o in self.opts] if a.lr_decay < 1 else []
@@ -157,9 +157,11 @@ class _Run:
         self.eval_mean: list[torch.Tensor] = []
 
     @staticmethod
-    def _optimizer(a: DictConfig, tensors: list, lr: float) -> torch.optim.Optimizer:
-        from pgpe_rl.optim import ClipUp, NormalizedGradientAscent
+    def _optimizer(a: DictConfig, tensors: list, lr: float, both: list) -> torch.optim.Optimizer:
+        from pgpe_rl.optim import ClipUp, FisherNormalizedAscent, NormalizedGradientAscent
 
+        if a.optimizer == "trust_region":  # PGPE only (validate): both = [eta, tau]
+            return FisherNormalizedAscent(both[0], both[1], lr=lr, trial_dims=1, step_tau=len(tensors) == 2)
         if a.optimizer == "normalized":
             return NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
         if a.optimizer == "clipup":
@@ -189,8 +191,45 @@ class _Run:
         )
 
     def update(self, records) -> dict[str, torch.Tensor]:
+        """Store the new records and step ρ on the window; with ``algo.updates_per_iteration`` = K
+        > 1, K steps on the same window (importance weighting only), each with the weights of the
+        current ρ. Returns the loss diagnostics of the first step and the τ clamps of all."""
         self.store.add(records)
         window = self.store.read()
+        a = self.cfg.algo
+        # algo.tau_max_change bounds τ's relative change over the whole iteration, however many
+        # steps it takes (with one step: per update, as evotorch's stdev_max_change)
+        start = self.params.tau.detach().clone() if self.family == "pgpe" else None
+        out = self._loss(window)
+        clamped = self._step(start)
+        # Beyond the thesis (algo.updates_per_iteration, off by default): importance weights make
+        # the estimate consistent at any ρ, not only at the ρ′ that drew the records, so the same
+        # window supports further steps, each re-weighted at the ρ it starts from (as PPO's epochs
+        # do for a policy). A trial stops once its ESS falls below algo.min_ess · n (the window
+        # no longer carries information about the new ρ).
+        for _ in range(1, a.updates_per_iteration):
+            inner = self._loss(window)
+            active = torch.ones(self.m, dtype=torch.bool)
+            if a.min_ess is not None:
+                active = inner["ess"].reshape(self.m) >= a.min_ess * float(inner["n_records"])
+            if not bool(active.any()):
+                break
+            clamped = clamped + self._step(start, None if bool(active.all()) else active)
+        if a.explore_growth is not None and self.family == "pgpe":
+            # Beyond the thesis (algo.explore_growth, off by default): on a plateau of equal
+            # returns the gradient is exactly zero; widen p(θ|ρ) instead of resampling it as is.
+            from pgpe_rl.estimators import plateau_tau_growth
+
+            used = records if a.weighting == "none" else window
+            with torch.no_grad():
+                tau, _ = plateau_tau_growth(self.params.tau.detach(), used["return"].reshape(self.m, -1), a.explore_growth,
+                                            a.explore_tau_max)
+                self.params.tau.copy_(tau)
+        for sched in self.schedulers:
+            sched.step()
+        return {**{k: v for k, v in out.items()}, "clamped": clamped}
+
+    def _loss(self, window):
         for opt in self.opts:
             opt.zero_grad(set_to_none=True)
         out = self.loss(window)
@@ -199,18 +238,38 @@ class _Run:
         grads = [p.grad for o in self.opts for g in o.param_groups for p in g["params"]]
         if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
             raise FloatingPointError("the gradient of the loss is not finite; rho was not updated")
+        return out
+
+    def _step(self, start: torch.Tensor | None, active: torch.Tensor | None = None) -> torch.Tensor:
+        """One step of every optimizer, the bound on τ's change from ``start`` (the τ the iteration
+        began with) and the τ (σ) floor; where ``active`` [M] is False the
+        trial's parameters and per-trial optimizer state are restored (Adam's shared step count
+        advances for all). Returns the clamps per trial."""
+        if active is not None:
+            params = [(p, p.detach().clone()) for p in self.params.parameters()]
+            # optimizer state by (dict, key): optimizers may replace a state tensor, not write it
+            state = [(st, key, v.clone()) for opt in self.opts for st in opt.state.values() for key, v in st.items()
+                     if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == self.m]
         if self.family == "pgpe":
-            before = self.params.tau.detach().clone()
             for opt in self.opts:
                 opt.step()
-            clamped = self.params.clamp_tau_(before, self.cfg.algo.tau_max_change)
+            clamped = self.params.clamp_tau_(start, self.cfg.algo.tau_max_change)
         else:
             for opt in self.opts:
                 opt.step()
             clamped = self.params.clamp_sigma_()
-        for sched in self.schedulers:
-            sched.step()
-        return {**{k: v for k, v in out.items()}, "clamped": clamped}
+        if active is not None:
+
+            def keep(t: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+                return torch.where(active.reshape(self.m, *([1] * (t.ndim - 1))), t, old)
+
+            with torch.no_grad():
+                for p, old in params:
+                    p.copy_(keep(p, old))
+                for st, key, old in state:
+                    st[key] = keep(st[key], old)
+            clamped = torch.where(active, clamped, torch.zeros_like(clamped))
+        return clamped
 
     @torch.no_grad()
     def evaluate(self, it: int) -> tuple[torch.Tensor, torch.Tensor]:

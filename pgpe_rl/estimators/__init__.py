@@ -67,7 +67,9 @@ from pgpe_rl.estimators.updates import (
     adaptive_step,
     bound_relative_change,
     clamp_tau,
+    fisher_normalized_step,
     normalized_step_size,
+    plateau_tau_growth,
 )
 
 __all__ = [
@@ -75,6 +77,8 @@ __all__ = [
     "PolicyGradient",
     "RhoGradient",
     "adaptive_step",
+    "fisher_normalized_step",
+    "plateau_tau_growth",
     "advantage_coefficients",
     "bound_relative_change",
     "centered_ranks",

@@ -8,6 +8,11 @@ Neither is in the thesis; both are options of :class:`pgpe_rl.objectives.PGPELos
   estimates: the gradient of E[u(R)] for a rank utility u that depends on the whole batch, not
   ∇J. The optimal baseline of Thm 3.4/4.2 then minimises the variance of *that* estimator
   (the ranks have mean zero, so the baseline is small; with importance weights it is not zero).
+  Equal returns share their mean rank, so a plateau of equal returns (mountain car before any
+  episode reaches the goal) gives zero utilities and an exactly zero gradient. evotorch ranks
+  equal fitnesses by their position instead, which there gives a gradient of pure noise that
+  ClipUp follows at full speed: the same recipe with ties ranked by position fell from a median
+  of 175 to more than 1000 episodes on mountain car (``docs/winning.md``).
 * **Natural gradient** of the Gaussian hyper-policy: its Fisher information is diagonal,
   F = diag(1/τ², 2/τ²) for (η, τ), so F⁻¹∇ρJ multiplies the η block by τ² and the τ block by
   τ²/2. The thesis' ∇η ∝ 1/τ² takes huge steps along coordinates with small τ; the natural

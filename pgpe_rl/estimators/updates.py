@@ -9,7 +9,15 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["DEFAULT_TAU_FLOOR", "normalized_step_size", "clamp_tau", "bound_relative_change", "adaptive_step"]
+__all__ = [
+    "DEFAULT_TAU_FLOOR",
+    "normalized_step_size",
+    "clamp_tau",
+    "bound_relative_change",
+    "adaptive_step",
+    "fisher_normalized_step",
+    "plateau_tau_growth",
+]
 
 DEFAULT_TAU_FLOOR = 0.05
 
@@ -73,3 +81,71 @@ def adaptive_step(
     tau = torch.where(moving, tau + eps * grad_tau, tau)
     tau, clamped = clamp_tau(tau, tau_floor)
     return eta, tau, clamped
+
+
+def fisher_normalized_step(
+    tau: torch.Tensor,
+    grad_eta: torch.Tensor,
+    grad_tau: torch.Tensor | None,
+    c: float,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The thesis' step ε = c/‖∇ρĴ‖ measured in the Fisher metric of p(θ|ρ) (not in the thesis).
+
+    Δρ = c · F⁻¹g / √(gᵀF⁻¹g), with F⁻¹ = diag(τ², τ²/2) the inverse Fisher information of the
+    diagonal Gaussian for (η, τ) (:func:`pgpe_rl.estimators.natural_gradient_scale`): the natural
+    gradient, scaled so that every step has length c in the Fisher metric, i.e.
+    KL(p(θ|ρ) ‖ p(θ|ρ + Δρ)) = c²/2 + O(c³) (a trust region of fixed size; the thesis' rule
+    fixes the Euclidean length of Δρ instead). Measured in units of τ, the step no longer depends
+    on the scale of θ: it grows while τ is large (exploration, far from the optimum) and shrinks
+    with τ (near it), where the thesis' unit step keeps jittering around good solutions. This is
+    MushroomRL's ``AdaptiveOptimizer`` with the Fisher metric, per trial.
+
+    Args:
+        tau: ``[*B, d]``.
+        grad_eta, grad_tau: the plain gradient ∇ρĴ, ``[*B, d]`` each; ``grad_tau=None`` steps η
+            alone (τ stepped elsewhere): Δη = c · τ²g_η / ‖τ g_η‖.
+        c: the step length in the Fisher metric.
+
+    Returns:
+        ``(Δη, Δτ)`` (``Δτ`` is ``None`` when ``grad_tau`` is); zero where g = 0.
+    """
+    if not c > 0:
+        raise ValueError(f"step constant c must be > 0; got {c!r}")
+    t2 = tau.square()
+    sq = (t2 * grad_eta.square()).sum(-1)
+    if grad_tau is not None:
+        sq = sq + (0.5 * t2 * grad_tau.square()).sum(-1)
+    norm = sq.sqrt()
+    if not bool(torch.isfinite(norm).all()):
+        raise ValueError("the gradient is not finite; refusing to update rho")
+    eps = normalized_step_size(norm, c)[..., None]
+    d_eta = eps * t2 * grad_eta
+    d_tau = None if grad_tau is None else eps * 0.5 * t2 * grad_tau
+    return d_eta, d_tau
+
+
+def plateau_tau_growth(
+    tau: torch.Tensor, returns: torch.Tensor, growth: float, tau_max: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Widen the search where the returns carry no information (not in the thesis).
+
+    Where every return a trial's estimator uses is equal (a plateau: e.g. mountain car before
+    any episode has reached the goal, where every return is the floor −17.43), every gradient
+    estimate is exactly zero and PGPE would sample the same p(θ|ρ) forever; there τ ← min(g·τ,
+    τ_max) (elementwise, never lowering a τ already above τ_max). Elsewhere τ is returned
+    unchanged bit for bit.
+
+    Args:
+        tau: ``[*B, d]``. returns: ``[*B, n]``, the returns the estimator used.
+        growth: g > 1. tau_max: the cap.
+
+    Returns:
+        ``(tau, plateau [*B])``.
+    """
+    if not growth > 1:
+        raise ValueError(f"plateau growth must be > 1; got {growth!r}")
+    if not tau_max > 0:
+        raise ValueError(f"tau_max must be > 0; got {tau_max!r}")
+    plateau = (returns == returns[..., :1]).all(-1)
+    grown = torch.maximum(torch.minimum(growth * tau, torch.full_like(tau, tau_max)), tau)
+    return torch.where(plateau.unsqueeze(-1), grown, tau), plateau

@@ -126,3 +126,92 @@ def test_clipup_zero_gradient_only_decays_the_velocity():
     p.grad = torch.zeros(1, 2, dtype=D64)
     opt.step()
     torch.testing.assert_close(p.detach() - x1, 0.5 * x1, rtol=0, atol=1e-15)
+
+
+def _gaussian_kl(eta, tau, eta2, tau2):
+    """KL(N(η, diag τ²) ‖ N(η₂, diag τ₂²)), closed form, summed over coordinates."""
+    return (torch.log(tau2 / tau) + (tau.square() + (eta - eta2).square()) / (2 * tau2.square()) - 0.5).sum(-1)
+
+
+def test_fisher_normalized_step_moves_p_by_kl_c_squared_over_two(gen):
+    from pgpe_rl.estimators import fisher_normalized_step, natural_gradient_scale
+
+    eta = torch.randn(5, 4, generator=gen, dtype=D64)
+    tau = 0.2 + 3 * torch.rand(5, 4, generator=gen, dtype=D64)  # scales differ 15-fold
+    g_eta, g_tau = torch.randn(5, 4, generator=gen, dtype=D64), torch.randn(5, 4, generator=gen, dtype=D64)
+    for c in (1e-2, 1e-3):
+        d_eta, d_tau = fisher_normalized_step(tau, g_eta, g_tau, c)
+        kl = _gaussian_kl(eta, tau, eta + d_eta, tau + d_tau)
+        torch.testing.assert_close(kl / (c * c / 2), torch.ones(5, dtype=D64), rtol=5 * c, atol=0)  # O(c³)
+    # exactly length c in the Fisher metric diag(1/τ², 2/τ²), along the natural gradient
+    fisher_norm = torch.sqrt((d_eta.square() / tau.square()).sum(-1) + (2 * d_tau.square() / tau.square()).sum(-1))
+    torch.testing.assert_close(fisher_norm, torch.full((5,), 1e-3, dtype=D64), rtol=1e-12, atol=0)
+    s_eta, s_tau = natural_gradient_scale(tau)
+    nat = torch.cat([s_eta * g_eta, s_tau * g_tau], -1)
+    cos = torch.nn.functional.cosine_similarity(torch.cat([d_eta, d_tau], -1), nat, dim=-1)
+    torch.testing.assert_close(cos, torch.ones(5, dtype=D64), rtol=1e-12, atol=0)
+
+
+def test_fisher_normalized_step_of_eta_alone_and_at_zero_gradient(gen):
+    from pgpe_rl.estimators import fisher_normalized_step
+
+    tau = torch.tensor([[0.5, 2.0], [1.0, 1.0]], dtype=D64)
+    g = torch.tensor([[1.0, 1.0], [0.0, 0.0]], dtype=D64)
+    d_eta, d_tau = fisher_normalized_step(tau, g, None, 0.3)
+    assert d_tau is None
+    # Δη = c τ² g / ‖τ g‖: (0.25, 4) · 0.3 / √(0.25 + 4)
+    torch.testing.assert_close(d_eta[0], torch.tensor([0.25, 4.0], dtype=D64) * 0.3 / 4.25**0.5, rtol=1e-14, atol=0)
+    assert torch.equal(d_eta[1], torch.zeros(2, dtype=D64))  # no step, no NaN
+    with pytest.raises(ValueError, match="not finite"):
+        fisher_normalized_step(tau, torch.full_like(g, float("inf")), None, 0.3)
+
+
+@pytest.mark.parametrize("step_tau", [True, False])
+def test_fisher_normalized_optimizer_matches_the_pure_step(gen, step_tau):
+    from pgpe_rl.estimators import fisher_normalized_step
+    from pgpe_rl.optim import FisherNormalizedAscent
+
+    hp = GaussianHyperPolicy(torch.randn(3, 4, generator=gen, dtype=D64), 0.5 + torch.rand(3, 4, generator=gen, dtype=D64))
+    g_eta, g_tau = torch.randn(3, 4, generator=gen, dtype=D64), torch.randn(3, 4, generator=gen, dtype=D64)
+    eta0, tau0 = hp.eta.detach().clone(), hp.tau.detach().clone()
+    d_eta, d_tau = fisher_normalized_step(tau0, g_eta, g_tau if step_tau else None, 0.7)
+    opt = FisherNormalizedAscent(hp.eta, hp.tau, lr=0.7, trial_dims=1, step_tau=step_tau)
+    hp.eta.grad, hp.tau.grad = -g_eta, -g_tau  # the loss gradient is −∇ρĴ
+    opt.step()
+    torch.testing.assert_close(hp.eta.detach(), eta0 + d_eta, rtol=0, atol=1e-15)
+    torch.testing.assert_close(hp.tau.detach(), tau0 + d_tau if step_tau else tau0, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="trial_dims"):
+        FisherNormalizedAscent(hp.eta, hp.tau, lr=0.7, trial_dims=0)
+
+
+def test_plateau_tau_growth_widens_only_where_every_return_is_equal():
+    from pgpe_rl.estimators import plateau_tau_growth
+
+    tau = torch.tensor([[1.0, 3.0, 9.0], [1.0, 3.0, 9.0]], dtype=D64)
+    returns = torch.tensor([[-17.43] * 4, [-17.43, -17.43, -9.0, -17.43]], dtype=D64)
+    out, plateau = plateau_tau_growth(tau, returns, growth=2.0, tau_max=4.0)
+    assert plateau.tolist() == [True, False]
+    # ×2, capped at 4, and a τ already above the cap is never lowered
+    assert torch.equal(out[0], torch.tensor([2.0, 4.0, 9.0], dtype=D64))
+    assert torch.equal(out[1], tau[1])
+    with pytest.raises(ValueError, match="growth"):
+        plateau_tau_growth(tau, returns, growth=1.0, tau_max=4.0)
+
+
+def test_training_widens_tau_after_a_plateau_iteration(tmp_path):
+    """Mountain car from a narrow p(θ|ρ): the first iteration's returns are all the floor for
+    some trials; there τ doubles (the gradient is zero), elsewhere the update is the plain one."""
+    from pgpe_rl.train import _Run
+    from tests.training._util import compose_cfg
+
+    args = ("algo=truncated_iw_pgpe_ob", "trials=6", "iterations=1", "eval_episodes=1", "logger=none", "algo.tau0=0.3")
+    grow = _Run(compose_cfg(*args, "algo.explore_growth=2.0"), str(tmp_path / "a"))
+    plain = _Run(compose_cfg(*args), str(tmp_path / "b"))
+    batch = grow.collect(0)
+    grow.update(batch.records)
+    plain.update(plain.collect(0).records)
+    flat = (batch.returns == batch.returns[..., :1]).all(-1)
+    assert flat.any() and not flat.all(), batch.returns  # both cases occur
+    torch.testing.assert_close(grow.params.tau.detach()[flat], torch.full_like(grow.params.tau.detach()[flat], 0.6), rtol=0, atol=1e-15)
+    assert torch.equal(grow.params.tau.detach()[~flat], plain.params.tau.detach()[~flat])
+    assert torch.equal(grow.params.eta.detach(), plain.params.eta.detach())
