@@ -76,6 +76,11 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=rwr", "algo.reward_beta=0"], r"algo\.reward_beta=0\.0: must be > 0"),
     (["algo=tiw_enac", "algo.ridge=-1"], r"algo\.ridge=-1\.0: must be ≥ 0"),
     (["algo=rwr", "algo.truncation=2"], r"algo\.weighting='none': algo\.truncation"),
+    (["algo=r3", "algo.updates_per_iteration=2"], r"algo\.updates_per_iteration=2: the EM update .* one update per iteration"),
+    (["algo=iw_reinforce_ob", "algo.explore_growth=2"], r"algo\.explore_growth=2\.0: .* PGPE family"),
+    (["algo=iw_pgpe_ob_plus", "algo.natural=true"], r"algo\.natural=True: optimizer=trust_region"),
+    (["algo=iw_pgpe_ob_plus", "algo.explore_growth=1"], r"algo\.explore_growth=1\.0: must be > 1"),
+    (["algo=iw_pgpe_ob_plus", "algo.min_ess=0"], r"algo\.min_ess=0\.0: must be in \(0, 1\]"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):
