@@ -29,16 +29,16 @@ import torch  # noqa: E402
 
 PLUS = "iw_pgpe_ob_plus"
 TUNING_SEED = 1
-SEEDS = {"mountain_car": 40, "reach_2dof": 10}
+SEEDS = {"mountain_car": 40, "reach_2dof": 20}
 
 #: (label, configs/algo/<base>.yaml, overrides, tasks): built up, then one piece off or on at a time
 ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB (thesis: all records, ε = c/‖∇ρĴ‖)", "iw_pgpe_ob", {}, ("mountain_car", "reach_2dof")),
     ("Truncated IW-PGPE-OB (thesis: w ≤ 2, last 5 iterations)", "truncated_iw_pgpe_ob", {}, ("mountain_car", "reach_2dof")),
-    ("+ trust-region step (c = 1 in the Fisher metric)", "truncated_iw_pgpe_ob",
-     {"algo.optimizer": "trust_region", "algo.lr": 1.0}, ("mountain_car", "reach_2dof")),
-    ("+ 4 re-weighted steps per iteration, |Δτ/τ| ≤ 0.2", "truncated_iw_pgpe_ob",
-     {"algo.optimizer": "trust_region", "algo.lr": 1.0, "algo.updates_per_iteration": 4, "algo.tau_max_change": 0.2},
+    ("+ trust-region step (c = 0.5 in the Fisher metric)", "truncated_iw_pgpe_ob",
+     {"algo.optimizer": "trust_region", "algo.lr": 0.5}, ("mountain_car", "reach_2dof")),
+    ("+ 8 re-weighted steps per iteration, |Δτ/τ| ≤ 0.2", "truncated_iw_pgpe_ob",
+     {"algo.optimizer": "trust_region", "algo.lr": 0.5, "algo.updates_per_iteration": 8, "algo.tau_max_change": 0.2},
      ("mountain_car", "reach_2dof")),
     ("+ τ × 4 on a plateau (up to 8) = IW-PGPE-OB+", PLUS, {}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ without IW reuse (on-policy, 1 step)", PLUS,
@@ -54,7 +54,9 @@ ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB+ without plateau growth", PLUS, {"algo.explore_growth": None}, ("mountain_car",)),
     ("IW-PGPE-OB+ with τ₀ = 8 instead of plateau growth", PLUS, {"algo.explore_growth": None, "algo.tau0": 8.0},
      ("mountain_car",)),
-    ("IW-PGPE-OB+ + 8 steps per iteration", PLUS, {"algo.updates_per_iteration": 8}, ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ with 4 steps per iteration", PLUS, {"algo.updates_per_iteration": 4}, ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ with c = 1, 4 steps (the first choice)", PLUS, {"algo.lr": 1.0, "algo.updates_per_iteration": 4},
+     ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ + stop a trial's steps at ESS < 0.3 n", PLUS, {"algo.min_ess": 0.3}, ("mountain_car",)),
     ("IW-PGPE-OB+ + centred ranks", PLUS, {"algo.shaping": "centered_rank"}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ + symmetric sampling", PLUS, {"algo.symmetric": True}, ("mountain_car", "reach_2dof")),

@@ -42,8 +42,10 @@ is its own searcher / agent, and their episodes of one round go through the env 
   from the ones reported here (base seed 0).
 
 Every peer grid point is run on the reported seeds and the best is reported (which favours the
-peers: ours was chosen on other seeds). The grids bracket each peer's best on the tuning seeds
-(evotorch: lr 0.05 and 2.0 were worse; MushroomRL: eps 0.01 and 100 were worse). On mountain car
+peers: ours was chosen on other seeds). The grids (:data:`EVOTORCH_LRS`, :data:`MUSHROOM_EPS`)
+are per task and bracket each peer's best: on mountain car the tuning seeds had evotorch's lr
+0.05 and 2.0 and MushroomRL's eps 0.01 and 100 worse; on reach-2dof the first run's best was the
+smallest value of the mountain-car grid for both peers, so the reach grid goes lower. On mountain car
 the peers are also run from τ₀ = 8, the width to which IW-PGPE-OB+ widens its search on the
 plateau of equal returns, with their steps scaled to it (lr·8, eps·64): a check that our lead is
 not that width alone.
@@ -111,9 +113,13 @@ MOUNTAIN_CAR_THRESHOLD = _goal_by_step(25) - 1e-9
 #: within about 5 cm of the target — a reach about as good as the hand-designed posture policy.
 REACH_THRESHOLD = -0.5
 
-EVOTORCH_LRS = (0.1, 0.5, 1.0)
+#: the peers' grids per task, each bracketing the peer's best (the best is never an end point but
+#: where the end point is the smallest step that still moves in the budget): on mountain car the
+#: issue's {0.1, 0.5, 1.0}; on reach-2dof the best of that grid was its smallest value (0.1 for
+#: both peers on the reported seeds), so its grid goes down to 0.02 / 0.01
+EVOTORCH_LRS = {"mountain_car": (0.1, 0.5, 1.0), "reach_2dof": (0.02, 0.05, 0.1, 0.5)}
 EVOTORCH_STDEV_LR = 0.1
-MUSHROOM_EPS = (0.1, 1.0, 10.0)
+MUSHROOM_EPS = {"mountain_car": (0.1, 1.0, 10.0), "reach_2dof": (0.01, 0.03, 0.1, 1.0)}
 FINAL_SAMPLES = {"mountain_car": 100, "reach_2dof": 20}
 #: reported seeds per task (mountain car is cheap; the MuJoCo task costs ~1 min per method)
 SEEDS = {"mountain_car": 40, "reach_2dof": 20}
@@ -495,21 +501,25 @@ def ratio_line(rows: list[dict], task: Task, peer_tau0: float | None = None) -> 
     for r in peers[1:]:
         if _better(r, best):
             best = r
+    # a peer whose median is censored (more than half its seeds never reach the threshold within
+    # the budget) has a median > budget: the ratio is then only bounded, < ours / budget, and the
+    # target counts as met only when that bound is ≤ 0.5
+    censored = math.isinf(best["median"]) and not math.isinf(ours["median"])
     if math.isinf(ours["median"]):
         ratio = math.inf
-    elif math.isinf(best["median"]):
-        ratio = 0.0
+    elif censored:
+        ratio = ours["median"] / task.budget
     else:
         ratio = ours["median"] / best["median"]
     met = ratio <= 0.5 and ours["success"] >= best["success"]
     which = "all τ₀" if peer_tau0 is None else f"τ₀ = {peer_tau0:g}"
     text = (
         f"{task.name}: {OURS_BEST} / best peer ({best['method']}, {best['setting']}; peers at {which}) = "
-        f"{_fmt_eps(ours['median'], task.budget)} / {_fmt_eps(best['median'], task.budget)} = {ratio:.2f} "
+        f"{_fmt_eps(ours['median'], task.budget)} / {_fmt_eps(best['median'], task.budget)} = {'< ' if censored else ''}{ratio:.2f} "
         f"(target ≤ 0.5); success {100 * ours['success']:.0f} % vs {100 * best['success']:.0f} % — "
         f"target {'met' if met else 'NOT met'}"
     )
-    return text, {"ratio": ratio, "met": met, "peer": best["method"], "peer_setting": best["setting"],
+    return text, {"ratio": ratio, "ratio_is_upper_bound": censored, "met": met, "peer": best["method"], "peer_setting": best["setting"],
                   "ours_median": ours["median"], "peer_median": best["median"],
                   "ours_success": ours["success"], "peer_success": best["success"]}
 
@@ -581,11 +591,11 @@ def run_task(task: Task, seeds: int, base_seed: int, peer_tau0s: list[float], it
         # with a wider initial search the grids scale with it: ClipUp's step by τ₀, the length
         # √eps of MushroomRL's step by τ₀ (eps by τ₀²)
         note = "" if tau0 == 1.0 else f", τ₀={tau0:g}"
-        for lr in EVOTORCH_LRS:
+        for lr in EVOTORCH_LRS[task.name]:
             r = run_evotorch(task, ev, eta0, lr * tau0, base_seed, tau0=tau0, iterations=iterations)
             r.setting += note
             add(r, tau0)
-        for eps in MUSHROOM_EPS:
+        for eps in MUSHROOM_EPS[task.name]:
             r = run_mushroom(task, ev, eta0, eps * tau0**2, base_seed, tau0=tau0, iterations=iterations)
             r.setting += note
             add(r, tau0)

@@ -12,11 +12,15 @@ window: 5
 # The thesis' normalised step measured in the Fisher metric of p(θ|ρ): every step moves p by
 # KL = lr²/2, so its length in θ follows τ (long while exploring, short near the optimum) and one
 # lr serves every task (the thesis needs c = 1 for mountain car, 0.1 for the humanoid).
+# c = 0.5 with 8 steps: first chosen c = 1 with 4 steps on mountain car's tuning seeds; on 20
+# tuning seeds of reach-2dof c = 0.5 with 8 steps reached the threshold on 75 % of the seeds
+# (median 110 episodes) against 65 % (140), at a cost on mountain car within its noise
+# (median 90 vs 80 episodes, success 97.5 % vs 95 %; benchmarks/ablation.py has both).
 optimizer: trust_region
-lr: 1.0
-# What importance weights allow and no on-policy PGPE can do: 4 steps per iteration on the same
+lr: 0.5
+# What importance weights allow and no on-policy PGPE can do: 8 steps per iteration on the same
 # window, each re-weighted at the ρ it starts from; τ changes by at most 20 % per iteration.
-updates_per_iteration: 4
+updates_per_iteration: 8
 tau_max_change: 0.2
 # On a plateau (every return used equal, so every gradient is exactly zero: mountain car before
 # any episode reaches the goal) τ ← min(4τ, 8): the search widens instead of resampling as is.
