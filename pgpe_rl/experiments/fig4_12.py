@@ -26,13 +26,8 @@ from omegaconf import DictConfig
 from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
 from pgpe_rl.experiments.reaching import (
     ReachingConfig,
-    curve_rows,
-    trial_rows,
-    final_summary,
     learned_policy_film,
-    plot_learning_curves,
-    scaled,
-    train_methods,
+    train_and_report,
 )
 
 __all__ = ["Fig412Config", "run", "half_displacement_step"]
@@ -57,14 +52,7 @@ def half_displacement_step(angles: np.ndarray, min_displacement: float) -> Optio
 
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
-    size = scaled(cfg)
-    runs = train_methods(cfg, out, size)
-    write_csv(f"{out}/fig4_12.csv", curve_rows(runs))
-    write_csv(f"{out}/fig4_12_trials.csv", trial_rows(runs))
-    m = size["trials"]
-    plot_learning_curves(runs, f"{out}/fig4_12.png", f"Fig 4.12: reaching with 4 DoF ({m} trials, N = {cfg.episodes}, mean ± se)",
-                         size["eval_episodes"])
-    headline: dict[str, Any] = {"methods": final_summary(runs, focus=cfg.film_method)}
+    size, runs, headline = train_and_report(cfg, out, "fig4_12", "Fig 4.12: reaching with 4 DoF")
 
     film = learned_policy_film(cfg, size, runs[cfg.film_method], f"{out}/fig4_12_filmstrip.png", "Fig 4.13")
     headline["filmstrip"] = film["summary"]

@@ -14,17 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import write_csv
-from pgpe_rl.experiments.reaching import (
-    ReachingConfig,
-    curve_rows,
-    trial_rows,
-    final_summary,
-    learned_policy_film,
-    plot_learning_curves,
-    scaled,
-    train_methods,
-)
+from pgpe_rl.experiments.reaching import ReachingConfig, learned_policy_film, train_and_report
 
 __all__ = ["Fig414Config", "run"]
 
@@ -35,14 +25,7 @@ class Fig414Config(ReachingConfig):
 
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
-    size = scaled(cfg)
-    runs = train_methods(cfg, out, size)
-    write_csv(f"{out}/fig4_14.csv", curve_rows(runs))
-    write_csv(f"{out}/fig4_14_trials.csv", trial_rows(runs))
-    m = size["trials"]
-    plot_learning_curves(runs, f"{out}/fig4_14.png", f"Fig 4.14: reaching with all 9 DoF ({m} trials, N = {cfg.episodes}, mean ± se)",
-                         size["eval_episodes"])
-    headline: dict[str, Any] = {"methods": final_summary(runs, focus=cfg.film_method)}
+    size, runs, headline = train_and_report(cfg, out, "fig4_14", "Fig 4.14: reaching with all 9 DoF")
     film = learned_policy_film(cfg, size, runs[cfg.film_method], f"{out}/fig4_14_filmstrip.png", "Fig 4.15")
     headline["filmstrip"] = film["summary"]
     return headline

@@ -23,17 +23,12 @@ from omegaconf import DictConfig
 from pgpe_rl.experiments.common import write_csv
 from pgpe_rl.experiments.reaching import (
     ReachingConfig,
-    curve_rows,
-    trial_rows,
-    final_summary,
     learned_policy_film,
     mean_policy_rollout,
     mean_policy_theta,
-    plot_learning_curves,
     reach_step,
-    scaled,
-    train_methods,
     train_snapshot,
+    train_and_report,
 )
 
 __all__ = ["Fig49Config", "run"]
@@ -63,15 +58,8 @@ def _trace_figure(traces: dict[str, tuple[np.ndarray, ...]], path: str, title: s
 
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
-    size = scaled(cfg)
-    its = size["iterations"]
-    runs = train_methods(cfg, out, size)
-    write_csv(f"{out}/fig4_9.csv", curve_rows(runs))
-    write_csv(f"{out}/fig4_9_trials.csv", trial_rows(runs))
-    m = size["trials"]
-    plot_learning_curves(runs, f"{out}/fig4_9.png", f"Fig 4.9: reaching with 2 DoF ({m} trials, N = {cfg.episodes}, mean ± se)",
-                         size["eval_episodes"])
-    headline: dict[str, Any] = {"methods": final_summary(runs, focus=cfg.film_method)}
+    size, runs, headline = train_and_report(cfg, out, "fig4_9", "Fig 4.9: reaching with 2 DoF")
+    its, m = size["iterations"], size["trials"]
 
     # Fig 4.10: the film method's (IW-PGPE-OB's) policies at 0, the trace iterations, and the end
     film = runs[cfg.film_method]

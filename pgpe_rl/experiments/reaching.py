@@ -67,6 +67,7 @@ __all__ = [
     "save_episode_filmstrip",
     "learned_policy_film",
     "scaled",
+    "train_and_report",
 ]
 
 #: The thesis' methods of §4.3.3 (``configs/algo`` names), in the order of its list.
@@ -285,6 +286,21 @@ def final_summary(runs: dict[str, MethodRun], focus: Optional[str] = None) -> di
         out["best_final_margin_over_second"] = final[best] - final[second]
         out["best_final_margin_in_se"] = (final[best] - final[second]) / se2 if se2 > 0 else float("inf")
     return out
+
+
+def train_and_report(cfg: DictConfig, out: str, rid: str, title: str) -> tuple[dict[str, Any], dict[str, MethodRun], dict[str, Any]]:
+    """What every reaching recipe does first: train the methods of ``cfg`` (same Θ₀ per trial),
+    write ``<rid>.csv`` (curves) and ``<rid>_trials.csv``, plot ``<rid>.png`` and summarise.
+    ``title`` gets ``" (M trials, N = n, mean ± se)"`` appended. Returns ``(size, runs, headline)``."""
+    from pgpe_rl.experiments.common import write_csv
+
+    size = scaled(cfg)
+    runs = train_methods(cfg, out, size)
+    write_csv(f"{out}/{rid}.csv", curve_rows(runs))
+    write_csv(f"{out}/{rid}_trials.csv", trial_rows(runs))
+    plot_learning_curves(runs, f"{out}/{rid}.png", f"{title} ({size['trials']} trials, N = {cfg.episodes}, mean ± se)",
+                         size["eval_episodes"])
+    return size, runs, {"methods": final_summary(runs, focus=cfg.film_method)}
 
 
 def mean_policy_theta(params: dict[str, torch.Tensor]) -> torch.Tensor:
