@@ -65,6 +65,7 @@ with the success rates beside it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -613,6 +614,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", nargs="+", default=list(TASKS), choices=list(TASKS))
     ap.add_argument("--seeds", type=int, default=None, help=f"default: {SEEDS}")
+    ap.add_argument("--budget", type=int, default=None,
+                    help="episodes per seed, the same for every method (default: 1000 on both tasks)")
     ap.add_argument("--base-seed", type=int, default=0, help="reported seeds; ours were tuned on base seed 1")
     ap.add_argument("--peer-tau0", type=float, nargs="+", default=None,
                     help=f"initial τ of the peers on every task (default: {PEER_TAU0})")
@@ -642,7 +645,7 @@ def main(argv: list[str] | None = None) -> dict:
     report: dict = {"base_seed": args.base_seed, "tasks": {}}
     md = []
     for name in args.task:
-        task = TASKS[name]
+        task = TASKS[name] if args.budget is None else dataclasses.replace(TASKS[name], budget=args.budget)
         seeds = 2 if args.quick else (args.seeds or SEEDS[name])
         print(f"{name}: {seeds} seeds (base seed {args.base_seed}), N = {task.episodes}, budget {task.budget}")
         tau0s = list(args.peer_tau0 or PEER_TAU0[name])
