@@ -40,13 +40,20 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-import torch
+# Run as a script, this file's folder comes first on sys.path and benchmarks/mujoco.py would
+# shadow the mujoco package (which torchrl imports): drop the folder.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-from pgpe_rl.collectors import collect_linear
-from pgpe_rl.envs import IdentityFeatures, MountainCarEnv, MountainCarKernels, ToyEnv
+import torch  # noqa: E402
+
+from pgpe_rl.collectors import collect_linear  # noqa: E402
+from pgpe_rl.envs import IdentityFeatures, MountainCarEnv, MountainCarKernels, ToyEnv  # noqa: E402
 
 GAMMA = 0.95
 
