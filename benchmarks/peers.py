@@ -2,8 +2,8 @@
 
     pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu   # first: no CUDA
     pip install -c constraints.txt -e . -r benchmarks/requirements-peers.txt
-    python benchmarks/peers.py                      # both tasks, ~40 min on 2 shared cores
-    python benchmarks/peers.py --task mountain_car  # ~5 min
+    python benchmarks/peers.py                      # both tasks, ~11 min on 2 shared cores
+    python benchmarks/peers.py --task mountain_car  # ~3 min
     python benchmarks/peers.py --quick              # seconds: 2 seeds, 3 iterations, no claims
     python benchmarks/peers.py --replot A/peers.json B/peers.json   # one figure from several runs
 
