@@ -82,6 +82,10 @@ class AlgoConfig:
     # gradient), τ ← min(explore_growth·τ, explore_tau_max) after the update.
     explore_growth: Optional[float] = None
     explore_tau_max: float = 8.0
+    # Beyond the thesis (off by default): a trial whose best sampled return has not risen for
+    # restart_patience iterations gets τ ← max(τ, algo.tau0) again (a restart around its η).
+    restart_patience: Optional[int] = None
+    restart_eta: bool = False  # a restart also re-draws η ~ N(0, eta0_std²) (a fresh start)
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
@@ -250,6 +254,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
               f"steps beyond the first reuse the records at a new ρ: they need algo.weighting=importance, not {a.weighting}")
     if a.explore_growth is not None and not a.explore_growth > 1:
         _fail("algo.explore_growth", a.explore_growth, "must be > 1 or null")
+    if a.restart_patience is not None and a.restart_patience < 1:
+        _fail("algo.restart_patience", a.restart_patience, "must be ≥ 1 or null")
     if not a.explore_tau_max > 0:
         _fail("algo.explore_tau_max", a.explore_tau_max, "must be > 0")
     if a.min_ess is not None and not 0 < a.min_ess <= 1:
@@ -293,6 +299,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail("algo.optimizer", a.optimizer, "the Fisher metric is that of p(θ|ρ): a PGPE option (algo.family=pgpe)")
         if a.explore_growth is not None:
             _fail("algo.explore_growth", a.explore_growth, "τ growth on a plateau is an option of the PGPE family")
+        if a.restart_patience is not None:
+            _fail("algo.restart_patience", a.restart_patience, "restarts of τ are an option of the PGPE family")
         if a.shaping != "none" or a.natural:
             _fail("algo.shaping" if a.shaping != "none" else "algo.natural", a.shaping if a.shaping != "none" else a.natural,
                   "fitness shaping and the natural gradient are options of the PGPE family")

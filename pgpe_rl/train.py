@@ -211,6 +211,9 @@ class _Run:
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []
+        # algo.restart_patience: per trial, the best sampled return and the iterations since it rose
+        self.best_return = torch.full((self.m,), -math.inf, dtype=DTYPE)
+        self.stale = torch.zeros(self.m, dtype=torch.int64)
         # collector.workers > 1 (or shards > 1): the collections go through it, else the envs above
         self.sharded = build_sharded_collector(cfg, self.family)
 
@@ -311,9 +314,27 @@ class _Run:
                 tau, _ = plateau_tau_growth(self.params.tau.detach(), used["return"].reshape(self.m, -1), a.explore_growth,
                                             a.explore_tau_max)
                 self.params.tau.copy_(tau)
+        restarted = None
+        if a.restart_patience is not None and self.family == "pgpe":
+            # Beyond the thesis (algo.restart_patience, off by default): where the best sampled
+            # return has not risen for that many iterations, widen τ back to τ₀ around η.
+            from pgpe_rl.estimators import stagnation_restart
+
+            with torch.no_grad():
+                tau, self.best_return, self.stale, restarted = stagnation_restart(
+                    self.params.tau.detach(), self.best_return, self.stale, records["return"].reshape(self.m, -1),
+                    a.restart_patience, a.tau0)
+                self.params.tau.copy_(tau)
+                if a.restart_eta and bool(restarted.any()):
+                    it = int(records["iteration"].reshape(-1)[0])
+                    fresh = a.eta0_std * torch.randn(self.params.eta.shape, generator=_gen(self.cfg.seed, "restart", it), dtype=DTYPE)
+                    self.params.eta.copy_(torch.where(restarted.unsqueeze(-1), fresh, self.params.eta.detach()))
         for sched in self.schedulers:
             sched.step()
-        return {**{k: v for k, v in out.items()}, "clamped": clamped}
+        out = {**{k: v for k, v in out.items()}, "clamped": clamped}
+        if restarted is not None:
+            out["restarted"] = restarted
+        return out
 
     def _loss(self, window):
         for opt in self.opts:
@@ -428,6 +449,7 @@ class _Run:
             "scheduler": [sc.state_dict() for sc in self.schedulers],
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
+            "restart": {"best_return": self.best_return.clone(), "stale": self.stale.clone()},
             "history": [[t, s, v] for t, s, v in history],
             "eval": {
                 "steps": torch.tensor(self.eval_steps, dtype=torch.int64),
@@ -444,6 +466,9 @@ class _Run:
             sc.load_state_dict(st)
         torch.set_rng_state(state["rng"]["torch"])
         self.store.load_state_dict(state["store"], where="checkpoint")
+        if "restart" in state:
+            self.best_return = state["restart"]["best_return"].clone()
+            self.stale = state["restart"]["stale"].clone()
         ev = state["eval"]
         self.eval_steps = [int(s) for s in ev["steps"]]
         self.eval_expected = list(ev["expected"].unbind(0))

@@ -72,6 +72,7 @@ from pgpe_rl.estimators.updates import (
     fisher_normalized_step,
     normalized_step_size,
     plateau_tau_growth,
+    stagnation_restart,
 )
 
 __all__ = [
@@ -83,6 +84,7 @@ __all__ = [
     "adaptive_step",
     "fisher_normalized_step",
     "plateau_tau_growth",
+    "stagnation_restart",
     "advantage_coefficients",
     "bound_relative_change",
     "centered_ranks",

@@ -17,6 +17,7 @@ __all__ = [
     "adaptive_step",
     "fisher_normalized_step",
     "plateau_tau_growth",
+    "stagnation_restart",
 ]
 
 DEFAULT_TAU_FLOOR = 0.05
@@ -149,3 +150,41 @@ def plateau_tau_growth(
     plateau = (returns == returns[..., :1]).all(-1)
     grown = torch.maximum(torch.minimum(growth * tau, torch.full_like(tau, tau_max)), tau)
     return torch.where(plateau.unsqueeze(-1), grown, tau), plateau
+
+
+def stagnation_restart(
+    tau: torch.Tensor,
+    best: torch.Tensor,
+    stale: torch.Tensor,
+    returns: torch.Tensor,
+    patience: int,
+    tau_restart: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Widen the search again where it has stopped finding anything better (not in the thesis).
+
+    A restart rule in the spirit of IPOP-CMA-ES (Auger & Hansen 2005), without its population
+    growth: per trial, ``best`` is the highest return sampled so far and ``stale`` the number of
+    iterations since it last rose. Where ``stale`` reaches ``patience``, τ ← max(τ, τ_restart)
+    elementwise (η is kept: the search restarts wide around where it converged) and ``stale``
+    starts again from 0; elsewhere τ is returned unchanged bit for bit.
+
+    Args:
+        tau: ``[*B, d]``. best, stale: ``[*B]`` (float, int64). returns: ``[*B, N]``, the returns
+            of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0.
+
+    Returns:
+        ``(tau, best, stale, restarted [*B])``.
+    """
+    if patience < 1:
+        raise ValueError(f"restart patience must be ≥ 1; got {patience!r}")
+    if not tau_restart > 0:
+        raise ValueError(f"the restart τ must be > 0; got {tau_restart!r}")
+    new = returns.max(-1).values
+    improved = new > best
+    best = torch.maximum(best, new)
+    stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
+    restarted = stale >= patience
+    widened = torch.maximum(tau, torch.full_like(tau, tau_restart))
+    tau = torch.where(restarted.unsqueeze(-1), widened, tau)
+    stale = torch.where(restarted, torch.zeros_like(stale), stale)
+    return tau, best, stale, restarted

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -215,3 +217,57 @@ def test_training_widens_tau_after_a_plateau_iteration(tmp_path):
     torch.testing.assert_close(grow.params.tau.detach()[flat], torch.full_like(grow.params.tau.detach()[flat], 0.6), rtol=0, atol=1e-15)
     assert torch.equal(grow.params.tau.detach()[~flat], plain.params.tau.detach()[~flat])
     assert torch.equal(grow.params.eta.detach(), plain.params.eta.detach())
+
+
+def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_best():
+    from pgpe_rl.estimators import stagnation_restart
+
+    tau = torch.tensor([[0.05, 2.0], [0.05, 0.05]], dtype=D64)
+    best = torch.full((2,), -math.inf, dtype=D64)
+    stale = torch.zeros(2, dtype=torch.int64)
+    # trial 0 improves every time; trial 1 never beats its first iteration
+    seq = [torch.tensor([[1.0, 0.0], [5.0, 4.0]], dtype=D64), torch.tensor([[2.0, 0.0], [5.0, 1.0]], dtype=D64),
+           torch.tensor([[3.0, 0.0], [4.0, 4.9]], dtype=D64)]
+    restarts = []
+    for r in seq:
+        tau, best, stale, restarted = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0)
+        restarts.append(restarted.tolist())
+    assert restarts == [[False, False], [False, False], [False, True]]  # trial 1: 2 iterations without a new best
+    assert best.tolist() == [3.0, 5.0] and stale.tolist() == [0, 0]
+    assert torch.equal(tau[0], torch.tensor([0.05, 2.0], dtype=D64))  # untouched, bit for bit
+    assert torch.equal(tau[1], torch.tensor([1.0, 1.0], dtype=D64))  # max(τ, τ_restart)
+    with pytest.raises(ValueError, match="patience"):
+        stagnation_restart(tau, best, stale, seq[0], patience=0, tau_restart=1.0)
+
+
+def test_training_restart_redraws_eta_and_resumes_bit_identical(tmp_path):
+    """The toy task with patience 1 restarts trials during the run; the restart state is in the
+    checkpoint, so a resumed run ends with the uninterrupted run's ρ."""
+    import glob
+    import os
+
+    from pgpe_rl.checkpoint import latest_checkpoint
+    from pgpe_rl.train import _Run, train
+    from tests.training._util import compose_cfg
+
+    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=4", "episodes=4", "iterations=6", "eval_episodes=2", "logger=none",
+            "algo.restart_patience=1", "algo.restart_eta=true")
+    run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
+    seen = False
+    for it in range(6):
+        eta_before = run.params.eta.detach().clone()
+        out = run.update(run.collect(it).records)
+        r = out["restarted"]
+        if bool(r.any()):
+            seen = True
+            assert (run.params.tau.detach()[r] >= 1.0).all()  # τ back to at least τ₀ = 1
+            assert not torch.equal(run.params.eta.detach()[r], eta_before[r])  # a fresh η
+    assert seen, "patience 1 should restart some trial within 6 iterations"
+
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    for last in sorted(glob.glob(str(tmp_path / "ref" / "checkpoints" / "ckpt_*.pt")))[-1:]:
+        os.unlink(last)
+    assert latest_checkpoint(str(tmp_path / "ref"))["iteration"] == 5
+    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k

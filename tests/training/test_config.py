@@ -81,6 +81,8 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=iw_pgpe_ob_plus", "algo.natural=true"], r"algo\.natural=True: optimizer=trust_region"),
     (["algo=iw_pgpe_ob_plus", "algo.explore_growth=1"], r"algo\.explore_growth=1\.0: must be > 1"),
     (["algo=iw_pgpe_ob_plus", "algo.min_ess=0"], r"algo\.min_ess=0\.0: must be in \(0, 1\]"),
+    (["algo=iw_pgpe_ob_plus", "algo.restart_patience=0"], r"algo\.restart_patience=0: must be ≥ 1"),
+    (["algo=reinforce_ob", "algo.restart_patience=5"], r"algo\.restart_patience=5: restarts of τ are an option of the PGPE family"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):
