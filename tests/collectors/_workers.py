@@ -157,3 +157,15 @@ def kill_first_blocked(flag_dir: str, killed: list[int]) -> None:
     os.kill(pid, signal.SIGKILL)
     killed.append(pid)
     os.unlink(os.path.join(flag_dir, "arm"))
+
+
+def start_killer(flag_dir: str):
+    """Arm the blocking toy envs of ``flag_dir`` and start a thread that SIGKILLs the first worker
+    to block (:func:`kill_first_blocked`). Returns ``(thread, killed pids)``."""
+    import threading
+
+    open(os.path.join(flag_dir, "arm"), "w").close()
+    killed: list[int] = []
+    killer = threading.Thread(target=kill_first_blocked, args=(flag_dir, killed))
+    killer.start()
+    return killer, killed

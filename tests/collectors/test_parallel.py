@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import os
-import threading
 
 import pytest
 import torch
@@ -184,10 +183,7 @@ def test_a_worker_killed_mid_collection_is_replaced_or_the_collection_fails_whol
     sc = _toy_collector(4, 2, "local", make_env=make_env, retries=retries)
     try:
         pids = sc.worker_pids()
-        (tmp_path / "arm").touch()
-        killed: list[int] = []
-        killer = threading.Thread(target=W.kill_first_blocked, args=(str(tmp_path), killed))
-        killer.start()
+        killer, killed = W.start_killer(str(tmp_path))
         try:
             if retries:
                 with caplog.at_level("WARNING", logger="pgpe_rl.collectors.parallel"):

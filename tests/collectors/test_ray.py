@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 import os
-import threading
 
 import pytest
 
@@ -42,10 +41,7 @@ def test_an_actor_killed_mid_collection_is_replaced_or_the_collection_fails_whol
     make_env = functools.partial(W.blocking_toy, str(tmp_path))
     with _toy_collector(4, 2, "ray", make_env=make_env, retries=retries) as sc:
         pids = sc.worker_pids()
-        (tmp_path / "arm").touch()
-        killed: list[int] = []
-        killer = threading.Thread(target=W.kill_first_blocked, args=(str(tmp_path), killed))
-        killer.start()
+        killer, killed = W.start_killer(str(tmp_path))
         try:
             if retries:
                 batch = _linear(sc, iteration=7)
