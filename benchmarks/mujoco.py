@@ -1,6 +1,6 @@
 """Env-steps per second of HumanoidReachEnv against a raw mujoco.batch.Batch loop, same run.
 
-    /work/venv/bin/python benchmarks/mujoco.py [--task reach-9dof] [--repeats 3]
+    python benchmarks/mujoco.py [--task reach-9dof] [--repeats 3]
 
 Both sides run the task's model with the same thread count, the same physics (CONTROL_SUBSTEPS
 substeps per control step) and the same closed-loop linear policy a = Θᵀs, computed in float64

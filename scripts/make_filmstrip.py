@@ -1,6 +1,6 @@
 """Make a filmstrip (and optionally frames and traces) of one reaching episode.
 
-    MUJOCO_GL=egl /work/venv/bin/python scripts/make_filmstrip.py \
+    MUJOCO_GL=egl python scripts/make_filmstrip.py \
         --task reach-2dof --out docs/figures/reach2dof_filmstrip.png
 
 The policy is hand-designed, not learned: the linear policy a = Θᵀs of
