@@ -85,7 +85,8 @@ class AlgoConfig:
     # Beyond the thesis (off by default): a trial whose best sampled return has not risen for
     # restart_patience iterations gets τ ← max(τ, algo.tau0) again (a restart around its η).
     restart_patience: Optional[int] = None
-    restart_eta: bool = False  # a restart also re-draws η ~ N(0, eta0_std²) (a fresh start)
+    # a restart also re-draws η ~ N(0, eta0_std²) (a fresh start; the optimizer's state is kept)
+    restart_eta: bool = False
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
