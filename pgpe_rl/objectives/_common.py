@@ -8,13 +8,26 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 __all__ = [
+    "RecordKeysLoss",
     "SampleReuseLoss",
+    "check_reuse_options",
     "check_record_batch",
     "read_per_record",
     "read_gaussian_records",
     "newest_iteration",
     "summarize_baseline",
 ]
+
+
+def check_reuse_options(weighting: str, truncation: float | None) -> None:
+    """The sample-reuse options every loss module takes: ``weighting`` none | naive | importance,
+    ``truncation`` c > 0 or None, for importance weights only."""
+    if weighting not in ("none", "naive", "importance"):
+        raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
+    if truncation is not None and weighting != "importance":
+        raise ValueError(f"truncation applies to importance weights; got truncation={truncation!r} with weighting={weighting!r}")
+    if truncation is not None and not truncation > 0:
+        raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
 
 
 def check_record_batch(td: TensorDictBase, batch: torch.Size) -> int:
@@ -82,7 +95,31 @@ def summarize_baseline(b, batch: torch.Size, like: torch.Tensor) -> torch.Tensor
     return b
 
 
-class SampleReuseLoss(LossModule):
+class RecordKeysLoss(LossModule):
+    """A LossModule whose ``in_keys`` are the record keys of :meth:`_record_keys`, computed on first
+    use and again when the keys are renamed (``set_keys``)."""
+
+    def _record_keys(self) -> list:
+        raise NotImplementedError
+
+    def _set_in_keys(self) -> None:
+        self._in_keys = self._record_keys()
+
+    @property
+    def in_keys(self):
+        if getattr(self, "_in_keys", None) is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._set_in_keys()
+
+
+class SampleReuseLoss(RecordKeysLoss):
     """What the PGPE and REINFORCE loss modules share: the options of baselines and sample
     reuse, the moving-average state, importance-weight post-processing, and the output
     TensorDict with its diagnostics.
@@ -99,17 +136,12 @@ class SampleReuseLoss(LossModule):
     ) -> None:
         if baseline not in self._BASELINES:
             raise ValueError(f"baseline must be one of {', '.join(map(repr, self._BASELINES))}; got {baseline!r}")
-        if weighting not in ("none", "naive", "importance"):
-            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
+        check_reuse_options(weighting, truncation)
         if baseline == "moving" and weighting != "none":
             raise ValueError(
                 "baseline='moving' is the on-policy moving average of §3.3.1 (weighting='none'); "
                 f"with weighting={weighting!r} use baseline='optimal'"
             )
-        if truncation is not None and weighting != "importance":
-            raise ValueError(f"truncation applies to importance weights; got truncation={truncation!r} with weighting={weighting!r}")
-        if truncation is not None and not truncation > 0:
-            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
         if self_normalize and weighting != "importance":
             raise ValueError(f"self_normalize applies to importance weights; got weighting={weighting!r}")
         if not 0.0 < xi <= 1.0:
@@ -125,26 +157,6 @@ class SampleReuseLoss(LossModule):
         self.leave_one_out = bool(leave_one_out)
         self.register_buffer("moving_baseline", torch.full(batch_shape, float("nan"), dtype=like.dtype, device=like.device))
         self._in_keys = None
-
-    # -- keys ------------------------------------------------------------------------------
-    def _record_keys(self) -> list:
-        raise NotImplementedError
-
-    def _set_in_keys(self) -> None:
-        self._in_keys = self._record_keys()
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
 
     # -- shared pieces of the estimator ----------------------------------------------------
     def _moving(self, returns: torch.Tensor) -> torch.Tensor:

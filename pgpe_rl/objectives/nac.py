@@ -10,7 +10,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
 
 from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
@@ -23,12 +22,18 @@ from pgpe_rl.estimators import (
     truncate_log_weights,
 )
 from pgpe_rl.estimators.reinforce import _validate
-from pgpe_rl.objectives._common import newest_iteration, read_gaussian_records, read_per_record
+from pgpe_rl.objectives._common import (
+    RecordKeysLoss,
+    check_reuse_options,
+    newest_iteration,
+    read_gaussian_records,
+    read_per_record,
+)
 
 __all__ = ["EpisodicNACLoss"]
 
 
-class EpisodicNACLoss(LossModule):
+class EpisodicNACLoss(RecordKeysLoss):
     """Loss whose gradient with respect to the Gaussian policy's (M, σ) is minus the eNAC
     natural-gradient estimate g (:func:`pgpe_rl.estimators.enac_gradient`).
 
@@ -73,12 +78,7 @@ class EpisodicNACLoss(LossModule):
         truncation: float | None = None,
         ridge: float = DEFAULT_RIDGE,
     ) -> None:
-        if weighting not in ("none", "naive", "importance"):
-            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
-        if truncation is not None and weighting != "importance":
-            raise ValueError("truncation applies to weighting='importance'")
-        if truncation is not None and not truncation > 0:
-            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
+        check_reuse_options(weighting, truncation)
         if not ridge >= 0:
             raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
         super().__init__()
@@ -88,25 +88,12 @@ class EpisodicNACLoss(LossModule):
         self.ridge = float(ridge)
         self._in_keys = None
 
-    def _set_in_keys(self) -> None:
+    def _record_keys(self) -> list:
         k = self.tensor_keys
         keys = [k.features, k.action, k.returns]
         if self.weighting == "importance":
             keys.append(k.sample_log_prob)
-        self._in_keys = keys
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._set_in_keys()
+        return keys
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -23,7 +23,7 @@ from pgpe_rl.estimators import (
     trajectory_log_weights,
     trajectory_scores,
 )
-from pgpe_rl.objectives._common import SampleReuseLoss, check_record_batch, newest_iteration, read_per_record
+from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_gaussian_records, read_per_record
 
 __all__ = ["GaussianReinforceLoss"]
 
@@ -99,16 +99,7 @@ class GaussianReinforceLoss(SampleReuseLoss):
             td = newest_iteration(td, keys.iteration, batch)
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        check_record_batch(td, batch)
-        raw = td.get(keys.features, None)
-        if raw is None:
-            raise KeyError(f"records have no entry {keys.features!r} (features)")
-        if raw.ndim != len(batch) + 3:
-            raise ValueError(f"records entry {keys.features!r} must have shape [*B, n, T, ℓ]; got {list(raw.shape)}")
-        t_len = raw.shape[-2]
-        features = read_per_record(td, keys.features, batch, (t_len, ell), "features", dt)
-        action = read_per_record(td, keys.action, batch, (t_len, k), "action", dt)
-        returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
         mu, sigma = pol.mu, pol.sigma
         with torch.no_grad():
             mu_d, sigma_d = mu.detach(), sigma.detach()

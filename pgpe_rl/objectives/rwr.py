@@ -24,7 +24,7 @@ from pgpe_rl.estimators import (
     truncate_log_weights,
 )
 from pgpe_rl.estimators.rwr import RewardTransform
-from pgpe_rl.objectives._common import newest_iteration, read_gaussian_records, read_per_record
+from pgpe_rl.objectives._common import check_reuse_options, newest_iteration, read_gaussian_records, read_per_record
 
 __all__ = ["RewardWeightedRegression"]
 
@@ -89,18 +89,13 @@ class RewardWeightedRegression(nn.Module):
         ridge: float = DEFAULT_RIDGE,
         sigma_per_step: bool = True,
     ) -> None:
-        if weighting not in ("none", "naive", "importance"):
-            raise ValueError(f"weighting must be 'none', 'naive' or 'importance'; got {weighting!r}")
+        check_reuse_options(weighting, truncation)
         if transform not in ("shift", "exp", "none"):
             raise ValueError(f"transform must be 'shift', 'exp' or 'none'; got {transform!r}")
         if not beta > 0:
             raise ValueError(f"beta must be > 0; got {beta!r}")
         if not 0.0 <= flatten <= 1.0:
             raise ValueError(f"flatten (ν) must be in [0, 1]; got {flatten!r}")
-        if truncation is not None and weighting != "importance":
-            raise ValueError("truncation applies to weighting='importance'")
-        if truncation is not None and not truncation > 0:
-            raise ValueError(f"truncation must be > 0 or None; got {truncation!r}")
         if not ridge >= 0:
             raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
         super().__init__()
