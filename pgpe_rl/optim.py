@@ -17,6 +17,14 @@ from pgpe_rl.estimators.updates import fisher_normalized_step, normalized_step_s
 __all__ = ["NormalizedGradientAscent", "ClipUp", "FisherNormalizedAscent"]
 
 
+def _evaluate(closure):
+    """The torch.optim closure contract: re-evaluate the loss with gradients on, if given."""
+    if closure is None:
+        return None
+    with torch.enable_grad():
+        return closure()
+
+
 def _trial_norms(params: list[torch.Tensor], k: int) -> tuple[torch.Size, torch.Tensor]:
     """The trial dims and ‖g‖ per trial over all parameters of a group (raises if not finite)."""
     batch = params[0].shape[:k]
@@ -57,10 +65,7 @@ class NormalizedGradientAscent(torch.optim.Optimizer):
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract
-        loss = None
-        if closure is not None:
-            with torch.enable_grad():
-                loss = closure()
+        loss = _evaluate(closure)
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
@@ -102,10 +107,7 @@ class ClipUp(torch.optim.Optimizer):
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract
-        loss = None
-        if closure is not None:
-            with torch.enable_grad():
-                loss = closure()
+        loss = _evaluate(closure)
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
@@ -154,10 +156,7 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract
-        loss = None
-        if closure is not None:
-            with torch.enable_grad():
-                loss = closure()
+        loss = _evaluate(closure)
         for group in self.param_groups:
             eta = group["params"][0]
             if eta.grad is None:

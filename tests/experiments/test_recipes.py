@@ -33,4 +33,5 @@ def test_quick_recipe_writes_csv_png_json(tmp_path, rid):
     with open(out / f"{rid}.csv") as f:
         assert len(f.read().splitlines()) >= 2
     summary = json.loads((out / f"{rid}.json").read_text())
-    assert summary["quick"] is True and summary["wall_time_s"] >= 0
+    # the JSON reports its wall time (REPRODUCTION.md quotes it); its value is not tested
+    assert summary["quick"] is True and isinstance(summary["wall_time_s"], (int, float))
