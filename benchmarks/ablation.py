@@ -31,6 +31,8 @@ PLUS = "iw_pgpe_ob_plus"
 TUNING_SEED = 1
 SEEDS = {"mountain_car": 40, "reach_2dof": 20}
 
+NO_RESTARTS = {"algo.restart_patience": None, "algo.restart_eta": False, "algo.restart_keep_best": False}
+
 #: (label, configs/algo/<base>.yaml, overrides, tasks): built up, then one piece off or on at a time
 ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB (thesis: all records, ε = c/‖∇ρĴ‖)", "iw_pgpe_ob", {}, ("mountain_car", "reach_2dof")),
@@ -40,7 +42,12 @@ ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("+ 8 re-weighted steps per iteration, |Δτ/τ| ≤ 0.2", "truncated_iw_pgpe_ob",
      {"algo.optimizer": "trust_region", "algo.lr": 0.5, "algo.updates_per_iteration": 8, "algo.tau_max_change": 0.2},
      ("mountain_car", "reach_2dof")),
-    ("+ τ × 4 on a plateau (up to 8) = IW-PGPE-OB+", PLUS, {}, ("mountain_car", "reach_2dof")),
+    ("+ τ × 4 on a plateau (up to 8)", PLUS, NO_RESTARTS, ("mountain_car", "reach_2dof")),
+    ("+ restarts (5 iterations without a better return: fresh η, keep the best search) = IW-PGPE-OB+", PLUS, {},
+     ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ without keeping the best search", PLUS, {"algo.restart_keep_best": False}, ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ restarting around η (no fresh η)", PLUS, {"algo.restart_eta": False}, ("reach_2dof",)),
+    ("IW-PGPE-OB+ with restart patience 10", PLUS, {"algo.restart_patience": 10}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ without IW reuse (on-policy, 1 step)", PLUS,
      {"algo.weighting": "none", "algo.truncation": None, "algo.window": 1, "algo.updates_per_iteration": 1},
      ("mountain_car", "reach_2dof")),

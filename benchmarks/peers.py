@@ -133,6 +133,8 @@ OURS = {
     "PGPE-OB": ("pgpe_ob", {}),
     "IW-PGPE-OB": ("iw_pgpe_ob", {}),
     "Truncated IW-PGPE-OB": ("truncated_iw_pgpe_ob", {}),
+    "IW-PGPE-OB+ without restarts": ("iw_pgpe_ob_plus", {"algo.restart_patience": None, "algo.restart_eta": False,
+                                                         "algo.restart_keep_best": False}),
     "IW-PGPE-OB+": ("iw_pgpe_ob_plus", {}),
 }
 OURS_BEST = "IW-PGPE-OB+"
@@ -526,6 +528,7 @@ def ratio_line(rows: list[dict], task: Task, peer_tau0: float | None = None) -> 
 
 
 _COLORS = {"PGPE-OB": "C0", "IW-PGPE-OB": "C1", "Truncated IW-PGPE-OB": "C2", "IW-PGPE-OB+": "C3",
+           "IW-PGPE-OB+ without restarts": "C7",
            "evotorch PGPE": "C4", "MushroomRL PGPE": "C5"}
 
 

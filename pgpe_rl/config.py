@@ -85,8 +85,12 @@ class AlgoConfig:
     # Beyond the thesis (off by default): a trial whose best sampled return has not risen for
     # restart_patience iterations gets τ ← max(τ, algo.tau0) again (a restart around its η).
     restart_patience: Optional[int] = None
-    # a restart also re-draws η ~ N(0, eta0_std²) (a fresh start; the optimizer's state is kept)
+    # a restart also re-draws η ~ N(0, eta0_std²): a fresh search, whose stagnation is measured
+    # against its own best return, not the run's (the optimizer's state is kept)
     restart_eta: bool = False
+    # keep the best ended search (η, τ and the mean return of the iteration it ended at) and end
+    # the run on it where the last search has not done better (IPOP-CMA-ES returns its best too)
+    restart_keep_best: bool = False
     tau0: float = 1.0  # initial τ (or σ for REINFORCE)
     tau_floor: float = 0.05
     eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
@@ -257,6 +261,9 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("algo.explore_growth", a.explore_growth, "must be > 1 or null")
     if a.restart_patience is not None and a.restart_patience < 1:
         _fail("algo.restart_patience", a.restart_patience, "must be ≥ 1 or null")
+    if a.restart_patience is None and (a.restart_eta or a.restart_keep_best):
+        key = "algo.restart_eta" if a.restart_eta else "algo.restart_keep_best"
+        _fail(key, True, "applies to restarts: set algo.restart_patience too")
     if not a.explore_tau_max > 0:
         _fail("algo.explore_tau_max", a.explore_tau_max, "must be > 0")
     if a.min_ess is not None and not 0 < a.min_ess <= 1:

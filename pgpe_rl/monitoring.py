@@ -36,6 +36,7 @@ TAGS = (
     "diag/frac_truncated",
     "diag/grad_norm",
     "diag/n_records",
+    "diag/restarts",
 )
 
 

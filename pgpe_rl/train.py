@@ -214,6 +214,11 @@ class _Run:
         # algo.restart_patience: per trial, the best sampled return and the iterations since it rose
         self.best_return = torch.full((self.m,), -math.inf, dtype=DTYPE)
         self.stale = torch.zeros(self.m, dtype=torch.int64)
+        # algo.restart_keep_best: the best ended search per trial (score, η, τ); score −∞: none yet
+        self.incumbent: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        if self.family == "pgpe":
+            self.incumbent = (torch.full((self.m,), -math.inf, dtype=DTYPE), self.params.eta.detach().clone(),
+                              self.params.tau.detach().clone())
         # collector.workers > 1 (or shards > 1): the collections go through it, else the envs above
         self.sharded = build_sharded_collector(cfg, self.family)
 
@@ -314,26 +319,40 @@ class _Run:
                 tau, _ = plateau_tau_growth(self.params.tau.detach(), used["return"].reshape(self.m, -1), a.explore_growth,
                                             a.explore_tau_max)
                 self.params.tau.copy_(tau)
-        restarted = None
+        restarted = back = None
         if a.restart_patience is not None and self.family == "pgpe":
             # Beyond the thesis (algo.restart_patience, off by default): where the best sampled
             # return has not risen for that many iterations, widen τ back to τ₀ around η.
-            from pgpe_rl.estimators import stagnation_restart
+            # With algo.restart_eta a fresh η (a new search, judged against its own best); with
+            # algo.restart_keep_best the best ended search is kept, and the run ends on it where
+            # the last search (its score: this iteration's mean return) has not done better.
+            from pgpe_rl.estimators import keep_best_search, stagnation_restart
 
+            fresh_returns = records["return"].reshape(self.m, -1)
+            it = int(records["iteration"].reshape(-1)[0])
             with torch.no_grad():
+                ended = (fresh_returns.mean(-1), self.params.eta.detach().clone(), self.params.tau.detach().clone())
                 tau, self.best_return, self.stale, restarted = stagnation_restart(
-                    self.params.tau.detach(), self.best_return, self.stale, records["return"].reshape(self.m, -1),
-                    a.restart_patience, a.tau0)
+                    self.params.tau.detach(), self.best_return, self.stale, fresh_returns, a.restart_patience, a.tau0,
+                    reset_best=a.restart_eta)
                 self.params.tau.copy_(tau)
                 if a.restart_eta and bool(restarted.any()):
-                    it = int(records["iteration"].reshape(-1)[0])
                     fresh = a.eta0_std * torch.randn(self.params.eta.shape, generator=_gen(self.cfg.seed, "restart", it), dtype=DTYPE)
                     self.params.eta.copy_(torch.where(restarted.unsqueeze(-1), fresh, self.params.eta.detach()))
+                if a.restart_keep_best:
+                    self.incumbent = keep_best_search(self.incumbent, ended, restarted)
+                    if it == self.cfg.iterations - 1:  # the last update: end on the best search
+                        last = torch.where(restarted, torch.full_like(ended[0], -math.inf), ended[0])
+                        back = self.incumbent[0] > last
+                        self.params.eta.copy_(torch.where(back.unsqueeze(-1), self.incumbent[1], self.params.eta.detach()))
+                        self.params.tau.copy_(torch.where(back.unsqueeze(-1), self.incumbent[2], self.params.tau.detach()))
         for sched in self.schedulers:
             sched.step()
         out = {**{k: v for k, v in out.items()}, "clamped": clamped}
         if restarted is not None:
             out["restarted"] = restarted
+        if back is not None:
+            out["ended_on_best"] = back  # the last update: trials sent back to their best search
         return out
 
     def _loss(self, window):
@@ -438,6 +457,7 @@ class _Run:
             "diag/frac_truncated": out["frac_truncated"].mean().item(),
             "diag/grad_norm": out["grad_norm"].mean().item(),
             "diag/n_records": float(out["n_records"].item()),
+            **({"diag/restarts": float(out["restarted"].sum().item())} if "restarted" in out else {}),
         }
 
     # -- state -----------------------------------------------------------------------------
@@ -449,7 +469,8 @@ class _Run:
             "scheduler": [sc.state_dict() for sc in self.schedulers],
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
-            "restart": {"best_return": self.best_return.clone(), "stale": self.stale.clone()},
+            "restart": {"best_return": self.best_return.clone(), "stale": self.stale.clone(),
+                        **({"incumbent": [t.clone() for t in self.incumbent]} if self.incumbent is not None else {})},
             "history": [[t, s, v] for t, s, v in history],
             "eval": {
                 "steps": torch.tensor(self.eval_steps, dtype=torch.int64),
@@ -469,6 +490,8 @@ class _Run:
         if "restart" in state:
             self.best_return = state["restart"]["best_return"].clone()
             self.stale = state["restart"]["stale"].clone()
+            if "incumbent" in state["restart"]:
+                self.incumbent = tuple(t.clone() for t in state["restart"]["incumbent"])
         ev = state["eval"]
         self.eval_steps = [int(s) for s in ev["steps"]]
         self.eval_expected = list(ev["expected"].unbind(0))

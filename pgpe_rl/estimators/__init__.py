@@ -73,6 +73,7 @@ from pgpe_rl.estimators.updates import (
     normalized_step_size,
     plateau_tau_growth,
     stagnation_restart,
+    keep_best_search,
 )
 
 __all__ = [
@@ -85,6 +86,7 @@ __all__ = [
     "fisher_normalized_step",
     "plateau_tau_growth",
     "stagnation_restart",
+    "keep_best_search",
     "advantage_coefficients",
     "bound_relative_change",
     "centered_ranks",

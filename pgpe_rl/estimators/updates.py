@@ -7,6 +7,8 @@ For use with torch.optim see :class:`pgpe_rl.optim.NormalizedGradientAscent` and
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = [
@@ -18,6 +20,7 @@ __all__ = [
     "fisher_normalized_step",
     "plateau_tau_growth",
     "stagnation_restart",
+    "keep_best_search",
 ]
 
 DEFAULT_TAU_FLOOR = 0.05
@@ -159,18 +162,23 @@ def stagnation_restart(
     returns: torch.Tensor,
     patience: int,
     tau_restart: float,
+    reset_best: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Widen the search again where it has stopped finding anything better (not in the thesis).
 
     A restart rule in the spirit of IPOP-CMA-ES (Auger & Hansen 2005), without its population
     growth: per trial, ``best`` is the highest return sampled so far and ``stale`` the number of
     iterations since it last rose. Where ``stale`` reaches ``patience``, τ ← max(τ, τ_restart)
-    elementwise (η is kept: the search restarts wide around where it converged) and ``stale``
-    starts again from 0; elsewhere τ is returned unchanged bit for bit.
+    elementwise (η is kept here: the search restarts wide around where it converged; the caller
+    may also re-draw η) and ``stale`` starts again from 0; elsewhere τ is returned unchanged bit
+    for bit. With ``reset_best`` a restart also forgets the best (``best`` ← −∞ there): the new
+    search is judged by what it finds itself, not against the search before it, which a fresh
+    search from a new η would otherwise have to beat within ``patience`` iterations.
 
     Args:
         tau: ``[*B, d]``. best, stale: ``[*B]`` (float, int64). returns: ``[*B, N]``, the returns
             of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0.
+            reset_best: forget the best where a trial restarts.
 
     Returns:
         ``(tau, best, stale, restarted [*B])``.
@@ -187,4 +195,32 @@ def stagnation_restart(
     widened = torch.maximum(tau, torch.full_like(tau, tau_restart))
     tau = torch.where(restarted.unsqueeze(-1), widened, tau)
     stale = torch.where(restarted, torch.zeros_like(stale), stale)
+    if reset_best:
+        best = torch.where(restarted, torch.full_like(best, -math.inf), best)
     return tau, best, stale, restarted
+
+
+def keep_best_search(
+    incumbent: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    candidate: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    ended: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The best search so far, per trial, for restarts that keep it (not in the thesis).
+
+    Each of ``incumbent`` and ``candidate`` is ``(score [*B], eta [*B, d], tau [*B, d])``; the score
+    of a search is the mean return of the fresh episodes of the iteration at which it ended (its
+    estimate of J at the ρ it converged to, from episodes the run has paid for). Where ``ended``
+    and the candidate's score is higher, the candidate replaces the incumbent; elsewhere the
+    incumbent is returned unchanged bit for bit. The incumbent starts as ``(−∞, ·, ·)``.
+
+    Returns:
+        ``(score, eta, tau)`` of the new incumbent.
+    """
+    inc_score, inc_eta, inc_tau = incumbent
+    score, eta, tau = candidate
+    take = ended & (score > inc_score)
+    return (
+        torch.where(take, score, inc_score),
+        torch.where(take.unsqueeze(-1), eta, inc_eta),
+        torch.where(take.unsqueeze(-1), tau, inc_tau),
+    )

@@ -240,6 +240,96 @@ def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_b
         stagnation_restart(tau, best, stale, seq[0], patience=0, tau_restart=1.0)
 
 
+def test_stagnation_restart_with_reset_best_judges_a_new_search_by_its_own_best():
+    from pgpe_rl.estimators import stagnation_restart
+
+    tau = torch.full((2, 1), 0.05, dtype=D64)
+    best = torch.tensor([5.0, 5.0], dtype=D64)
+    stale = torch.tensor([1, 1])
+    r = torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=D64)  # neither beats 5: both reach patience 2
+    _, b_keep, _, restarted = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0)
+    _, b_reset, s_reset, restarted2 = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0, reset_best=True)
+    assert restarted.tolist() == restarted2.tolist() == [True, True]
+    assert b_keep.tolist() == [5.0, 5.0] and b_reset.tolist() == [-math.inf, -math.inf]
+    # the new search's first iteration is an improvement on its own (−∞) best, not a stale step
+    # against the old search's 5
+    _, b_next, s_next, again = stagnation_restart(tau, b_reset, s_reset, r - 3.0, patience=2, tau_restart=1.0, reset_best=True)
+    assert b_next.tolist() == [-2.0, -2.0] and s_next.tolist() == [0, 0] and not again.any()
+    _, _, s_old, _ = stagnation_restart(tau, b_keep, s_reset, r - 3.0, patience=2, tau_restart=1.0)
+    assert s_old.tolist() == [1, 1]  # without the reset it counts as stale
+
+
+def test_keep_best_search_takes_a_better_ended_search_only():
+    from pgpe_rl.estimators import keep_best_search
+
+    inc = (torch.tensor([-1.0, -1.0, -math.inf], dtype=D64), torch.zeros(3, 2, dtype=D64), torch.ones(3, 2, dtype=D64))
+    cand = (torch.tensor([0.0, -2.0, -5.0], dtype=D64), torch.full((3, 2), 7.0, dtype=D64), torch.full((3, 2), 0.1, dtype=D64))
+    ended = torch.tensor([True, True, True])
+    score, eta, tau = keep_best_search(inc, cand, ended)
+    assert score.tolist() == [0.0, -1.0, -5.0]  # trial 1's search was worse: the incumbent stays
+    assert torch.equal(eta[1], inc[1][1]) and torch.equal(tau[1], inc[2][1])
+    assert torch.equal(eta[0], cand[1][0]) and torch.equal(tau[2], cand[2][2])
+    # a search that has not ended never becomes the incumbent, however good
+    score2, eta2, _ = keep_best_search(inc, cand, torch.tensor([False, False, False]))
+    assert torch.equal(score2, inc[0]) and torch.equal(eta2, inc[1])
+
+
+def test_training_restart_keep_best_ends_each_trial_on_its_best_search(tmp_path):
+    """Patience 1 on the toy: trials restart often; the last update sends each trial back to the
+    best search it ended (by the mean return of the iteration it ended at) unless the last search
+    scores higher, and the checkpoint carries the incumbent (a resumed run ends on the same ρ)."""
+    import glob
+    import os
+
+    from pgpe_rl.checkpoint import latest_checkpoint
+    from pgpe_rl.train import _Run, train
+    from tests.training._util import compose_cfg
+
+    iters = 8
+    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=6", "episodes=4", f"iterations={iters}", "eval_episodes=2",
+            "logger=none", "algo.restart_patience=1", "algo.restart_eta=true", "algo.restart_keep_best=true")
+    run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
+    best = torch.full((6,), -math.inf, dtype=D64)
+    best_rho = [None] * 6
+    for it in range(iters):
+        records = run.collect(it).records
+        score = records["return"].reshape(6, -1).mean(-1)
+        pre = {}
+
+        def spy(*a, **k):
+            pre["eta"], pre["tau"] = run.params.eta.detach().clone(), run.params.tau.detach().clone()
+            return real(*a, **k)
+
+        import pgpe_rl.estimators as E
+        real = E.stagnation_restart
+        E.stagnation_restart = spy
+        try:
+            out = run.update(records)
+        finally:
+            E.stagnation_restart = real
+        for m in range(6):
+            if out["restarted"][m] and score[m] > best[m]:
+                best[m], best_rho[m] = score[m], (pre["eta"][m], pre["tau"][m])
+    back = out["ended_on_best"]
+    last = torch.where(out["restarted"], torch.full_like(score, -math.inf), score)
+    assert torch.equal(back, best > last)
+    assert back.any() and not back.all(), back  # both cases occur in this run
+    for m in range(6):
+        if back[m]:
+            assert torch.equal(run.params.eta.detach()[m], best_rho[m][0]) and torch.equal(run.params.tau.detach()[m], best_rho[m][1])
+    assert torch.equal(run.incumbent[0], best)
+
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], run.params.state_dict()[k]), k  # train() = the loop above
+    for last_ckpt in sorted(glob.glob(str(tmp_path / "ref" / "checkpoints" / "ckpt_*.pt")))[-1:]:
+        os.unlink(last_ckpt)
+    assert latest_checkpoint(str(tmp_path / "ref"))["iteration"] == iters - 1
+    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
+
+
 def test_training_restart_redraws_eta_and_resumes_bit_identical(tmp_path):
     """The toy task with patience 1 restarts trials during the run; the restart state is in the
     checkpoint, so a resumed run ends with the uninterrupted run's ρ."""
@@ -251,7 +341,7 @@ def test_training_restart_redraws_eta_and_resumes_bit_identical(tmp_path):
     from tests.training._util import compose_cfg
 
     args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=4", "episodes=4", "iterations=6", "eval_episodes=2", "logger=none",
-            "algo.restart_patience=1", "algo.restart_eta=true")
+            "algo.restart_patience=1", "algo.restart_eta=true", "algo.restart_keep_best=false")
     run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
     seen = False
     for it in range(6):

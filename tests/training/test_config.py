@@ -83,6 +83,9 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=iw_pgpe_ob_plus", "algo.min_ess=0"], r"algo\.min_ess=0\.0: must be in \(0, 1\]"),
     (["algo=iw_pgpe_ob_plus", "algo.restart_patience=0"], r"algo\.restart_patience=0: must be ≥ 1"),
     (["algo=reinforce_ob", "algo.restart_patience=5"], r"algo\.restart_patience=5: restarts of τ are an option of the PGPE family"),
+    (["algo=iw_pgpe_ob_plus", "algo.restart_patience=null", "algo.restart_keep_best=true"],
+     r"algo\.restart_eta=True: applies to restarts: set algo\.restart_patience too"),
+    (["algo=iw_pgpe_ob", "algo.restart_keep_best=true"], r"algo\.restart_keep_best=True: applies to restarts"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):

@@ -22,6 +22,6 @@ def test_iw_pgpe_ob_plus_beats_the_thesis_iw_pgpe_ob_on_mountain_car(tmp_path):
     assert (plus.mean_policy_return[0] == thesis.mean_policy_return[0]).all()  # the same Θ₀ per trial
     at_goal_plus = (plus.mean_policy_return[-1] >= THRESHOLD).float().mean()
     at_goal_thesis = (thesis.mean_policy_return[-1] >= THRESHOLD).float().mean()
-    # measured: seed 7 (this test) 0.50 vs 0.00 of the trials at the goal; seeds 8, 9: 0.81 vs 0.06,
-    # 0.75 vs 0.00. benchmarks/peers.py has the full protocol (40 seeds, 1000 episodes, the peers)
+    # measured (with restarts): seed 7 (this test) 0.50 vs 0.00 of the trials at the goal; seeds 8,
+    # 9: 0.81 vs 0.06, 0.56 vs 0.00. benchmarks/peers.py has the full protocol (40 seeds, 1000 episodes, the peers)
     assert at_goal_plus >= 0.4 and at_goal_plus >= at_goal_thesis + 0.3, (float(at_goal_plus), float(at_goal_thesis))
