@@ -352,9 +352,49 @@ class _Lockstep:
             raise (real or errors)[0]
 
 
+#: the restart rule of IW-PGPE-OB+ (algo.restart_patience, restart_eta, restart_keep_best), given
+#: to each peer's best grid point too: a check that our lead is not the restarts alone
+PEER_RESTART_PATIENCE = 5
+
+
+class _PeerRestarts:
+    """IW-PGPE-OB+'s restart rule around a peer's searcher, for one seed: after ``patience``
+    iterations whose sampled returns beat none of the search's own best, the search restarts from
+    a fresh centre ~ N(0, I) (the peer's own constructor, τ₀ again); the best ended search (the
+    mean return of the iteration it ended at) is kept and the run ends on it where the last search
+    has not done better — ``pgpe_rl.estimators.stagnation_restart`` and ``keep_best_search``."""
+
+    def __init__(self, patience: int, dim: int, seed: int):
+        self.patience, self.best, self.stale = patience, -math.inf, 0
+        self.gen = torch.Generator().manual_seed(seed)
+        self.dim = dim
+        self.inc_score, self.inc = -math.inf, None  # (centre, stdev) of the best ended search
+        self.last_score = -math.inf
+        self.restarts = 0
+
+    def observe(self, returns: torch.Tensor, centre: torch.Tensor, stdev: torch.Tensor) -> torch.Tensor | None:
+        """One iteration's sampled returns and the search's ρ after it; a fresh centre if it restarts."""
+        top = float(returns.max())
+        self.stale = 0 if top > self.best else self.stale + 1
+        self.best = max(self.best, top)
+        self.last_score = float(returns.mean())
+        if self.stale < self.patience:
+            return None
+        if self.last_score > self.inc_score:
+            self.inc_score, self.inc = self.last_score, (centre.clone(), stdev.clone())
+        self.best, self.stale, self.last_score = -math.inf, 0, -math.inf
+        self.restarts += 1
+        return torch.randn(self.dim, generator=self.gen, dtype=DTYPE)
+
+    def final(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The (centre, stdev) to end on, or None to keep the last search's."""
+        return self.inc if self.inc is not None and self.inc_score > self.last_score else None
+
+
 def run_evotorch(task: Task, ev: Evaluator, eta0: torch.Tensor, lr: float, base_seed: int, tau0: float = 1.0,
-                 iterations: int | None = None) -> Result:
-    """evotorch's PGPE class with its defaults, one searcher and one Problem per seed."""
+                 iterations: int | None = None, restart_patience: int | None = None) -> Result:
+    """evotorch's PGPE class with its defaults, one searcher and one Problem per seed (with
+    ``restart_patience``: IW-PGPE-OB+'s restart rule around it, :class:`_PeerRestarts`)."""
     import logging
 
     from evotorch import Problem
@@ -367,39 +407,71 @@ def run_evotorch(task: Task, ev: Evaluator, eta0: torch.Tensor, lr: float, base_
     final = torch.empty(2, seeds, d, dtype=DTYPE)
     lock = _Lockstep(ev, seeds, base_seed)
 
+    restarters = [None if restart_patience is None else _PeerRestarts(restart_patience, d, 7_000_000 + _seed_of(base_seed, s))
+                  for s in range(seeds)]
+
     def body(s: int) -> None:
-        state: dict = {"searcher": None, "round": 0}
+        state: dict = {"searcher": None, "round": 0, "returns": None, "centre": eta0[s]}
 
         def fitness(x: torch.Tensor) -> torch.Tensor:
             # the population was drawn from the current centre: evaluate the centre (the mean
             # policy after the update that produced it) in the same batched call
             searcher = state["searcher"]
-            centre = searcher.status["center"].to(DTYPE) if searcher is not None else eta0[s]
+            centre = searcher.status["center"].to(DTYPE) if searcher is not None else state["centre"]
             r = lock(s, torch.cat([x.to(DTYPE), centre.unsqueeze(0)]))
             curve[state["round"], s] = r[-1]
             state["round"] += 1
+            state["returns"] = r[:-1]
             return r[:-1].to(x.dtype)
 
         problem = Problem("max", fitness, solution_length=d, vectorized=True, dtype=DTYPE,
                           seed=_seed_of(base_seed, s), initial_bounds=(-1.0, 1.0))
-        searcher = PGPE(problem, popsize=task.episodes, center_learning_rate=lr, stdev_learning_rate=EVOTORCH_STDEV_LR,
-                        stdev_init=tau0, center_init=eta0[s].clone())
-        state["searcher"] = searcher
+
+        def searcher_from(centre: torch.Tensor):
+            state["searcher"], state["centre"] = None, centre
+            state["searcher"] = PGPE(problem, popsize=task.episodes, center_learning_rate=lr,
+                                     stdev_learning_rate=EVOTORCH_STDEV_LR, stdev_init=tau0, center_init=centre.clone())
+
+        searcher_from(eta0[s])
         for _ in range(iters + 1):  # step 1 only evaluates; steps 2.. update from it, then evaluate
-            searcher.step()
-        final[0, s] = searcher.status["center"].to(DTYPE)
-        final[1, s] = searcher.status["stdev"].to(DTYPE)
+            state["searcher"].step()
+            st = state["searcher"].status
+            if restarters[s] is not None:
+                # a restarted search's first step only evaluates its fresh centre's population
+                fresh = restarters[s].observe(state["returns"], st["center"].to(DTYPE), st["stdev"].to(DTYPE))
+                if fresh is not None:
+                    searcher_from(fresh)
+        st = state["searcher"].status
+        final[0, s], final[1, s] = st["center"].to(DTYPE), st["stdev"].to(DTYPE)
 
     t0 = time.perf_counter()
     lock.run([lambda s=s: body(s) for s in range(seeds)])
     wall = time.perf_counter() - t0
+    return _peer_result(ev, "evotorch PGPE", f"lr={lr}", restarters, final, curve, wall, base_seed)
+
+
+def _peer_result(ev: Evaluator, label: str, setting: str, restarters: list, final: torch.Tensor, curve: torch.Tensor,
+                 wall: float, base_seed: int) -> Result:
+    """A peer's Result from its curve ``[I+1, S]`` and final ``(centre, stdev)`` ``[2, S, d]``. With
+    restarts, each seed first goes back to its best ended search where the last search has not
+    done better, and the mean policy it ends on is evaluated (the curve's last point, a test
+    episode as every one)."""
+    iters, seeds = curve.shape[0] - 1, curve.shape[1]
+    if restarters[0] is not None:
+        back = [s for s, r in enumerate(restarters) if r.final() is not None]
+        for s in back:
+            final[0, s], final[1, s] = restarters[s].final()
+        if back:
+            curve[-1, back] = ev.returns(final[0, back], seed=base_seed + iters)
+        label, setting = label + " + restarts", setting + f", restarts P={restarters[0].patience}"
     fe = final_expected(ev, final[0], final[1], base_seed)
-    return Result("evotorch PGPE", "peer", f"lr={lr}", torch.arange(iters + 1) * task.episodes, curve, fe, wall, iters, seeds)
+    return Result(label, "peer", setting, torch.arange(iters + 1) * ev.task.episodes, curve, fe, wall, iters, seeds)
 
 
 def run_mushroom(task: Task, ev: Evaluator, eta0: torch.Tensor, eps: float, base_seed: int, tau0: float = 1.0,
-                 iterations: int | None = None) -> Result:
-    """MushroomRL's PGPE with AdaptiveOptimizer(eps), one agent per seed, stepped in lockstep."""
+                 iterations: int | None = None, restart_patience: int | None = None) -> Result:
+    """MushroomRL's PGPE with AdaptiveOptimizer(eps), one agent per seed, stepped in lockstep
+    (with ``restart_patience``: IW-PGPE-OB+'s restart rule around it, :class:`_PeerRestarts`)."""
     from mushroom_rl.algorithms.policy_search import PGPE
     from mushroom_rl.core import MDPInfo
     from mushroom_rl.distributions import GaussianDiagonalDistribution
@@ -412,9 +484,14 @@ def run_mushroom(task: Task, ev: Evaluator, eta0: torch.Tensor, eps: float, base
     curve = torch.empty(iters + 1, seeds, dtype=DTYPE)
     info = MDPInfo(Box(-np.inf, np.inf, (1,)), Box(-np.inf, np.inf, (1,)), float(ev.cfg.gamma), int(ev.cfg.horizon))
     t0 = time.perf_counter()
-    dists = [GaussianDiagonalDistribution(eta0[s].numpy().copy(), tau0 * np.ones(d)) for s in range(seeds)]
-    # the policy argument is not used: we run the episodes (its distribution's θ through our env)
-    agents = [PGPE(info, dist, None, AdaptiveOptimizer(eps=eps)) for dist in dists]
+    def agent_from(centre: np.ndarray):
+        # the policy argument is not used: we run the episodes (its distribution's θ through our env)
+        dist = GaussianDiagonalDistribution(centre.copy(), tau0 * np.ones(d))
+        return dist, PGPE(info, dist, None, AdaptiveOptimizer(eps=eps))
+
+    dists, agents = map(list, zip(*[agent_from(eta0[s].numpy()) for s in range(seeds)]))
+    restarters = [None if restart_patience is None else _PeerRestarts(restart_patience, d, 7_000_000 + _seed_of(base_seed, s))
+                  for s in range(seeds)]
     # its distribution samples from NumPy's global generator: one saved state per seed
     rng = [np.random.RandomState(_seed_of(base_seed, s) % 2**32).get_state() for s in range(seeds)]
     saved = np.random.get_state()
@@ -434,12 +511,17 @@ def run_mushroom(task: Task, ev: Evaluator, eta0: torch.Tensor, eps: float, base
             curve[it] = r[:, -1]
             for s, agent in enumerate(agents):
                 agent._update(r[s, :-1].numpy(), thetas[s])
+                if restarters[s] is not None:
+                    rho = torch.as_tensor(dists[s].get_parameters().copy(), dtype=DTYPE)
+                    fresh = restarters[s].observe(r[s, :-1], rho[:d], rho[d:])
+                    if fresh is not None:
+                        dists[s], agents[s] = agent_from(fresh.numpy())
     finally:
         np.random.set_state(saved)
     wall = time.perf_counter() - t0
     params = torch.stack([torch.as_tensor(dist.get_parameters().copy(), dtype=DTYPE) for dist in dists])
-    fe = final_expected(ev, params[:, :d], params[:, d:], base_seed)
-    return Result("MushroomRL PGPE", "peer", f"eps={eps}", torch.arange(iters + 1) * n, curve, fe, wall, iters, seeds)
+    final = torch.stack([params[:, :d], params[:, d:]])
+    return _peer_result(ev, "MushroomRL PGPE", f"eps={eps}", restarters, final, curve, wall, base_seed)
 
 
 def calibrate_reach() -> list[tuple[str, float, float]]:
@@ -529,7 +611,8 @@ def ratio_line(rows: list[dict], task: Task, peer_tau0: float | None = None) -> 
 
 _COLORS = {"PGPE-OB": "C0", "IW-PGPE-OB": "C1", "Truncated IW-PGPE-OB": "C2", "IW-PGPE-OB+": "C3",
            "IW-PGPE-OB+ without restarts": "C7",
-           "evotorch PGPE": "C4", "MushroomRL PGPE": "C5"}
+           "evotorch PGPE": "C4", "MushroomRL PGPE": "C5", "evotorch PGPE + restarts": "C8",
+           "MushroomRL PGPE + restarts": "C9"}
 
 
 def figure(tasks: dict[str, dict], path: str) -> None:
@@ -602,6 +685,18 @@ def run_task(task: Task, seeds: int, base_seed: int, peer_tau0s: list[float], it
         for eps in MUSHROOM_EPS[task.name]:
             r = run_mushroom(task, ev, eta0, eps * tau0**2, base_seed, tau0=tau0, iterations=iterations)
             r.setting += note
+            add(r, tau0)
+    # each peer's best grid point (per τ₀) again with IW-PGPE-OB+'s restart rule
+    for tau0 in peer_tau0s:
+        for method, run, key in (("evotorch PGPE", run_evotorch, "lr"), ("MushroomRL PGPE", run_mushroom, "eps")):
+            grid = [(res, row) for res, row in zip(results, rows) if res.label == method and row["tau0"] == tau0]
+            best_res, best_row = grid[0]
+            for res, row in grid[1:]:
+                if _better(row, best_row):
+                    best_res, best_row = res, row
+            value = float(best_res.setting.split(",")[0].removeprefix(f"{key}="))
+            r = run(task, ev, eta0, value, base_seed, tau0=tau0, iterations=iterations, restart_patience=PEER_RESTART_PATIENCE)
+            r.setting += "" if tau0 == 1.0 else f", τ₀={tau0:g}"
             add(r, tau0)
     for label, (algo, overrides) in OURS.items():
         r = run_ours(task, ev, label, algo, overrides, seeds, base_seed, iterations)

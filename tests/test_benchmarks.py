@@ -23,3 +23,49 @@ def test_benchmark_script_starts(script, tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "usage:" in p.stdout
+
+
+def _peers_harness():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("peers_harness_test", os.path.join(REPO, "benchmarks", "peers.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["peers_harness_test"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_peer_restarts_follow_the_rule_of_iw_pgpe_ob_plus():
+    """The restart rule the peers get (benchmarks/peers.py) is the library's: a search restarts
+    after `patience` iterations that beat none of its own best, the best ended search (by its
+    last iteration's mean return) is kept, and the run ends on it unless the last search scores
+    higher."""
+    import math
+
+    import torch
+
+    from pgpe_rl.estimators import keep_best_search, stagnation_restart
+
+    peers = _peers_harness()
+    g = torch.Generator().manual_seed(3)
+    returns = [torch.randn(4, generator=g, dtype=torch.float64) + (0.0 if k < 6 else 3.0) for k in range(14)]
+    rule = peers._PeerRestarts(patience=2, dim=3, seed=0)
+    tau, best, stale = torch.ones(1, 3, dtype=torch.float64), torch.full((1,), -math.inf, dtype=torch.float64), torch.zeros(1, dtype=torch.int64)
+    inc = (torch.full((1,), -math.inf, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64), torch.ones(1, 3, dtype=torch.float64))
+    restarts = 0
+    for k, r in enumerate(returns):
+        centre, stdev = torch.full((3,), float(k), dtype=torch.float64), torch.full((3,), 0.1 * k, dtype=torch.float64)
+        fresh = rule.observe(r, centre, stdev)
+        ended = (r.mean().reshape(1), centre.reshape(1, 3), stdev.reshape(1, 3))
+        _, best, stale, restarted = stagnation_restart(tau, best, stale, r.reshape(1, 4), 2, 1.0, reset_best=True)
+        inc = keep_best_search(inc, ended, restarted)
+        assert (fresh is not None) == bool(restarted), k
+        restarts += int(bool(restarted))
+        last = -math.inf if bool(restarted) else float(r.mean())
+    assert restarts >= 2
+    assert rule.inc_score == float(inc[0])
+    expect = None if not float(inc[0]) > last else (inc[1][0], inc[2][0])
+    got = rule.final()
+    assert (got is None) == (expect is None)
+    if got is not None:
+        assert torch.equal(got[0], expect[0]) and torch.equal(got[1], expect[1])
