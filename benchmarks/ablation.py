@@ -51,6 +51,9 @@ ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB+ without IW reuse (on-policy, 1 step)", PLUS,
      {"algo.weighting": "none", "algo.truncation": None, "algo.window": 1, "algo.updates_per_iteration": 1},
      ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ without IW reuse and without restarts", PLUS,
+     {"algo.weighting": "none", "algo.truncation": None, "algo.window": 1, "algo.updates_per_iteration": 1, **NO_RESTARTS},
+     ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ without truncation", PLUS, {"algo.truncation": None}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ reusing all records", PLUS, {"algo.window": None}, ("mountain_car",)),
     ("IW-PGPE-OB+ without the optimal baseline", PLUS, {"algo.baseline": "none"}, ("mountain_car", "reach_2dof")),
@@ -86,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", default="outputs/ablation")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="2 seeds, 3 iterations, the first 3 rows: a smoke run")
+    ap.add_argument("--rows", nargs="+", metavar="TEXT", help="only the rows whose label contains one of these")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
@@ -95,7 +99,8 @@ def main(argv: list[str] | None = None) -> None:
         task = peers.TASKS[name]
         ev = peers.Evaluator(task)
         seeds, iterations = (2, 3) if args.quick else (SEEDS[name], None)
-        rows = [r for r in ROWS if name in r[3]][: 3 if args.quick else None]
+        rows = [r for r in ROWS if name in r[3] and (not args.rows or any(t in r[0] for t in args.rows))]
+        rows = rows[: 3 if args.quick else None]
         print(f"{name}: {seeds} tuning seeds (base seed {TUNING_SEED})")
         out = []
         for label, algo, overrides, _ in rows:

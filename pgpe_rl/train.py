@@ -457,7 +457,8 @@ class _Run:
             "diag/frac_truncated": out["frac_truncated"].mean().item(),
             "diag/grad_norm": out["grad_norm"].mean().item(),
             "diag/n_records": float(out["n_records"].item()),
-            **({"diag/restarts": float(out["restarted"].sum().item())} if "restarted" in out else {}),
+            # trials restarted this iteration (algo.restart_patience; 0 without restarts)
+            "diag/restarts": float(out["restarted"].sum().item()) if "restarted" in out else 0.0,
         }
 
     # -- state -----------------------------------------------------------------------------
