@@ -35,11 +35,16 @@ is its own searcher / agent, and their episodes of one round go through the env 
   drive its ``_update(Jep, theta)`` with θ drawn from its own ``distribution.sample()`` (NumPy's
   global generator, one saved state per seed) and returns from our env, not its ``Core`` episode
   loop, so that the episodes are ours.
+* **+ restarts**: each peer's best grid point (per τ₀) again, with IW-PGPE-OB+'s restart rule
+  wrapped around the peer's own searcher (:class:`_PeerRestarts`: after
+  :data:`PEER_RESTART_PATIENCE` iterations that beat none of the search's best, the peer's
+  constructor again from a fresh centre ~ N(0, I); the best ended search is kept and returned),
+  a check that our lead is not the restarts alone.
 * **pgpe_rl**: PGPE-OB, IW-PGPE-OB and truncated IW-PGPE-OB with the thesis' step rule
   ε = c/‖∇ρĴ‖ (``configs/algo/{pgpe_ob,iw_pgpe_ob,truncated_iw_pgpe_ob}.yaml``, c = 1 mountain
   car, 0.1 humanoid), and IW-PGPE-OB+ (``configs/algo/iw_pgpe_ob_plus.yaml``,
   ``docs/winning.md``), chosen by ``benchmarks/ablation.py`` on seeds (base seed 1) disjoint
-  from the ones reported here (base seed 0).
+  from the ones reported here (base seed 0), and IW-PGPE-OB+ without its restarts.
 
 Every peer grid point is run on the reported seeds and the best is reported (which favours the
 peers: ours was chosen on other seeds). The grids (:data:`EVOTORCH_LRS`, :data:`MUSHROOM_EPS`)
