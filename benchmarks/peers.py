@@ -367,33 +367,40 @@ class _PeerRestarts:
     iterations whose sampled returns beat none of the search's own best, the search restarts from
     a fresh centre ~ N(0, I) (the peer's own constructor, τ₀ again); the best ended search (the
     mean return of the iteration it ended at) is kept and the run ends on it where the last search
-    has not done better — ``pgpe_rl.estimators.stagnation_restart`` and ``keep_best_search``."""
+    has not done better. The library's own functions on a batch of one:
+    ``pgpe_rl.estimators.stagnation_restart`` and ``keep_best_search``."""
 
     def __init__(self, patience: int, dim: int, seed: int):
-        self.patience, self.best, self.stale = patience, -math.inf, 0
+        self.patience, self.dim = patience, dim
         self.gen = torch.Generator().manual_seed(seed)
-        self.dim = dim
-        self.inc_score, self.inc = -math.inf, None  # (centre, stdev) of the best ended search
-        self.last_score = -math.inf
-        self.restarts = 0
+        self.best = torch.full((1,), -math.inf, dtype=DTYPE)
+        self.stale = torch.zeros(1, dtype=torch.int64)
+        self.incumbent = (torch.full((1,), -math.inf, dtype=DTYPE), torch.zeros(1, dim, dtype=DTYPE),
+                          torch.zeros(1, dim, dtype=DTYPE))
+        self.last_score = -math.inf  # the last search's score; −∞ where it has just restarted
 
     def observe(self, returns: torch.Tensor, centre: torch.Tensor, stdev: torch.Tensor) -> torch.Tensor | None:
         """One iteration's sampled returns and the search's ρ after it; a fresh centre if it restarts."""
-        top = float(returns.max())
-        self.stale = 0 if top > self.best else self.stale + 1
-        self.best = max(self.best, top)
-        self.last_score = float(returns.mean())
-        if self.stale < self.patience:
-            return None
-        if self.last_score > self.inc_score:
-            self.inc_score, self.inc = self.last_score, (centre.clone(), stdev.clone())
-        self.best, self.stale, self.last_score = -math.inf, 0, -math.inf
-        self.restarts += 1
-        return torch.randn(self.dim, generator=self.gen, dtype=DTYPE)
+        from pgpe_rl.estimators import keep_best_search, stagnation_restart
+
+        r = returns.to(DTYPE).reshape(1, -1)
+        stdev = stdev.to(DTYPE).reshape(1, -1)
+        _, self.best, self.stale, restarted = stagnation_restart(stdev, self.best, self.stale, r, self.patience, 1.0,
+                                                                 reset_best=True)
+        ended = (r.mean(-1), centre.to(DTYPE).reshape(1, -1).clone(), stdev.clone())
+        self.incumbent = keep_best_search(self.incumbent, ended, restarted)
+        self.last_score = -math.inf if bool(restarted) else float(ended[0])
+        return torch.randn(self.dim, generator=self.gen, dtype=DTYPE) if bool(restarted) else None
+
+    @property
+    def inc_score(self) -> float:
+        return float(self.incumbent[0])
 
     def final(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The (centre, stdev) to end on, or None to keep the last search's."""
-        return self.inc if self.inc is not None and self.inc_score > self.last_score else None
+        if self.inc_score > self.last_score:
+            return self.incumbent[1][0], self.incumbent[2][0]
+        return None
 
 
 def run_evotorch(task: Task, ev: Evaluator, eta0: torch.Tensor, lr: float, base_seed: int, tau0: float = 1.0,

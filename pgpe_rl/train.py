@@ -331,7 +331,9 @@ class _Run:
             fresh_returns = records["return"].reshape(self.m, -1)
             it = int(records["iteration"].reshape(-1)[0])
             with torch.no_grad():
-                ended = (fresh_returns.mean(-1), self.params.eta.detach().clone(), self.params.tau.detach().clone())
+                # ρ as the search ends, before a restart replaces it (only kept with restart_keep_best)
+                ended = ((fresh_returns.mean(-1), self.params.eta.detach().clone(), self.params.tau.detach().clone())
+                         if a.restart_keep_best else None)
                 tau, self.best_return, self.stale, restarted = stagnation_restart(
                     self.params.tau.detach(), self.best_return, self.stale, fresh_returns, a.restart_patience, a.tau0,
                     reset_best=a.restart_eta)
