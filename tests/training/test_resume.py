@@ -93,3 +93,28 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(compose_cfg(*ARGS, f"resume={tmp_path}"))
+
+
+def test_a_flipped_byte_in_the_newest_checkpoints_eta_falls_back_and_ends_bit_identical(tmp_path):
+    import pytest
+
+    from pgpe_rl.checkpoint import checkpoint_path
+
+    run_dir = str(tmp_path / "run")
+    args = ["env=toy", "trials=2", "episodes=6", "iterations=6", "eval_episodes=8", "logger=none"]
+    ref = train(compose_cfg(*args), run_dir=run_dir)
+    newest = checkpoint_path(run_dir, 6)
+    eta = torch.load(newest, weights_only=True)["loss"]["hyper_policy.eta"]
+    raw = eta.contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+    with open(newest, "rb") as f:
+        data = bytearray(f.read())
+    at = data.find(raw)
+    assert at >= 0
+    data[at + 3] ^= 0x10  # one byte of η[0, 0]'s mantissa
+    with open(newest, "wb") as f:
+        f.write(bytes(data))
+    assert not torch.equal(torch.load(newest, weights_only=True)["loss"]["hyper_policy.eta"], eta)
+    with pytest.warns(RuntimeWarning, match=r"skipping unusable checkpoint: corrupt checkpoint .*ckpt_00000006.pt"):
+        res = train(compose_cfg(*args, f"resume={run_dir}"))
+    assert torch.equal(res.params["eta"], ref.params["eta"]) and torch.equal(res.params["tau"], ref.params["tau"])
+    assert torch.equal(latest_checkpoint(run_dir)["loss"]["hyper_policy.eta"], ref.params["eta"])
