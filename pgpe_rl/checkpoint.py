@@ -70,9 +70,11 @@ def content_digest(state: dict[str, Any]) -> str:
 
     def walk(v: Any) -> None:
         if torch.is_tensor(v):
-            t = v.detach().cpu().contiguous()
+            t = v.detach().cpu()
             h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-            h.update(memoryview(t.reshape(-1).view(torch.uint8).numpy()))
+            # a fresh stride-1 copy: expanded or size-1 tensors may have stride 0, which view refuses
+            flat = torch.empty(t.numel(), dtype=t.dtype).copy_(t.reshape(-1))
+            h.update(memoryview(flat.view(torch.uint8).numpy()))
         elif isinstance(v, dict):
             h.update(f"D{len(v)}".encode())
             for k in sorted(v, key=str):

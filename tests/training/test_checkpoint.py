@@ -131,3 +131,12 @@ def test_a_version_1_checkpoint_without_a_digest_still_loads(tmp_path):
     path = str(tmp_path / "v1.pt")
     torch.save({"format_version": 1, "iteration": 4, "config_yaml": "seed: 0\n"}, path)
     assert load_checkpoint(path)["iteration"] == 4
+
+
+def test_expanded_and_empty_tensors_are_digested(tmp_path):
+    # a [1] view of an expanded scalar has stride 0 and counts as contiguous (the records'
+    # iteration column of a one-trial run is one)
+    state = {"x": torch.tensor([1.0], dtype=torch.float64).expand(4)[:1], "y": torch.ones(2, 1).expand(2, 3), "z": torch.zeros(0, 4)}
+    save_checkpoint(str(tmp_path), state, iteration=0)
+    loaded = load_checkpoint(checkpoint_path(str(tmp_path), 0))
+    assert torch.equal(loaded["y"], torch.ones(2, 3))
