@@ -468,7 +468,9 @@ class _RayActors:
     """One Ray actor per worker, on the running Ray instance or one started here."""
 
     def __init__(self, workers: list[ShardWorker], *, address: str | None, cpus_per_worker: float) -> None:
-        import ray
+        from pgpe_rl._optional import require
+
+        ray = require("ray")
 
         self.workers = workers
         self.owns_ray = False
