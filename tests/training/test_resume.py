@@ -19,15 +19,15 @@ from ._util import compose_cfg, cli, tb_scalars
 ARGS = ["env=toy", "trials=2", "episodes=6", "iterations=24", "eval_episodes=8", "logger.progress=false", "logger.plot=false"]
 
 
-def _wait_for(predicate, proc, timeout=900.0):  # a guard against hangs, not a speed check
-    t0 = time.time()
-    while not predicate():
+def _wait_for(path, proc, timeout=900.0):  # a guard against hangs, not a speed check
+    t0 = time.monotonic()
+    while not os.path.exists(path):
         if proc.poll() is not None:
             raise AssertionError(f"the run ended before the kill point:\n{proc.stdout.read()}")
-        if time.time() - t0 > timeout:
+        if time.monotonic() - t0 > timeout:
             proc.kill()
             raise AssertionError("timed out waiting for the kill point")
-        time.sleep(0.005)
+        time.sleep(0.01)
 
 
 def _ckpt_iters(run_dir):
@@ -40,27 +40,35 @@ def _kill(proc):
     proc.stdout.close()
 
 
+def _tmp_files(run_dir):
+    return glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp"))
+
+
 def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
     ref = train(compose_cfg(*ARGS, "logger=none"), run_dir=str(tmp_path / "reference"))
 
     run_dir = str(tmp_path / "run")
+    ckpts = os.path.join(run_dir, "checkpoints")
     overrides = [*ARGS, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
-    # 1. kill inside a checkpoint write: the temporary file exists, os.replace has not happened
-    p = cli(overrides, cwd=str(tmp_path), env={"PGPE_RL_FAULT_SAVE_DELAY": "0.3"})
-    _wait_for(lambda: bool(_ckpt_iters(run_dir)) and _ckpt_iters(run_dir)[-1] >= 3
-              and bool(glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp"))), p)
+    # The kill points are where the run pauses itself (PGPE_RL_FAULT_PAUSE, pgpe_rl._io), not
+    # moments in time: the test does not depend on the machine's load.
+    # 1. kill inside a checkpoint write: the temporary file is written, os.replace has not happened
+    p = cli(overrides, cwd=str(tmp_path), env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000004.pt:inside"})
+    _wait_for(os.path.join(ckpts, "ckpt_00000004.pt.paused-inside"), p)
     _kill(p)
-    assert glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")), "the kill was not inside a write"
+    assert _tmp_files(run_dir), "the kill was not inside a write"
     killed_at = _ckpt_iters(run_dir)[-1]
-    assert killed_at < 24
+    assert killed_at == 3
 
-    # 2. resume, and kill again between checkpoints, after it has logged further
-    p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra2'}"], cwd=str(tmp_path))
-    _wait_for(lambda: _ckpt_iters(run_dir)[-1] >= killed_at + 5, p)
-    time.sleep(0.05)
+    # 2. resume, and kill again between checkpoints (iteration 9 written, 10 not begun), after it
+    #    has logged further
+    p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra2'}"], cwd=str(tmp_path),
+            env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000010.pt:before"})
+    _wait_for(os.path.join(ckpts, "ckpt_00000010.pt.paused-before"), p)
+    assert not _tmp_files(run_dir), "the resumed run left the killed write's temporary file"
     _kill(p)
     second = _ckpt_iters(run_dir)[-1]
-    assert killed_at + 5 <= second < 24
+    assert second == 9
 
     # 3. resume to the end
     p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra3'}"], cwd=str(tmp_path))
