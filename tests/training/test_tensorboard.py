@@ -23,8 +23,24 @@ def _free_port() -> int:
 
 
 def _get(url: str):
-    with urllib.request.urlopen(url, timeout=5) as r:
+    with urllib.request.urlopen(url, timeout=60) as r:
         return json.loads(r.read().decode())
+
+
+def _poll(url: str, done, guard: float = 600.0):
+    """GET ``url`` until ``done(reply)``: TensorBoard starts, then loads the event files in the
+    background, at a pace set by the machine's load. ``guard`` only stops a hang; nothing here
+    measures time."""
+    reply, t0 = None, time.monotonic()
+    while time.monotonic() - t0 < guard:
+        try:
+            reply = _get(url)
+            if done(reply):
+                return reply
+        except OSError:  # not listening yet, or a read that timed out
+            pass
+        time.sleep(0.5)
+    return reply
 
 
 def test_tensorboard_serves_the_run_scalars(tmp_path):
@@ -39,24 +55,22 @@ def test_tensorboard_serves_the_run_scalars(tmp_path):
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        tags, t0 = None, time.time()
-        while time.time() - t0 < 90:
-            try:
-                tags = _get(f"{base}/data/plugin/scalars/tags")
-                if tags.get(".", {}).get("eval/expected_return"):
-                    break
-            except OSError:
-                pass
-            time.sleep(0.5)
+        want = {"eval/expected_return", "diag/ess", "train/return_mean"}
+        tags = _poll(f"{base}/data/plugin/scalars/tags", lambda t: want <= set(t.get(".", {})))
         assert tags and "." in tags, f"tensorboard did not serve the run: {tags}"
         served = set(tags["."])
-        assert {"eval/expected_return", "diag/ess", "train/return_mean"} <= served
+        assert want <= served
         query = urllib.parse.urlencode({"run": ".", "tag": "eval/expected_return"})
-        points = _get(f"{base}/data/plugin/scalars/scalars?{query}")
+        # all 6 points, not the first ones it has read so far
+        points = _poll(f"{base}/data/plugin/scalars/scalars?{query}", lambda pts: len(pts) >= 6)
         expected = [(s, v) for t, s, v in history if t == "eval/expected_return"]
         assert [p[1] for p in points] == [s for s, _ in expected] == list(range(6))
         for (_, _, value), (_, want) in zip(points, expected):
             assert abs(value - want) < 1e-5 * max(1.0, abs(want))
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
