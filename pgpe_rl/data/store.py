@@ -1,39 +1,63 @@
-"""The replay store of per-episode records, on torchrl's ``LazyTensorStorage`` (§4.2).
+"""The replay store of per-episode records: a torchrl ``TensorDictReplayBuffer`` (§4.2).
 
 Sample reuse (IW-PGPE, §4.2.1; truncated reuse of the last 5 iterations, §4.3.3) needs every
 record of the last K iterations, with the sampler ρ′ that drew each: one record per episode, in
 the schema of ``docs/DESIGN.md`` (``theta``, ``return``, ``sample_log_prob``, ``sampler_*``,
-``iteration``, and ``features``/``action`` for the REINFORCE family).
+``iteration``; the trajectory under ``trajectory`` for the PGPE family, ``features``/``action``
+for the REINFORCE family).
 
-Layout: a ring buffer over a ``LazyTensorStorage`` whose first dimension indexes records and
-whose remaining batch dimensions are the trials ``[*B]`` (records added as ``[*B, N]`` are stored
-as ``[N, *B]`` and read back as ``[*B, n]``). We keep our own start/length pointers instead of
-reading the storage in index order: after wrap-around torchrl's ``storage[:]`` is in storage
-order, not chronological (``../shared/TORCHRL_NOTES.md``). We do not use a ``ReplayBuffer``: the
-losses read the whole window, nothing samples from it.
+:class:`EpisodeStore` is a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage`` (or a
+``LazyMemmapStorage`` under ``memmap_dir``, for stores larger than memory) whose writer is
+:class:`~pgpe_rl.data.window.IterationWindowWriter` (the last K iterations by value, in a ring
+whose chronological order it knows) and whose sampler is
+:class:`~pgpe_rl.data.window.WindowSampler` (M records of the window without replacement). So a
+TorchRL collector writes into it directly (``Collector(..., replay_buffer=store)``), and
+``extend``/``sample``/``dumps``/``loads`` are torchrl's.
 
-Save/load write one ``torch.save`` file (tensors, strings, ints and lists only, so
-``torch.load(weights_only=True)`` reads it) atomically: temporary file in the same directory,
-fsync, ``os.replace``, fsync of the directory.
+Layout: the storage's first dimension indexes records; the remaining batch dimensions are the
+trials ``[*B]``. ``extend`` takes records first, ``[M, *B]`` (what a collector writes: a flat
+``[M]`` batch for ``*B = ()``); :meth:`EpisodeStore.add` takes one iteration trials first,
+``[*B, N]``, stores it as ``[N, *B]``; :meth:`~EpisodeStore.read` and
+:meth:`~EpisodeStore.sample` give ``[*B, n]``, oldest record first.
+
+Memory, per record (8-byte floats; trajectories in the env's dtype, float32 for our tasks): θ,
+η′, τ′ of d numbers each, the return, log q and the iteration make 8·(3d + 3) bytes; the
+trajectory (observation ``[T, o]``, action ``[T, k]``, reward ``[T]``) adds 4·T·(o + k + 1).
+For the 9-DoF reach (d = 162, T = 100, o = 18, k = 9) that is 3.9 kB without and 15.1 kB with
+the trajectory: 10⁵ records take 0.39 GB or 1.51 GB (``benchmarks/store_memory.py``). PGPE's
+losses read only θ, the return and the sampler; ``keep_trajectories=False`` drops ``trajectory``
+on the way in.
+
+Save/load: :meth:`~EpisodeStore.save` writes one ``torch.save`` file (tensors, strings, ints and
+lists only, so ``torch.load(weights_only=True)`` reads it) atomically: temporary file in the same
+directory, fsync, ``os.replace``, fsync of the directory; checkpoints embed
+:meth:`~EpisodeStore.state_dict`. torchrl's ``dumps``/``loads`` (a directory of memory-mapped
+files) also work, but write in place: a crash during ``dumps`` leaves a broken directory.
 """
 
 from __future__ import annotations
 
+import json
 import os
-from collections import deque
+import tempfile
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage
+from tensordict.utils import NestedKey
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
 from pgpe_rl._io import atomic_torch_save
+from pgpe_rl.data.window import IterationWindowWriter, WindowSampler
 
 __all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
 
 _FORMAT = "pgpe_rl.EpisodeStore"
-_VERSION = 1
+_VERSION = 2  # 2: nested keys (the trajectory), schema as a list; 1 had flat keys only
+
+Schema = dict[NestedKey, tuple[tuple[int, ...], torch.dtype]]
 
 
 class StoreSchemaError(ValueError):
@@ -48,7 +72,23 @@ def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).removeprefix("torch.")
 
 
-class EpisodeStore:
+def _key_path(key: NestedKey) -> list[str]:
+    return [key] if isinstance(key, str) else list(key)
+
+
+def _key_of(path: list[str]) -> NestedKey:
+    return path[0] if len(path) == 1 else tuple(path)
+
+
+def _nested_get(data: Mapping, key: NestedKey) -> Any:
+    for part in _key_path(key):
+        if not isinstance(data, Mapping) or part not in data:
+            return None
+        data = data[part]
+    return data
+
+
+class EpisodeStore(TensorDictReplayBuffer):
     """Records of the last K iterations, read back in chronological order.
 
     Args:
@@ -58,10 +98,25 @@ class EpisodeStore:
         theta_dim: the expected d of ``theta`` (``None``: taken from the first records). Records or
             a file with another d are refused.
         theta_key, iteration_key: key names of θ and of the iteration.
+        keep_trajectories: keep each record's ``trajectory_key`` entry (the episode's observations,
+            actions and rewards); ``False`` drops it on the way in (PGPE's losses do not read it;
+            the module docstring gives the memory either way).
+        trajectory_key: the entry ``keep_trajectories`` refers to.
+        memmap_dir: ``None`` keeps the records in memory (``LazyTensorStorage``); a directory puts
+            them in memory-mapped files in a fresh subdirectory of it (``LazyMemmapStorage``),
+            removed when the store grows, is emptied or is garbage-collected: a scratch area, not
+            a save (use :meth:`save`).
+        generator: the source of :meth:`sample`'s draws (``None``: torch's global RNG); its state
+            is saved with the store.
 
-    Each :meth:`add` takes the records of one iteration, a TensorDict ``[*B, N]`` with the same
-    keys, per-record shapes, dtypes and ``*B`` every time (fixed by the first add). Any refused
-    input leaves the store as it was.
+    Each :meth:`add` takes the records of one iteration, a TensorDict ``[*B, N]``, and
+    :meth:`extend` a batch of records ``[M, *B]`` in chronological order, with the same keys,
+    per-record shapes, dtypes and ``*B`` every time (fixed by the first write). Any refused input
+    leaves the store as it was.
+
+    ``len(store)`` is n, the records per trial in the window; ``store[i]`` indexes the window
+    oldest first (records first, ``[.., *B]``, torchrl's layout; ``store[:]`` holds no evicted
+    record, unlike a torchrl buffer's storage order).
     """
 
     def __init__(
@@ -71,41 +126,101 @@ class EpisodeStore:
         theta_dim: int | None = None,
         theta_key: str = "theta",
         iteration_key: str = "iteration",
+        keep_trajectories: bool = True,
+        trajectory_key: str = "trajectory",
+        memmap_dir: str | os.PathLike | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
-        if window is not None and (not isinstance(window, int) or window < 1):
+        if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 1):
             raise ValueError(f"window must be a positive int (K >= 1) or None; got {window!r}")
-        if theta_dim is not None and (not isinstance(theta_dim, int) or theta_dim < 1):
+        if theta_dim is not None and (isinstance(theta_dim, bool) or not isinstance(theta_dim, int) or theta_dim < 1):
             raise ValueError(f"theta_dim must be a positive int or None; got {theta_dim!r}")
+        if not isinstance(keep_trajectories, bool):
+            raise ValueError(f"keep_trajectories must be a bool; got {keep_trajectories!r}")
         self.window = window
         self.theta_dim = theta_dim
         self.theta_key = theta_key
         self.iteration_key = iteration_key
-        self._clear()
+        self.keep_trajectories = keep_trajectories
+        self.trajectory_key = trajectory_key
+        self.memmap_dir = None if memmap_dir is None else os.fspath(memmap_dir)
+        self._schema: Schema | None = None
+        self._batch_shape: tuple[int, ...] | None = None
+        writer = IterationWindowWriter(window, iteration_key=iteration_key)
+        super().__init__(
+            storage=self._new_storage(1), writer=writer, sampler=WindowSampler(writer), generator=generator
+        )
+
+    # ------------------------------------------------------------------ storage
+    def _new_storage(self, capacity: int) -> LazyTensorStorage:
+        if self.memmap_dir is None:
+            return LazyTensorStorage(capacity, ndim=1)
+        os.makedirs(self.memmap_dir, exist_ok=True)
+        scratch = tempfile.mkdtemp(prefix="storage_", dir=self.memmap_dir)
+        return LazyMemmapStorage(capacity, scratch_dir=scratch, ndim=1, existsok=True, auto_cleanup=True)
+
+    def _install(self, storage: LazyTensorStorage) -> None:
+        self.set_storage(storage)
+        storage.attach(self)
+        storage._rng = self._rng
+        self._writer.register_storage(storage)
+
+    @staticmethod
+    def _retire(storage: LazyTensorStorage) -> None:
+        if isinstance(storage, LazyMemmapStorage):
+            storage.cleanup()
+
+    def _reserve(self, needed: int, first: int) -> None:
+        """Room for ``needed`` records: a new storage of K·N (N = ``first``, the records of the
+        first iteration) or of twice the old size, holding the window in slots 0 … n−1."""
+        capacity = self._writer.capacity if self._storage.initialized else 0
+        if needed <= capacity:
+            return
+        if self.window is not None and capacity == 0:
+            capacity = max(needed, self.window * first)
+        else:
+            capacity = max(needed, 2 * capacity, 16)
+        rows = self._storage.get(self._writer.window_index()) if len(self) else None
+        storage = self._new_storage(capacity)
+        if rows is not None:
+            storage.set(torch.arange(len(self)), rows)
+        self._install(storage)
+        self._writer.rebase()
 
     # ------------------------------------------------------------------ state
-    def _clear(self) -> None:
-        self._storage: LazyTensorStorage | None = None
-        self._capacity = 0
-        self._start = 0
-        self._len = 0
-        self._groups: deque[tuple[int, int]] = deque()  # (iteration, number of records)
-        self._batch_shape: tuple[int, ...] | None = None
-        self._schema: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None
-
     def _snapshot(self) -> dict:
-        # The storage is only written in its free slots after every check has passed, so the
-        # pointers, the group list (copied: it is mutated in place) and the schema are the state.
-        snapshot = dict(self.__dict__)
-        snapshot["_groups"] = deque(self._groups)
-        return snapshot
+        return {
+            "storage": self._storage,
+            "storage_len": self._storage._len,
+            "writer": self._writer.state_dict(),
+            "schema": self._schema,
+            "batch_shape": self._batch_shape,
+            "theta_dim": self.theta_dim,
+        }
 
     def _restore(self, snapshot: dict) -> None:
-        self.__dict__.clear()
-        self.__dict__.update(snapshot)
+        if self._storage is not snapshot["storage"]:
+            self._retire(self._storage)
+            self._install(snapshot["storage"])
+        self._storage._len = snapshot["storage_len"]
+        self._writer.load_state_dict(snapshot["writer"])
+        self._schema, self._batch_shape = snapshot["schema"], snapshot["batch_shape"]
+        self.theta_dim = snapshot["theta_dim"]
+
+    def _clear(self) -> None:
+        old = self._storage
+        self._install(self._new_storage(1))
+        self._retire(old)
+        self._writer._empty()
+        self._schema = self._batch_shape = None
+
+    def empty(self, empty_write_count: bool = True) -> None:
+        """Drop every record and the schema."""
+        self._clear()
 
     def __len__(self) -> int:
         """Number of records per trial in the window (n)."""
-        return self._len
+        return len(self._writer)
 
     @property
     def batch_shape(self) -> tuple[int, ...] | None:
@@ -115,20 +230,27 @@ class EpisodeStore:
     @property
     def iterations(self) -> list[int]:
         """The iterations in the window, oldest first."""
-        return [it for it, _ in self._groups]
+        return self._writer.iterations
 
     @property
-    def schema(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]] | None:
+    def schema(self) -> Schema | None:
         """Per-record shape and dtype of every key (``None`` before the first add)."""
         return None if self._schema is None else dict(self._schema)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the storage's tensors (all its slots: the capacity, not only the window)."""
+        if not self._storage.initialized:
+            return 0
+        return sum(t.numel() * t.element_size() for t in self._storage._storage.values(True, True))
+
     # ------------------------------------------------------------------ checks
-    def _schema_of(self, records: TensorDictBase) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    def _schema_of(self, records: TensorDictBase) -> Schema:
         schema = {}
-        for key, value in records.items():
-            if not isinstance(key, str) or not isinstance(value, torch.Tensor):
+        for key, value in records.items(include_nested=True, leaves_only=True):
+            if not isinstance(value, torch.Tensor):
                 raise StoreSchemaError(
-                    f"records must be a flat TensorDict of tensors; got entry {key!r} of type "
+                    f"records must be a TensorDict of tensors; got entry {key!r} of type "
                     f"{type(value).__name__}"
                 )
             schema[key] = (tuple(value.shape[records.batch_dims :]), value.dtype)
@@ -143,12 +265,7 @@ class EpisodeStore:
                 f"per-record shape ({self.theta_dim},), got {shape}"
             )
 
-    def _check_schema(
-        self,
-        schema: Mapping[str, tuple[tuple[int, ...], torch.dtype]],
-        batch_shape: tuple[int, ...],
-        where: str,
-    ) -> None:
+    def _check_schema(self, schema: Schema, batch_shape: tuple[int, ...], where: str) -> None:
         if self.iteration_key not in schema:
             raise StoreSchemaError(f"{where}: records lack the {self.iteration_key!r} key")
         if schema[self.iteration_key] != ((), torch.int64):
@@ -172,8 +289,8 @@ class EpisodeStore:
                 f"{list(self._batch_shape)}"
             )
         if set(schema) != set(self._schema):
-            missing = sorted(set(self._schema) - set(schema))
-            extra = sorted(set(schema) - set(self._schema))
+            missing = sorted(set(self._schema) - set(schema), key=str)
+            extra = sorted(set(schema) - set(self._schema), key=str)
             raise StoreSchemaError(
                 f"{where}: keys differ from the store's schema: missing {missing}, unexpected "
                 f"{extra}"
@@ -187,9 +304,19 @@ class EpisodeStore:
                     f"{_dtype_name(want_dtype)}"
                 )
 
+    def _incoming(self, records: TensorDictBase) -> TensorDictBase:
+        """A shallow copy without torchrl's ``index`` and, unless kept, the trajectory."""
+        if not isinstance(records, TensorDictBase):
+            raise TypeError(f"records must be a TensorDict; got {type(records).__name__}")
+        drop = ["index"] if self.keep_trajectories else ["index", self.trajectory_key]
+        return records.exclude(*drop)
+
     # ------------------------------------------------------------------ writing
     def add(self, records: TensorDictBase) -> None:
         """Append one iteration's records ``[*B, N]`` (all with the same ``iteration``).
+
+        (Unlike ``ReplayBuffer.add``, which takes one item: a batch of records goes through
+        :meth:`extend`, records first.)
 
         Raises:
             StoreSchemaError: another θ dimension, key set, per-record shape, dtype or ``*B``
@@ -197,6 +324,7 @@ class EpisodeStore:
             ValueError: the records mix iterations, or come from an iteration older than the
                 newest stored one.
         """
+        records = self._incoming(records)
         if records.batch_dims < 1 or records.batch_size[-1] == 0:
             raise ValueError(
                 f"records must have batch [*B, N] with N >= 1; got {tuple(records.batch_size)}"
@@ -211,75 +339,73 @@ class EpisodeStore:
                 f"one add takes the records of one iteration; got iterations "
                 f"{sorted(set(its.reshape(-1).tolist()))}"
             )
-        if self._groups and iteration < self._groups[-1][0]:
+        self._write(records.movedim(-1, 0), schema, batch_shape)  # [N, *B]: records first
+
+    def extend(self, tensordicts: TensorDictBase, *, update_priority: bool | None = None) -> torch.Tensor:
+        """Append records ``[M, *B]`` (records first, as a torchrl collector writes them), in
+        chronological order; returns their storage slots. Same checks as :meth:`add`; the input
+        is not modified (torchrl's buffer would write an ``index`` entry into it)."""
+        records = self._incoming(tensordicts)
+        if records.batch_dims < 1 or records.batch_size[0] == 0:
             raise ValueError(
-                f"iteration {iteration} is older than the newest stored iteration "
-                f"{self._groups[-1][0]}"
+                f"extend takes records [M, *B] with M >= 1; got {tuple(records.batch_size)}"
             )
+        batch_shape = tuple(records.batch_size[1:])
+        schema = self._schema_of(records)
+        self._check_schema(schema, batch_shape, "extend")
+        return self._write(records, schema, batch_shape)
+
+    def _write(self, rows: TensorDictBase, schema: Schema, batch_shape: tuple[int, ...]) -> torch.Tensor:
+        its = self._writer.row_iterations(rows)  # refuses records out of chronological order
+        needed = self._writer.required_capacity(its)
+        first = int((its == its[0]).sum())
         snapshot = self._snapshot()
         try:
-            self._append(records, batch_shape, schema, iteration)
+            if self._schema is None:
+                self._schema, self._batch_shape = schema, batch_shape
+                if self.theta_dim is None and self.theta_key in schema:
+                    self.theta_dim = schema[self.theta_key][0][0]
+            self._reserve(needed, first)
+            index = super().extend(rows, update_priority=False)
         except BaseException:
             self._restore(snapshot)
             raise
-
-    def _append(
-        self,
-        records: TensorDictBase,
-        batch_shape: tuple[int, ...],
-        schema: dict[str, tuple[tuple[int, ...], torch.dtype]],
-        iteration: int,
-    ) -> None:
-        n = records.batch_size[-1]
-        if self._schema is None:
-            self._schema, self._batch_shape = schema, batch_shape
-            if self.theta_dim is None and self.theta_key in schema:
-                self.theta_dim = schema[self.theta_key][0][0]
-        # Evict the iterations that fall out of the window once this one is in.
-        if self.window is not None:
-            while self._groups and self._groups[0][0] <= iteration - self.window:
-                _, count = self._groups.popleft()
-                self._start = (self._start + count) % max(self._capacity, 1)
-                self._len -= count
-        needed = self._len + n
-        if needed > self._capacity:
-            self._grow(needed, n)
-        rows = records.movedim(-1, 0)  # [N, *B]: the storage's first dim indexes records
-        index = (self._start + self._len + torch.arange(n)) % self._capacity
-        self._storage.set(index, rows)
-        self._len += n
-        if self._groups and self._groups[-1][0] == iteration:
-            self._groups[-1] = (iteration, self._groups[-1][1] + n)
-        else:
-            self._groups.append((iteration, n))
-
-    def _grow(self, needed: int, n: int) -> None:
-        """A new storage with room for ``needed`` records (K·N, or doubling), data in order."""
-        if self.window is not None and self._capacity == 0:
-            capacity = max(needed, self.window * n)
-        else:
-            capacity = max(needed, 2 * self._capacity, 16)
-        old = self._read_rows() if self._len else None
-        storage = LazyTensorStorage(capacity, ndim=1)
-        if old is not None:
-            storage.set(torch.arange(self._len), old)
-        self._storage, self._capacity, self._start = storage, capacity, 0
+        if snapshot["storage"] is not self._storage:
+            self._retire(snapshot["storage"])
+        return index
 
     # ------------------------------------------------------------------ reading
-    def _read_rows(self) -> TensorDictBase:
-        index = (self._start + torch.arange(self._len)) % self._capacity
-        return self._storage.get(index)
+    def _rows(self) -> TensorDictBase:
+        return self._storage.get(self._writer.window_index())
 
     def read(self) -> TensorDict:
         """The whole window, ``[*B, n]``, oldest record first (a copy)."""
-        if self._len == 0:
+        if len(self) == 0:
             raise ValueError("the store is empty")
-        return self._read_rows().movedim(0, -1).contiguous()
+        return self._rows().movedim(0, -1).contiguous()
+
+    def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs: Any) -> Any:
+        """M records of the window, ``[*B, M]``, uniformly without replacement, oldest first (each
+        call an independent draw from the store's generator), with torchrl's ``index`` entry (the
+        storage slots)."""
+        if len(self) == 0:
+            raise ValueError("the store is empty")
+        data, info = super().sample(batch_size, return_info=True, **kwargs)
+        data = data.movedim(0, -1).contiguous()
+        return (data, info) if return_info else data
+
+    def __getitem__(self, index: Any) -> Any:
+        if isinstance(index, str) or (isinstance(index, tuple) and index and all(isinstance(i, str) for i in index)):
+            return self[:][index]
+        if len(self) == 0:
+            raise IndexError("the store is empty")
+        return self._storage.get(self._writer.window_index()[index])
+
+    def __setitem__(self, index: Any, value: Any) -> None:
+        raise TypeError("records are written through add() or extend(), not by index")
 
     # ------------------------------------------------------------------ save / load
-    def state_dict(self) -> dict:
-        """The window as a plain dict (tensors, strings, ints, lists: ``weights_only`` loadable);
-        what :meth:`save` writes and checkpoints embed."""
+    def _header(self) -> dict:
         return {
             "format": _FORMAT,
             "version": _VERSION,
@@ -290,11 +416,18 @@ class EpisodeStore:
             "batch_shape": None if self._batch_shape is None else list(self._batch_shape),
             "schema": None
             if self._schema is None
-            else {k: [list(s), _dtype_name(d)] for k, (s, d) in self._schema.items()},
-            "groups": [[it, c] for it, c in self._groups],
-            "data": {}
-            if self._len == 0
-            else {k: v for k, v in self._read_rows().items()},  # [n, *B, ...], chronological
+            else [[_key_path(k), list(s), _dtype_name(d)] for k, (s, d) in self._schema.items()],
+            "groups": [[it, c] for it, c in self._writer._groups],
+        }
+
+    def state_dict(self) -> dict:
+        """The window as a plain dict (tensors, strings, ints, lists: ``weights_only`` loadable);
+        what :meth:`save` writes and checkpoints embed."""
+        return {
+            **self._header(),
+            # [n, *B, ...], chronological; nested entries (the trajectory) as nested dicts
+            "data": {} if len(self) == 0 else self._rows().to_dict(),
+            "rng": None if self._rng is None else self._rng.get_state(),
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -306,7 +439,8 @@ class EpisodeStore:
 
         The file must match this store's θ dimension and, if this store already has a schema
         (from records or an earlier load), its keys, shapes, dtypes and ``*B``. This store's
-        ``window`` applies: iterations of the file beyond the last K are dropped.
+        ``window`` applies: iterations of the file beyond the last K are dropped; so does
+        ``keep_trajectories``.
 
         Raises:
             StoreCorruptError: unreadable, truncated, not a store, another format version.
@@ -340,11 +474,15 @@ class EpisodeStore:
             groups = [(int(it), int(c)) for it, c in payload["groups"]]
             data = payload["data"]
             batch_shape = payload["batch_shape"]
+            rng = payload.get("rng")
             keys_ok = (
                 payload["theta_key"] == self.theta_key
                 and payload["iteration_key"] == self.iteration_key
             )
-        except (KeyError, TypeError, ValueError) as err:
+            schema = None if file_schema is None else {
+                _key_of(list(k)): (tuple(s), getattr(torch, d)) for k, s, d in file_schema
+            }
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise StoreCorruptError(f"{path}: malformed store file: {err!r}") from err
         if not keys_ok:
             raise StoreSchemaError(
@@ -352,48 +490,94 @@ class EpisodeStore:
                 f"{payload['iteration_key']!r}; this store uses {self.theta_key!r}/"
                 f"{self.iteration_key!r}"
             )
-        if file_schema is None:  # an empty store without schema
+        if schema is None:  # an empty store without schema
             if self._schema is not None or (
                 self.theta_dim is not None and payload["theta_dim"] not in (None, self.theta_dim)
             ):
                 raise StoreSchemaError(f"{path}: the file holds an empty store without schema")
             self._clear()
+            self._load_rng(rng)
             return
-        schema = {k: (tuple(s), getattr(torch, d)) for k, (s, d) in file_schema.items()}
+        if not self.keep_trajectories:
+            schema = {k: v for k, v in schema.items() if _key_path(k)[0] != self.trajectory_key}
         batch_shape = tuple(batch_shape)
-        where = f"load {path}"
-        self._check_schema(schema, batch_shape, where)
+        self._check_schema(schema, batch_shape, f"load {path}")
         total = sum(c for _, c in groups)
+        entries = {}
         for key, (shape, dtype) in schema.items():
-            value = data.get(key)
+            value = _nested_get(data, key)
             want = (total, *batch_shape, *shape)
-            if value is None or tuple(value.shape) != want or value.dtype != dtype:
+            if not isinstance(value, torch.Tensor) or tuple(value.shape) != want or value.dtype != dtype:
                 raise StoreCorruptError(
                     f"{path}: entry {key!r} does not match the file's own schema (expected "
                     f"shape {want}, dtype {_dtype_name(dtype)})"
                 )
+            entries[key] = value
+        rows = TensorDict(batch_size=(total, *batch_shape))
+        for key, value in entries.items():
+            rows.set(key, value)
+        its = rows.get(self.iteration_key).reshape(total, -1)[:, 0] if total else None
+        if its is not None:
+            values, counts = torch.unique_consecutive(its, return_counts=True)
+            if list(zip(values.tolist(), counts.tolist(), strict=True)) != groups:
+                raise StoreCorruptError(f"{path}: the iterations of the records do not match the file's groups")
         snapshot = self._snapshot()
         try:
-            self._clear()
-            self._schema, self._batch_shape = schema, batch_shape
-            if self.theta_dim is None and self.theta_key in schema:
-                self.theta_dim = schema[self.theta_key][0][0]
-            offset = 0
-            for iteration, count in groups:
-                rows = TensorDict(
-                    {k: v[offset : offset + count] for k, v in data.items()},
-                    batch_size=(count, *batch_shape),
-                )
-                self._append(rows.movedim(0, -1), batch_shape, schema, iteration)
-                offset += count
+            self._writer._empty()
+            self._schema = self._batch_shape = None
+            if total:
+                self._write(rows, schema, batch_shape)
+            else:
+                self._schema, self._batch_shape = schema, batch_shape
+            self._load_rng(rng)
         except BaseException:
             self._restore(snapshot)
             raise
 
+    def _load_rng(self, rng: torch.Tensor | None) -> None:
+        if rng is None:
+            return
+        generator = self._rng if self._rng is not None else torch.Generator()
+        generator.set_state(rng)
+        self.set_rng(generator)
+
+    def dumps(self, path: str | os.PathLike) -> None:
+        """torchrl's directory format (memory-mapped storage, writer, sampler and RNG state) plus
+        ``episode_store.json`` (the schema). Not atomic: for a crash-safe copy use :meth:`save`."""
+        path = Path(path).absolute()
+        path.mkdir(parents=True, exist_ok=True)
+        if len(self):
+            super().dumps(path)
+        with open(path / "episode_store.json", "w") as f:
+            json.dump(self._header(), f)
+
+    def loads(self, path: str | os.PathLike) -> None:
+        """Read a :meth:`dumps` directory (with the checks and the window of :meth:`load`)."""
+        path = Path(path).absolute()
+        try:
+            with open(path / "episode_store.json") as f:
+                header = json.load(f)
+            data, rng = {}, None
+            if header.get("groups"):
+                storage = TensorDict.load_memmap(path / "storage")
+                with open(path / "writer" / "metadata.json") as f:
+                    ring = json.load(f)
+                slots = (ring["start"] + torch.arange(ring["len"])) % storage.batch_size[0]
+                data = storage[slots].to_dict()
+                if (path / "rng_state").exists():
+                    rng = TensorDict.load_memmap(path / "rng_state")["rng_state"].clone()
+        except FileNotFoundError:
+            raise
+        except Exception as err:
+            raise StoreCorruptError(
+                f"{path}: not a readable pgpe_rl store directory: {type(err).__name__}: {err}"
+            ) from err
+        self.load_state_dict({**header, "data": data, "rng": rng}, where=str(path))
+
     def __repr__(self) -> str:
         return (
-            f"{type(self).__name__}(window={self.window}, records={self._len}, "
+            f"{type(self).__name__}(window={self.window}, records={len(self)}, "
             f"iterations={self.iterations}, batch_shape={self._batch_shape}, "
-            f"theta_dim={self.theta_dim})"
+            f"theta_dim={self.theta_dim}, keep_trajectories={self.keep_trajectories}, "
+            f"storage={type(self._storage).__name__}({self._writer.capacity}))"
         )
-
