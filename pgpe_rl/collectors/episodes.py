@@ -6,9 +6,9 @@ whose batch is the prod(B)·N episodes (flat index b·N + n), and returns
 * ``trajectories``: a TensorDict ``[*B, N, T]`` in TorchRL's rollout layout (``"observation"``,
   ``"action"``, ``("next", "observation")``, ``("next", "reward")``, ...);
 * ``returns``: the discounted returns R(h) = Σₜ γ^(t−1) rₜ, ``[*B, N]``;
-* ``records``: one record per episode in the schema of ``docs/DESIGN.md`` (``theta`` or
-  ``features``/``action``, ``return``, ``sample_log_prob``, the sampler, ``iteration``),
-  ``[*B, N]``, ready for :class:`pgpe_rl.data.EpisodeStore`.
+* ``records``: one record per episode in the schema of ``docs/DESIGN.md`` (``theta`` and its
+  ``trajectory``, or ``features``/``action``; ``return``, ``sample_log_prob``, the sampler,
+  ``iteration``), ``[*B, N]``, ready for :class:`pgpe_rl.data.EpisodeStore`.
 
 Engine, and why (measured by ``benchmarks/collect.py`` on this 2-core machine):
 
@@ -325,7 +325,9 @@ def collect_linear(
 
     Returns:
         :class:`EpisodeBatch`; returns and records are in θ's dtype (the env runs in its own dtype,
-        θ is cast to it for the policy; the records keep θ as given).
+        θ is cast to it for the policy; the records keep θ as given), except each record's
+        ``trajectory`` (``observation`` ``[T, o]``, ``action`` ``[T, k]``, ``reward`` ``[T]``),
+        which keeps the env's.
     """
     _check_horizon(horizon)
     _check_gamma(gamma)
@@ -385,14 +387,26 @@ def linear_batch(
     check_finite_rollout(data, iteration=iteration, batch_shape=batch_shape)
 
     trajectories = data.unflatten(0, (*batch_shape, n))
-    rewards = trajectories.get(("next", "reward")).squeeze(-1).to(theta.dtype)
-    returns = discounted_return(rewards, gamma)
+    raw_rewards = trajectories.get(("next", "reward")).squeeze(-1)
+    returns = discounted_return(raw_rewards.to(theta.dtype), gamma)
     full = (*batch_shape, n)
+    # The episode h = (s_t, a_t, r_t)_{t=1..T} that θ produced, in the env's dtype (views of the
+    # rollout: the store copies them). PGPE's losses read only θ and the return; it is kept so
+    # that a record is (θ, trajectory), and the store may drop it (keep_trajectories=False).
+    trajectory = TensorDict(
+        {
+            "observation": trajectories.get("observation"),
+            "action": trajectories.get("action"),
+            "reward": raw_rewards,
+        },
+        batch_size=full,
+    )
     records = TensorDict(
         {
             "theta": theta.detach(),
             "return": returns,
             "iteration": torch.full(full, iteration, dtype=torch.int64, device=theta.device),
+            "trajectory": trajectory,
         },
         batch_size=full,
     )

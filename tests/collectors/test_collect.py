@@ -140,7 +140,12 @@ def test_linear_records_follow_the_design_schema():
     rec = batch.records
     assert rec.batch_size == (m, n)
     assert set(rec.keys()) == {"theta", "return", "sample_log_prob", "sampler_eta",
-                               "sampler_tau", "iteration"}
+                               "sampler_tau", "iteration", "trajectory"}
+    # the record's trajectory is the episode θ ran (in the env's dtype)
+    assert set(rec["trajectory"].keys()) == {"observation", "action", "reward"}
+    assert torch.equal(rec["trajectory", "observation"], batch.trajectories["observation"])
+    assert torch.equal(rec["trajectory", "action"], batch.trajectories["action"])
+    assert torch.equal(rec["trajectory", "reward"], batch.trajectories["next", "reward"][..., 0])
     assert rec["theta"].shape == (m, n, d) and rec["theta"].dtype == torch.float64
     assert torch.equal(rec["theta"], theta)
     assert rec["return"].shape == (m, n) and rec["return"].dtype == torch.float64

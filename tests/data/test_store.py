@@ -7,8 +7,9 @@ import os
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage
 
-from pgpe_rl.collectors import collect_linear
+from pgpe_rl.collectors import collect_linear, discounted_return
 from pgpe_rl.data import EpisodeStore, StoreCorruptError, StoreSchemaError
 from pgpe_rl.envs import MountainCarEnv, MountainCarKernels
 
@@ -38,9 +39,9 @@ def cat(tds):
 
 
 def assert_equal(a, b):
-    assert set(a.keys()) == set(b.keys())
-    for key in a.keys():
-        assert torch.equal(a[key], b[key]), key
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), key
 
 
 def test_window_keeps_the_last_k_iterations_in_order_after_wrap_around():
@@ -103,7 +104,7 @@ def test_save_load_round_trip(tmp_path):
     assert_equal(loaded.read(), store.read())
     # the file loads with weights_only=True: no pickled objects
     payload = torch.load(path, weights_only=True)
-    assert payload["version"] == 1
+    assert payload["version"] == 2
     assert not list(tmp_path.glob("*.tmp")), "temporary file left behind"
 
 
@@ -231,3 +232,298 @@ def test_collected_records_go_in_and_come_back():
     out = store.read()
     assert out.batch_size == (m, 2 * n)
     assert_equal(out, cat(batches[-2:]))
+
+
+# ---------------------------------------------------------------------------- trajectories
+def pgpe_batch(it: int, m: int = 2, n: int = 3, horizon: int = 10):
+    d = 12
+    eta, tau = torch.zeros(m, d, dtype=torch.float64), torch.ones(m, d, dtype=torch.float64)
+    theta = torch.randn(m, n, d, generator=torch.Generator().manual_seed(it), dtype=torch.float64)
+    return collect_linear(MountainCarEnv(m * n, seed=it), MountainCarKernels(), theta,
+                          horizon=horizon, gamma=0.95, iteration=it, eta=eta, tau=tau)
+
+
+def test_pgpe_records_hold_theta_and_their_trajectory():
+    store = EpisodeStore(window=2, theta_dim=12)
+    batches = [pgpe_batch(it) for it in range(3)]
+    for b in batches:
+        store.add(b.records)
+    out = store.read()
+    assert out.batch_size == (2, 6)
+    traj = out["trajectory"]
+    assert traj["observation"].shape == (2, 6, 10, 2) and traj["action"].shape == (2, 6, 10, 1)
+    assert traj["reward"].shape == (2, 6, 10) and traj["reward"].dtype == torch.float32
+    # the stored trajectory is the episode θ produced: its rewards give the stored return
+    expected = torch.cat([b.trajectories["next", "reward"][..., 0] for b in batches[-2:]], -2)
+    assert torch.equal(traj["reward"], expected)
+    torch.testing.assert_close(out["return"], discounted_return(traj["reward"].double(), 0.95))
+    obs = torch.cat([b.trajectories["observation"] for b in batches[-2:]], -3)
+    assert torch.equal(traj["observation"], obs)
+    assert torch.equal(out["theta"], torch.cat([b.records["theta"] for b in batches[-2:]], -2))
+
+
+def test_keep_trajectories_false_drops_them_and_the_memory():
+    with_t, without = EpisodeStore(window=2), EpisodeStore(window=2, keep_trajectories=False)
+    for it in range(3):
+        records = pgpe_batch(it).records
+        with_t.add(records)
+        without.add(records)
+        assert "trajectory" in records.keys()  # the caller's records are not touched
+    assert "trajectory" in with_t.read().keys() and "trajectory" not in without.read().keys()
+    assert_equal(with_t.read().exclude("trajectory"), without.read())
+    # per record: θ, η′, τ′ (3·12 float64), return, log q, iteration (3·8 bytes); the trajectory
+    # adds T·(2 + 1 + 1) float32
+    slots = 2 * 3 * 2  # K·N records of 2 trials
+    assert without.nbytes == slots * (3 * 12 * 8 + 3 * 8)
+    assert with_t.nbytes - without.nbytes == slots * 10 * (2 + 1 + 1) * 4
+    # a file with trajectories loads into a store that does not keep them
+    trimmed = EpisodeStore(window=2, keep_trajectories=False)
+    trimmed.load_state_dict(with_t.state_dict())
+    assert_equal(trimmed.read(), without.read())
+    with pytest.raises(ValueError, match="keep_trajectories"):
+        EpisodeStore(keep_trajectories="no")
+
+
+def test_nested_schema_mismatch_names_the_nested_key():
+    store = EpisodeStore()
+    store.add(pgpe_batch(0).records)
+    bad = pgpe_batch(1).records
+    bad.set(("trajectory", "reward"), bad.get(("trajectory", "reward")).double())
+    with pytest.raises(StoreSchemaError, match=r"\('trajectory', 'reward'\).*float64.*float32"):
+        store.add(bad)
+    short = pgpe_batch(1).records.exclude(("trajectory", "action"))
+    with pytest.raises(StoreSchemaError, match=r"missing \[\('trajectory', 'action'\)\]"):
+        store.add(short)
+    assert store.iterations == [0]
+
+
+# ---------------------------------------------------------------------------- torchrl API
+def test_extend_takes_records_first_and_equals_add():
+    by_add, by_extend = EpisodeStore(window=3), EpisodeStore(window=3)
+    for it in range(6):
+        r = records(it, n=4, batch=(2,))
+        by_add.add(r)
+        flat = r.movedim(-1, 0)  # [N, *B]: records first, as torchrl writes them
+        index = by_extend.extend(flat)
+        assert index.shape == (4,) and "index" not in flat.keys()
+    assert_equal(by_add.read(), by_extend.read())
+    # one extend may span several iterations, in chronological order; the window applies
+    span = EpisodeStore(window=2)
+    span.extend(cat([records(0, n=2), records(1, n=3), records(2, n=1)]))
+    assert span.iterations == [1, 2] and len(span) == 4
+    assert_equal(span.read(), cat([records(1, n=3), records(2, n=1)]))
+    with pytest.raises(ValueError, match="chronological order"):
+        span.extend(cat([records(4, n=1), records(3, n=1)]))
+    with pytest.raises(ValueError, match="older than"):
+        span.extend(records(1, n=1))
+    assert span.iterations == [1, 2] and len(span) == 4
+
+
+def test_sample_is_a_minibatch_of_the_window_oldest_first():
+    store = EpisodeStore(window=3, generator=torch.Generator().manual_seed(0))
+    for it in range(7):
+        store.add(records(it, n=5, batch=(2,)))
+    window = store.read()
+    out = store.sample(6)
+    assert out.batch_size == (2, 6)
+    its = out["iteration"][0]
+    assert bool((its >= 4).all()), "a record outside the window was sampled"
+    positions = (its - 4) * 5 + out["return"][0].remainder(1000).long()  # place in the window
+    assert positions.unique().numel() == 6, "drawn with replacement"
+    assert bool((positions[1:] > positions[:-1]).all()), "not oldest first"
+    assert_equal(out.exclude("index"), window[:, positions])
+    # the index entry names the storage slots (torchrl's convention)
+    assert out["index"].shape == (2, 6)
+    with pytest.raises(ValueError, match=r"batch_size must be an int in \[1, 15\]"):
+        store.sample(16)
+    with pytest.raises(ValueError, match="empty"):
+        EpisodeStore().sample(1)
+
+
+def test_sample_draws_each_record_with_probability_m_over_n():
+    # Monte Carlo: inclusion frequency of each of the n = 12 records in R draws of M = 4 is
+    # Binomial(R, 1/3); all within 5 standard errors
+    store = EpisodeStore(window=3, generator=torch.Generator().manual_seed(1))
+    for it in range(5):
+        store.add(records(it, n=4))
+    draws, m, n = 3000, 4, 12
+    counts = torch.zeros(n)
+    for _ in range(draws):
+        its = store.sample(m)
+        place = (its["iteration"] - 2) * 4 + its["return"].remainder(1000).long()
+        counts[place] += 1
+    p = m / n
+    se = (draws * p * (1 - p)) ** 0.5
+    assert float((counts - draws * p).abs().max()) < 5 * se, counts
+
+
+def test_seeded_sampling_is_reproducible_and_survives_save_load(tmp_path):
+    def filled(seed):
+        store = EpisodeStore(window=2, generator=torch.Generator().manual_seed(seed))
+        for it in range(4):
+            store.add(records(it, n=6))
+        return store
+
+    a, b = filled(3), filled(3)
+    assert_equal(a.sample(5), b.sample(5))
+    assert not torch.equal(a.sample(5)["return"], filled(4).sample(5)["return"])
+    a.save(tmp_path / "a.pt")
+    resumed = EpisodeStore(window=2, generator=torch.Generator())
+    resumed.load(tmp_path / "a.pt")
+    assert_equal(resumed.sample(5), a.sample(5))
+
+
+def test_getitem_reads_the_window_oldest_first_and_setitem_is_refused():
+    store = EpisodeStore(window=2)
+    for it in range(5):  # wraps around
+        store.add(records(it, n=3))
+    assert store[:]["iteration"].tolist() == [3, 3, 3, 4, 4, 4]
+    assert int(store[0]["iteration"]) == 3 and int(store[-1]["iteration"]) == 4
+    assert store["iteration"].tolist() == [3, 3, 3, 4, 4, 4]
+    with pytest.raises(TypeError, match="add"):
+        store[0] = records(9, n=1)[0]
+
+
+def test_a_torchrl_collector_writes_into_the_store():
+    from tensordict.nn import TensorDictModuleBase
+    from torchrl.collectors import Collector
+
+    from pgpe_rl.envs import ToyEnv
+
+    class ThetaPolicy(TensorDictModuleBase):
+        """a = θ s with one θ for every env; writes θ and the iteration into each frame."""
+
+        def __init__(self):
+            super().__init__()
+            self.theta, self.iteration = torch.tensor([-0.5]), 0
+            self.in_keys, self.out_keys = ["observation"], ["action", "theta", "iteration"]
+
+        def forward(self, td):
+            obs = td["observation"]
+            td["theta"] = self.theta.to(obs.dtype).expand(*obs.shape[:-1], 1).clone()
+            td["action"] = obs * td["theta"]
+            td["iteration"] = torch.full(obs.shape[:-1], self.iteration, dtype=torch.int64)
+            return td
+
+    envs, horizon = 3, 5
+    store = EpisodeStore(window=2, theta_dim=1)
+    policy = ThetaPolicy()
+    collector = Collector(
+        ToyEnv(envs, seed=0), policy, frames_per_batch=envs * horizon, total_frames=4 * envs * horizon,
+        replay_buffer=store, reset_at_each_iter=True, auto_register_policy_transforms=False,
+        postproc=lambda td: td.reshape(-1),  # [E, T] frames -> a flat batch of records
+    )
+    try:
+        for i, out in enumerate(collector):
+            assert out is None  # with a replay buffer the collector yields nothing
+            assert store.iterations == list(range(max(0, i - 1), i + 1))
+            policy.iteration = i + 1
+            policy.theta = policy.theta - 0.25
+    finally:
+        collector.shutdown()
+    frames = store.read()
+    assert frames.batch_size == (2 * envs * horizon,)
+    assert frames["iteration"].tolist() == [2] * 15 + [3] * 15
+    assert frames["theta"][:15].eq(-1.0).all() and frames["theta"][15:].eq(-1.25).all()
+    torch.testing.assert_close(frames["action"], frames["observation"] * frames["theta"])
+    assert store.write_count == 4 * envs * horizon
+
+
+def test_dumps_loads_round_trip(tmp_path):
+    store = EpisodeStore(window=3, generator=torch.Generator().manual_seed(0))
+    for it in range(5):
+        store.add(pgpe_batch(it).records)
+    store.dumps(tmp_path / "dump")
+    assert (tmp_path / "dump" / "storage").is_dir() and (tmp_path / "dump" / "episode_store.json").exists()
+    back = EpisodeStore(window=3, generator=torch.Generator())
+    back.loads(tmp_path / "dump")
+    assert_equal(back.read(), store.read())
+    assert back.iterations == [2, 3, 4]
+    assert_equal(back.sample(4).exclude("index"), store.sample(4).exclude("index"))
+    small = EpisodeStore(window=1, keep_trajectories=False)
+    small.loads(tmp_path / "dump")
+    assert small.iterations == [4] and "trajectory" not in small.read().keys()
+    other = EpisodeStore(theta_dim=5)
+    with pytest.raises(StoreSchemaError, match=r"\(5,\).*\(12,\)"):
+        other.loads(tmp_path / "dump")
+    EpisodeStore().dumps(tmp_path / "empty")
+    fresh = EpisodeStore()
+    fresh.loads(tmp_path / "empty")
+    assert len(fresh) == 0 and fresh.schema is None
+    with pytest.raises(StoreSchemaError, match="empty store"):
+        back.loads(tmp_path / "empty")  # a store with a schema refuses it (as load does)
+
+
+def test_memmap_storage_holds_the_same_records_on_disk(tmp_path):
+    scratch = tmp_path / "scratch"
+    on_disk, in_memory = EpisodeStore(window=None, memmap_dir=scratch), EpisodeStore(window=None)
+    for it in range(6):  # grows 16 -> 32 -> 64 records
+        r = records(it, n=5, batch=(2,))
+        on_disk.add(r)
+        in_memory.add(r)
+    assert_equal(on_disk.read(), in_memory.read())
+    assert type(on_disk.storage).__name__ == "LazyMemmapStorage"
+    files = [p for p in scratch.rglob("*.memmap")]
+    assert files and all(str(p).startswith(str(scratch)) for p in files)
+    assert len(list(scratch.iterdir())) == 1, "the storages it outgrew were not removed"
+    on_disk.save(tmp_path / "s.pt")
+    back = EpisodeStore(window=None)
+    back.load(tmp_path / "s.pt")
+    assert_equal(back.read(), in_memory.read())
+    on_disk.empty()
+    assert len(on_disk) == 0 and not list(scratch.rglob("*.memmap"))
+
+
+def test_a_failed_write_changes_nothing(monkeypatch):
+    """A write that fails half-way (after the window evicted, or after the storage grew) leaves
+    the store as it was."""
+    real_set = LazyTensorStorage.set
+
+    def fail_on_call(k):
+        calls = []
+
+        def set_(self, *args, **kwargs):
+            calls.append(1)
+            if len(calls) == k:
+                raise RuntimeError("write failed")
+            return real_set(self, *args, **kwargs)
+
+        monkeypatch.setattr(LazyTensorStorage, "set", set_)
+
+    store = EpisodeStore(window=2)
+    for it in range(3):  # 8 records in a storage of 8
+        store.add(records(it))
+    before, storage, state = store.read(), store.storage, store.state_dict()
+    cases = [
+        (1, records(3)),  # iteration 1 is evicted, then the write fails
+        (2, records(3, n=9)),  # the storage grows (first set), then the write fails
+    ]
+    for k, r in cases:
+        fail_on_call(k)
+        with pytest.raises(RuntimeError, match="write failed"):
+            store.add(r)
+        monkeypatch.undo()
+        assert store.storage is storage and store.iterations == [1, 2] and len(store) == 8
+        assert_equal(store.read(), before)
+        assert store.state_dict()["groups"] == state["groups"]
+    store.add(records(3))
+    assert_equal(store.read(), cat([records(2), records(3)]))
+    # the first write of an empty store: no schema is left behind
+    fresh = EpisodeStore()
+    fail_on_call(1)
+    with pytest.raises(RuntimeError, match="write failed"):
+        fresh.add(records(0, d=5))
+    monkeypatch.undo()
+    assert fresh.schema is None and fresh.theta_dim is None and len(fresh) == 0
+    fresh.add(records(0, d=3))
+    assert fresh.theta_dim == 3
+
+
+def test_a_version_1_file_is_refused_with_both_versions(tmp_path):
+    store = EpisodeStore()
+    store.add(records(0))
+    payload = store.state_dict()
+    payload["version"] = 1
+    torch.save(payload, tmp_path / "v1.pt")
+    with pytest.raises(StoreCorruptError, match="version 1; this code reads version 2"):
+        EpisodeStore().load(tmp_path / "v1.pt")
