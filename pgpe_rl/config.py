@@ -2,13 +2,18 @@
 
 OmegaConf checks key names and types against these dataclasses (an unknown or misspelt key, or
 a wrong type, fails with the full key, e.g. ``algo.lrr``); :func:`validate` checks ranges and
-combinations and raises :class:`ConfigError` naming the full key and the value. Both happen
-before any env, logger or file is created.
+combinations (every float of the schema finite, τ₀ not below its floor, the optional packages a
+choice needs) and raises :class:`ConfigError` naming the full key and the value. Both happen
+before any env, logger or file is created: ``pgpe-train`` runs :func:`validate` on every job's
+config before Hydra makes a run directory (``pgpe_rl.train.ValidateFirst``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -214,10 +219,40 @@ def _check_schema(c: DictConfig) -> None:
         raise ConfigError(f"{key}: {str(err).splitlines()[0]} (not in the schema pgpe_rl.config.TrainConfig)") from None
 
 
+def _float_keys(schema: type = TrainConfig, prefix: str = "") -> list[tuple[str, bool]]:
+    """Every float field of the schema as (full key, whether null is allowed), nested ones included."""
+    out = []
+    hints = typing.get_type_hints(schema)
+    for f in dataclasses.fields(schema):
+        hint = hints[f.name]
+        args = typing.get_args(hint)
+        if dataclasses.is_dataclass(hint):
+            out += _float_keys(hint, f"{prefix}{f.name}.")
+        elif hint is float or (typing.get_origin(hint) is typing.Union and float in args):
+            out.append((f"{prefix}{f.name}", type(None) in args))
+    return out
+
+
+def _check_finite(c: DictConfig) -> None:
+    """inf and nan pass most range checks (inf > 0) and mean nothing for any float of the schema:
+    a run would fail later (η₀ = inf·z, τ = inf) without naming the key. null is the way to
+    switch an optional value off."""
+    for key, nullable in _float_keys():
+        value = OmegaConf.select(c, key)
+        if value is not None and not math.isfinite(value):
+            _fail(key, value, "must be a finite number" + (" (or null)" if nullable else ""))
+
+
+def _need_package(key: str, value: Any, module: str, what: str, extra: str) -> None:
+    if importlib.util.find_spec(module) is None:
+        _fail(key, value, f"needs {what}, the optional extra: pip install 'pgpe_rl[{extra}]'")
+
+
 def validate(cfg: DictConfig | TrainConfig) -> None:
     """Range and combination checks; raises :class:`ConfigError` naming the full key."""
     c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
     _check_schema(c)
+    _check_finite(c)
     a, e, p = c.algo, c.env, c.policy
 
     def choice(key, value, options):
@@ -242,6 +277,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("algo.tau0", a.tau0, "must be > 0 (a standard deviation)")
     if not a.tau_floor > 0:
         _fail("algo.tau_floor", a.tau_floor, "must be > 0")
+    if a.tau0 < a.tau_floor:
+        # training clamps τ (σ) to the floor after every update, so a τ₀ below it is a start the
+        # run never returns to: the first iteration would sample below the floor
+        _fail("algo.tau0", a.tau0, f"below the floor algo.tau_floor={a.tau_floor}: set algo.tau0 ≥ algo.tau_floor")
     if not a.eta0_std >= 0:
         _fail("algo.eta0_std", a.eta0_std, "must be ≥ 0")
     choice("algo.shaping", a.shaping, SHAPINGS)
@@ -266,6 +305,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail(key, True, "applies to restarts: set algo.restart_patience too")
     if not a.explore_tau_max > 0:
         _fail("algo.explore_tau_max", a.explore_tau_max, "must be > 0")
+    if a.explore_growth is not None and a.explore_tau_max < a.tau_floor:
+        _fail("algo.explore_tau_max", a.explore_tau_max, f"the cap of τ's growth is below the floor algo.tau_floor={a.tau_floor}")
     if a.min_ess is not None and not 0 < a.min_ess <= 1:
         _fail("algo.min_ess", a.min_ess, "must be in (0, 1] (a fraction of the records) or null")
     if not 0 < a.xi <= 1:
@@ -333,8 +374,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("env.gamma", e.gamma, "must be in (0, 1]")
     if e.force_bound is not None and not e.force_bound > 0:
         _fail("env.force_bound", e.force_bound, "must be > 0")
-    if e.name == "gym" and not e.gym_id:
-        _fail("env.gym_id", e.gym_id, "env.name=gym needs a Gymnasium id")
+    if e.name == "gym":
+        _need_package("env.name", e.name, "gymnasium", "Gymnasium", "gym")
+        if not e.gym_id:
+            _fail("env.gym_id", e.gym_id, "env.name=gym needs a Gymnasium id")
     if p.kind == "mlp" and (not p.hidden or any(h < 1 for h in p.hidden)):
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:
@@ -361,10 +404,7 @@ def _validate_collector(c: DictConfig) -> None:
     if not col.ray_cpus_per_worker > 0:
         _fail("collector.ray_cpus_per_worker", col.ray_cpus_per_worker, "must be > 0")
     if col.backend == "ray":
-        import importlib.util
-
-        if importlib.util.find_spec("ray") is None:
-            _fail("collector.backend", col.backend, "needs Ray, the optional extra: pip install 'pgpe_rl[ray]'")
+        _need_package("collector.backend", col.backend, "ray", "Ray", "ray")
 
 
 def to_yaml(cfg: DictConfig | TrainConfig) -> str:

@@ -1,23 +1,33 @@
-"""Bad configs exit ≠ 0 naming the offending key, before any env or writer exists; -m over seeds."""
+"""Bad configs fail naming the offending key, before any env or writer exists; -m over seeds.
+
+What the command does with them (nothing written, exit ≠ 0) is in test_cli.py."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import re
 
 import pytest
+from omegaconf import OmegaConf
 
-from pgpe_rl.config import ConfigError, TrainConfig, validate
+from pgpe_rl.config import ConfigError, TrainConfig, _float_keys, validate
 
 from ._util import cli, compose_cfg
 
-# (overrides, text the error must contain: the full key)
-BAD = [
-    (["+algo.lrr=0.1"], "algo.lrr"),  # misspelt key (added)
+# Hydra refuses these while composing, before it runs anything: (overrides, the full key)
+NOT_COMPOSED = [
     (["algo.lrr=0.1"], "algo.lrr"),  # misspelt key (overridden)
-    (["+env.force=0.3"], "env.force"),
     (["algo.lr=fast"], "algo.lr"),  # wrong type
     (["episodes=ten"], "episodes"),
     (["algo.symmetric=maybe"], "algo.symmetric"),
+    (["algo=nonexistent"], "algo"),  # no such config group option
+]
+
+# validate refuses these: (overrides, text the error must contain: the full key and the value)
+BAD = [
+    (["+algo.lrr=0.1"], "algo.lrr"),  # misspelt key (added)
+    (["+env.force=0.3"], "env.force"),
     (["algo.lr=-1"], "algo.lr=-1.0"),  # out of range
     (["episodes=0"], "episodes=0"),
     (["algo=pgpe_ob_sys", "episodes=9"], "episodes=9"),  # odd N with symmetric sampling
@@ -29,22 +39,79 @@ BAD = [
     (["env.name=nowhere"], "env.name='nowhere'"),
     (["trials=0"], "trials=0"),
     (["algo.truncation=0"], "algo.truncation=0.0"),
-    (["algo=nonexistent"], "algo"),  # no such config group option
 ]
 
 
-def test_bad_configs_exit_nonzero_naming_the_key(tmp_path):
-    procs = []
-    for i, (overrides, _) in enumerate(BAD):
-        run = tmp_path / f"run{i}"
-        procs.append(cli([*overrides, f"hydra.run.dir={run}", f"out_dir={run}"], cwd=str(tmp_path)))
-    for (overrides, key), p, i in zip(BAD, procs, range(len(BAD))):
-        out, _ = p.communicate(timeout=900)
-        assert p.returncode != 0, (overrides, out)
-        assert key in out, (overrides, key, out[-2000:])
-        run = tmp_path / f"run{i}"
-        made = set(os.listdir(run)) if run.exists() else set()
-        assert not made & {"tb", "checkpoints", "scalars.csv", "config.yaml"}, (overrides, made)
+@pytest.mark.parametrize("overrides,key", NOT_COMPOSED, ids=[" ".join(o) for o, _ in NOT_COMPOSED])
+def test_hydra_refuses_to_compose_naming_the_key(overrides, key):
+    with pytest.raises(Exception, match=re.escape(key)):
+        compose_cfg(*overrides)
+
+
+@pytest.mark.parametrize("overrides,key", BAD, ids=[" ".join(o) for o, _ in BAD])
+def test_bad_values_are_refused_naming_the_key(overrides, key):
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        validate(compose_cfg(*overrides))
+
+
+FLOATS = _float_keys()
+
+
+def test_the_float_keys_are_those_of_the_schema():
+    keys = {k for k, _ in FLOATS}
+    assert {"algo.tau0", "algo.eta0_std", "algo.lr", "algo.tau_floor", "algo.truncation", "env.gamma",
+            "env.force_bound", "policy.action_scale", "collector.ray_cpus_per_worker"} <= keys
+    assert "seed" not in keys and "algo.window" not in keys  # ints
+    assert dict(FLOATS)["algo.lr"] and not dict(FLOATS)["algo.tau0"]  # null allowed / not
+
+
+@pytest.fixture(scope="module")
+def default_cfg():
+    return compose_cfg()
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan"])
+@pytest.mark.parametrize("key", [k for k, _ in FLOATS])
+def test_every_float_of_the_schema_must_be_finite(default_cfg, key, value):
+    """inf passes a check like τ₀ > 0; the run would then fail later (η₀ = inf·z, τ = inf) without
+    naming the key. (test_cli.py gives algo.tau0=inf on the command line.)"""
+    cfg = default_cfg.copy()
+    OmegaConf.update(cfg, key, float(value))
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}={value}: must be a finite number"):
+        validate(cfg)
+
+
+@pytest.mark.parametrize("overrides", [
+    ["algo.tau0=0.01"],  # below the default floor 0.05
+    ["algo=reinforce_ob", "algo.tau0=0.01"],  # σ₀ of the Gaussian policy
+    ["algo.tau_floor=0.5", "algo.tau0=0.3"],
+])
+def test_tau0_below_its_floor_is_refused(overrides):
+    """Training clamps τ to the floor after every update; a τ₀ below it would have the first
+    iteration sample below the floor."""
+    cfg = compose_cfg(*overrides)
+    with pytest.raises(ConfigError, match=rf"^algo\.tau0={cfg.algo.tau0}: below the floor algo\.tau_floor={cfg.algo.tau_floor}"):
+        validate(cfg)
+
+
+def test_tau0_at_its_floor_is_accepted():
+    validate(compose_cfg("algo.tau0=0.05"))
+    validate(compose_cfg("algo.tau_floor=0.5", "algo.tau0=0.5"))
+
+
+def test_the_cap_of_tau_growth_below_the_floor_is_refused():
+    with pytest.raises(ConfigError, match=r"^algo\.explore_tau_max=0\.01: .* below the floor algo\.tau_floor=0\.05"):
+        validate(compose_cfg("algo=iw_pgpe_ob_plus", "algo.explore_tau_max=0.01"))
+
+
+def test_a_gym_env_without_gymnasium_names_the_extra(monkeypatch):
+    """After a plain ``pip install -e .`` env=gym_pendulum failed inside torchrl's GymEnv."""
+    cfg = compose_cfg("env=gym_pendulum")
+    validate(cfg)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gymnasium" else real(name, *a))
+    with pytest.raises(ConfigError, match=r"^env\.name='gym': needs Gymnasium, the optional extra: pip install 'pgpe_rl\[gym\]'"):
+        validate(cfg)
 
 
 def test_validate_names_the_full_key_in_process():
