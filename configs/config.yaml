@@ -1,8 +1,8 @@
 # The training system's root config. Groups: algo/ (the method), env/ (the task), logger/,
 # collector/ (where episodes are collected: local processes or Ray; docs/scaling_out.md),
 # experiment/ (overrides for one thesis experiment). The schema (types, key names) is
-# pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate before anything
-# is built.
+# pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate, for every job of a
+# run or sweep, before Hydra makes a directory (the callback below).
 defaults:
   - train_schema
   - _self_
@@ -28,3 +28,7 @@ hydra:
     subdir: seed${seed}
   job:
     chdir: false
+  callbacks:
+    # every job's config validated before Hydra writes anything; resume=<dir> continues in <dir>
+    validate_first:
+      _target_: pgpe_rl.train.ValidateFirst

@@ -16,18 +16,20 @@ from __future__ import annotations
 import glob
 import math
 import os
+import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
-from pgpe_rl.checkpoint import latest_checkpoint, save_checkpoint
-from pgpe_rl.config import TrainConfig, from_yaml, register_configs, to_yaml, validate
+from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, save_checkpoint
+from pgpe_rl.config import ConfigError, TrainConfig, from_yaml, register_configs, to_yaml, validate
 
-__all__ = ["TrainResult", "train", "main", "build_env", "build_features", "build_sharded_collector"]
+__all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
 
 DTYPE = torch.float64  # ρ, θ and the records; the envs run in env.dtype
 
@@ -550,6 +552,30 @@ def _plot(run: _Run, path: str) -> None:
     plt.close(fig)
 
 
+def _resume_state(run_dir: str) -> tuple[dict[str, Any], DictConfig]:
+    """The newest checkpoint of the run ``resume=run_dir`` continues and its own config, validated
+    (a check added since the run started applies to it as well)."""
+    state = latest_checkpoint(run_dir)
+    if state is None:
+        raise FileNotFoundError(f"resume={run_dir!r}: no checkpoint in {os.path.join(run_dir, 'checkpoints')}")
+    cfg = from_yaml(state["config_yaml"])
+    validate(cfg)
+    return state, cfg
+
+
+def check_config(cfg: DictConfig | TrainConfig) -> DictConfig:
+    """Every check a run makes of its config before it builds or writes anything: :func:`validate`,
+    and with ``resume=<dir>`` a checkpoint in ``<dir>`` whose config validates. Returns the config
+    the run will have (with ``resume``, the resumed run's own). ``pgpe-train`` calls it on every
+    job's config before Hydra creates a directory (:class:`ValidateFirst`); :func:`train` makes the
+    same checks."""
+    c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
+    validate(c)
+    if c.resume:
+        return _resume_state(c.resume)[1]
+    return c
+
+
 def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainResult:
     """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
 
@@ -561,11 +587,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
     state = None
     if cfg.resume:
         run_dir = cfg.resume
-        state = latest_checkpoint(run_dir)
-        if state is None:
-            raise FileNotFoundError(f"resume={run_dir!r}: no checkpoint in {os.path.join(run_dir, 'checkpoints')}")
-        cfg = from_yaml(state["config_yaml"])  # the run's own config; it continues as configured
-        validate(cfg)
+        state, cfg = _resume_state(run_dir)  # the run's own config, validated; it continues as configured
         for stale in glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")):
             os.unlink(stale)  # a checkpoint write killed half-way
     run_dir = run_dir or cfg.out_dir
@@ -634,8 +656,85 @@ def quiet_libraries() -> None:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
 
 
+def _job_config(config: DictConfig) -> DictConfig:
+    """The config a Hydra job's task function receives: ``config`` without its ``hydra`` node."""
+    from omegaconf import open_dict
+
+    job = OmegaConf.create(OmegaConf.to_container(config, resolve=False))
+    with open_dict(job):
+        job.pop("hydra", None)
+    return job
+
+
+def _sweep_jobs(config: DictConfig) -> list[list[str]] | None:
+    """The overrides of every job of a multirun, as Hydra's basic sweeper will launch them
+    (``hydra.sweeper.params`` first, then the command line); ``None`` for another sweeper, whose
+    jobs are only known as it runs (each is then checked by :func:`train`)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    sweeper = config.hydra.sweeper
+    if sweeper.get("_target_") != f"{BasicSweeper.__module__}.{BasicSweeper.__name__}":
+        return None
+    params = [f"{k}={v}" for k, v in (sweeper.get("params") or {}).items()]
+    params += OmegaConf.to_container(config.hydra.overrides.task, resolve=False)
+    loader = GlobalHydra.instance().config_loader()
+    overrides = OverridesParser.create(config_loader=loader).parse_overrides(params)
+    return [list(job) for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+
+
+# what check_config raises for a bad config: a value (ConfigError), resume=<dir> without a
+# checkpoint, or with only unusable ones
+_REFUSED = (ConfigError, FileNotFoundError, CheckpointError)
+
+
+def _refuse(err: Exception, job: list[str] | None = None) -> NoReturn:
+    """Stop ``pgpe-train`` with the error alone on stderr and exit status 1, as Hydra does for a
+    config it cannot compose. An exit, not an exception: Hydra turns a callback's exceptions into
+    warnings and goes on to run the job."""
+    where = f" (the multirun job {' '.join(job)})" if job else ""
+    sys.stderr.write(f"{type(err).__name__}: {err}{where}\n"
+                     "Nothing was written: the config is checked before any run directory is made.\n")
+    raise SystemExit(1)
+
+
+class ValidateFirst(Callback):
+    """The Hydra callback of ``pgpe-train`` (``hydra.callbacks`` in ``configs/config.yaml``): the
+    config of every job, a multirun's included, goes through :func:`check_config` before Hydra
+    makes a run or sweep directory or writes a file, so that a bad config leaves nothing behind.
+    ``resume=<dir>`` continues in ``<dir>``: Hydra's run directory becomes ``<dir>`` and Hydra
+    writes no ``.hydra/`` there (the run's own config stays as it was saved)."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from omegaconf import open_dict, read_write
+
+        job = _job_config(config)
+        try:
+            check_config(job)
+        except _REFUSED as err:
+            _refuse(err)
+        if job.resume:
+            # Hydra's run_job reads these after the callbacks, from this same config object
+            with read_write(config.hydra), open_dict(config.hydra):
+                config.hydra.run.dir = str(job.resume)
+                config.hydra.output_subdir = None
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from hydra.core.global_hydra import GlobalHydra
+
+        loader = GlobalHydra.instance().config_loader()
+        for job in _sweep_jobs(config) or []:
+            try:
+                check_config(_job_config(loader.load_sweep_config(config, job)))
+            except _REFUSED as err:
+                _refuse(err, job)
+
+
 def main() -> None:
-    """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``."""
+    """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``. Every job's
+    config is checked (:class:`ValidateFirst`, :func:`check_config`) before Hydra creates its
+    directory."""
     import hydra
 
     quiet_libraries()
@@ -646,11 +745,19 @@ def main() -> None:
 
         run_dir = cfg.out_dir or HydraConfig.get().runtime.output_dir
         res = train(cfg, run_dir=None if cfg.resume else run_dir)
+        # a resumed run has its own config, not the command line's defaults
+        run_cfg = _saved_config(res.run_dir) if cfg.resume else cfg
         first, last = res.expected_return[0].mean().item(), res.expected_return[-1].mean().item()
-        print(f"{cfg.algo.name} on {cfg.env.name}: eval expected return {first:.3f} -> {last:.3f} "
-              f"({cfg.trials} trials); run directory {res.run_dir}")
+        print(f"{run_cfg.algo.name} on {run_cfg.env.name}: eval expected return {first:.3f} -> {last:.3f} "
+              f"({res.expected_return.shape[-1]} trials); run directory {res.run_dir}")
 
     _app()
+
+
+def _saved_config(run_dir: str) -> DictConfig:
+    """The config a run was started with, as :func:`train` saved it in ``run_dir``."""
+    with open(os.path.join(run_dir, "config.yaml")) as f:
+        return from_yaml(f.read())
 
 
 if __name__ == "__main__":

@@ -1,0 +1,144 @@
+"""``pgpe-train`` refuses a bad config before Hydra writes anything (its callback
+:class:`~pgpe_rl.train.ValidateFirst` runs :func:`~pgpe_rl.train.check_config` on every job's
+config, a sweep's included), and ``resume=<dir>`` continues in ``<dir>`` without a new directory.
+
+Most configs go in-process through the callback Hydra calls; three subprocesses check the wiring
+of the real command (nothing under its working directory or output root afterwards)."""
+
+from __future__ import annotations
+
+import os
+import re
+
+import pytest
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from hydra.types import RunMode
+
+from pgpe_rl.config import register_configs
+from pgpe_rl.train import ValidateFirst, train
+
+from ._util import cli, compose_cfg
+
+TOY = ["env=toy", "trials=2", "episodes=4", "iterations=2", "eval_episodes=2", "logger=none"]
+
+# (overrides, what stderr must name: the full key and the value)
+BAD = [
+    (["algo.lr=-1"], "algo.lr=-1.0"),
+    (["algo.tau0=inf"], "algo.tau0=inf: must be a finite number"),
+    (["algo.eta0_std=inf"], "algo.eta0_std=inf: must be a finite number"),
+    (["algo.tau0=nan"], "algo.tau0=nan: must be a finite number"),
+    (["algo.tau0=0.01"], "algo.tau0=0.01: below the floor algo.tau_floor=0.05"),
+    (["algo=reinforce_ob", "algo.tau0=0.01"], "algo.tau0=0.01: below the floor algo.tau_floor=0.05"),
+    (["algo.truncation=inf"], "algo.truncation=inf"),
+    (["+algo.lrr=0.1"], "algo.lrr"),  # a key the schema does not have, added with +
+    (["algo=pgpe_ob_sys", "episodes=9"], "episodes=9: symmetric sampling needs an even number"),
+    (["episodes=0"], "episodes=0"),
+    (["env.gamma=1.5"], "env.gamma=1.5"),
+    (["algo.baseline=moving", "algo.weighting=importance"], "algo.baseline='moving'"),
+    (["env.name=nowhere"], "env.name='nowhere'"),
+    (["collector.workers=3", "trials=1", "episodes=2"], "collector.workers=3"),
+]
+
+
+def _refused(capsys, *overrides: str) -> str:
+    """Run the callback's check on the config Hydra composes from ``overrides`` (a run); returns
+    what it wrote to stderr, failing if it let the config through."""
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        cfg = compose("config", overrides=list(overrides), return_hydra_config=True)
+    with pytest.raises(SystemExit) as stop:
+        ValidateFirst().on_run_start(config=cfg)
+    assert stop.value.code == 1
+    return capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides,key", BAD, ids=[" ".join(o) for o, _ in BAD])
+def test_a_bad_config_is_refused_by_the_callback_naming_the_key(capsys, overrides, key):
+    err = _refused(capsys, *overrides)
+    assert key in err, err
+    assert "Nothing was written" in err
+
+
+def test_a_good_config_passes_the_callback_unchanged():
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        cfg = compose("config", overrides=TOY, return_hydra_config=True)
+    before = cfg.hydra.run.dir
+    ValidateFirst().on_run_start(config=cfg)
+    assert cfg.hydra.run.dir == before and cfg.hydra.output_subdir == ".hydra"
+
+
+def test_the_packaged_config_runs_the_callback():
+    """The wiring: Hydra instantiates hydra.callbacks of configs/config.yaml, so pgpe-train (and
+    recipes/train.py) run the check."""
+    from hydra.utils import instantiate
+
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        cfg = compose("config", return_hydra_config=True)
+    assert [type(instantiate(c)) for c in cfg.hydra.callbacks.values()] == [ValidateFirst]
+
+
+def test_every_job_of_a_sweep_is_checked_before_the_first_runs(capsys):
+    """algo.lr=1 is a good job and would run first; the bad second job stops the sweep before it."""
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        hydra = GlobalHydra.instance().hydra
+        cfg = hydra.compose_config("config", ["algo.lr=1,-1", "seed=0", *TOY], run_mode=RunMode.MULTIRUN)
+        with pytest.raises(SystemExit):
+            ValidateFirst().on_multirun_start(config=cfg)
+        err = capsys.readouterr().err
+        assert "algo.lr=-1.0: must be > 0" in err and "the multirun job algo.lr=-1" in err, err
+        good = hydra.compose_config("config", ["seed=0,1", *TOY], run_mode=RunMode.MULTIRUN)
+        ValidateFirst().on_multirun_start(config=good)  # both jobs pass
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path, capsys):
+    err = _refused(capsys, f"resume={tmp_path / 'nowhere'}")
+    assert f"resume='{tmp_path / 'nowhere'}': no checkpoint" in err, err
+
+
+def test_resume_continues_in_its_own_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY), run_dir=str(run_dir))
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        cfg = compose("config", overrides=[f"resume={run_dir}"], return_hydra_config=True)
+    ValidateFirst().on_run_start(config=cfg)
+    # Hydra's run_job creates hydra.run.dir and writes hydra.output_subdir there
+    assert cfg.hydra.run.dir == str(run_dir) and cfg.hydra.output_subdir is None
+
+
+# ---------------------------------------------------------------------------- the real command
+def _tree(root) -> list[str]:
+    return sorted(os.path.relpath(os.path.join(d, n), root) for d, ds, fs in os.walk(root) for n in ds + fs)
+
+
+def test_the_command_leaves_nothing_behind_for_a_bad_run_or_sweep(tmp_path):
+    """cwd is the output root: without the check Hydra would have made outputs/<date>/<time>_…
+    (or, for the sweep, multirun/… with the first job's run) with .hydra/ and train.log."""
+    procs = [
+        (cli(["algo.lr=-1", *TOY], cwd=str(tmp_path)), "algo.lr=-1.0: must be > 0"),
+        (cli(["-m", "algo.lr=1,-1", *TOY], cwd=str(tmp_path)), "algo.lr=-1.0"),
+    ]
+    for p, key in procs:
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 1, out
+        assert key in out, out[-3000:]
+    assert _tree(tmp_path) == []
+
+
+def test_resume_makes_no_new_directory_and_reports_the_runs_own_config(tmp_path):
+    """The command line's defaults are IW-PGPE-OB on mountain car with 10 trials; the resumed run
+    is PGPE-OB on the toy with 2 trials, and the summary says so."""
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY, "algo=pgpe_ob"), run_dir=str(run_dir))
+    before = _tree(tmp_path)
+    os.unlink(run_dir / "checkpoints" / "ckpt_00000002.pt")  # resume from iteration 1
+    p = cli([f"resume={run_dir}"], cwd=str(tmp_path))
+    out, _ = p.communicate(timeout=900)
+    assert p.returncode == 0, out
+    assert re.search(rf"^PGPE-OB on toy: .* \(2 trials\); run directory {re.escape(str(run_dir))}$", out, re.M), out
+    # the same files, train.log (Hydra's job log, appended to on a resume) aside; no .hydra/
+    assert [f for f in _tree(tmp_path) if f != "run/train.log"] == before
