@@ -10,6 +10,7 @@ from pgpe_rl.estimators.baselines import (
     leave_one_out_weighted_mean_log_space,
     moving_average_baseline,
     optimal_constant_baseline,
+    scaled_advantage_coefficients,
     weighted_mean_log_space,
 )
 from pgpe_rl.estimators.bounds import (
@@ -42,6 +43,7 @@ from pgpe_rl.estimators.pgpe import (
     pgpe_optimal_baseline_blockwise,
     pgpe_optimal_baseline_per_coordinate,
     score_gradient,
+    score_surrogate,
     symmetric_coefficients,
     symmetric_optimal_baseline,
     symmetric_pgpe_gradient,
@@ -129,7 +131,9 @@ __all__ = [
     "reinforce_variance_bounds",
     "rwr_return_log_weights",
     "rwr_update",
+    "scaled_advantage_coefficients",
     "score_gradient",
+    "score_surrogate",
     "self_normalize_log_weights",
     "symmetric_coefficients",
     "symmetric_optimal_baseline",

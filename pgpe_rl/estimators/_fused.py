@@ -23,24 +23,32 @@ w (R − b) formed directly (:func:`_whole`: fewer ops, which is what counts at 
 
 Log space: each chunk's weights are exp(log w − mₖ) with mₖ its largest log-weight, the chunk
 sums are combined with exp(mₖ − m), m the overall largest, and exp(m)/N is applied last, so no
-weight is formed outside [0, 1] and the result under- or overflows only where the answer itself
-does (the composition forms each exp(log w), which can overflow on its own).
+weight is formed outside [0, 1].
+
+One record can hold nearly all of b*'s mass (a stale θ with a huge log w, untruncated): then
+b* ≈ R_k, its coefficient w_k (R_k − b*) is a tiny difference times a huge weight, and the
+estimate is carried by the other records, whose exp(log w − m) underflow. Where the largest
+softmax weight of b* exceeds ½, or the one-pass result is not finite, the coefficients are
+formed from the per-record scalars by :func:`robust_ob_coefficients` (centred at R_k, the tiny
+difference kept in log space, one scale for all) and applied in a second pass over θ (the same
+arrays in the one-chunk case). The result is then finite wherever the estimate is, and ±inf
+(never NaN) where it is not.
 
 Validation costs one synchronisation instead of passes over θ: a non-finite θ or η, τ ≤ 0, a
-non-finite return or log q each make the sum of the outputs and of the untruncated log-weights
-non-finite (y = z² − 1 ≥ −1, so an infinite z cannot cancel in Σ y). Where that sum is not
-finite, or the inputs do not fit the fused path (shapes, dtypes, autograd), the caller runs the
-composition instead: it raises its documented error, or returns its own result for valid inputs
-whose result overflows.
+non-finite return or log q each make the sum of the returns, of a = −Σ log τ − d log √(2πe) − log q
+and of the untruncated log-weights non-finite (y = z² − 1 ≥ −1, so an infinite z cannot cancel
+in Σ y). Where that sum is not finite, or the inputs do not fit the fused path (shapes, dtypes,
+autograd), the caller runs the composition instead, which raises its documented error.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 
-__all__ = ["fused_iw_pgpe_ob", "fused_applicable", "DEFAULT_CHUNK_BYTES"]
+__all__ = ["fused_iw_pgpe_ob", "fused_applicable", "robust_ob_coefficients", "FusedResult", "DEFAULT_CHUNK_BYTES"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -52,6 +60,84 @@ DEFAULT_CHUNK_BYTES = 1 << 19
 # The broadcast ops (θ − η, · 1/τ) vectorise badly over a short last dim: for d < 256 a chunk is
 # viewed as [rows/k, k·d] against η and 1/τ tiled k times (~3× faster for those two ops at d = 12).
 _TILE_WIDTH = 256
+
+# Above this largest softmax weight of b* one record dominates the baseline and the one-pass
+# coefficients (centred at R₀) lose the other records' share; above this log-weight (¼ of the
+# dtype's log-range, as baselines._may_overflow) exp(m) times returns and scores may overflow.
+# Either way the robust coefficients and a second pass take over.
+_DOMINANT = 0.5
+
+
+def _big_log_weight(dtype: torch.dtype) -> float:
+    return 0.25 * math.log(torch.finfo(dtype).max)
+
+
+class FusedResult(NamedTuple):
+    """What one fused pass returns (the first four as :func:`fused_iw_pgpe_ob` always did)."""
+
+    grad_eta: torch.Tensor  # [*B, d]
+    grad_tau: torch.Tensor  # [*B, d]
+    baseline: torch.Tensor  # b* [*B]
+    log_weights: torch.Tensor  # after truncation [*B, N]
+    truncated: torch.Tensor | None  # [*B, N] bool; None without truncation or details
+    mean_coef: torch.Tensor | None  # 1/N Σₙ wₙ (Rₙ − b*) [*B]; None without details
+    finite: bool = True  # False where the estimate itself overflows (±inf, no NaN)
+    ess: torch.Tensor | None = None  # (Σ w)² / Σ w² [*B]; None without details
+
+
+def _ess(w_hat: torch.Tensor) -> torch.Tensor:
+    """Kish's (Σ w)²/Σ w² from ŵ = exp(log w − max log w) ∈ (0, 1] (one of them is 1)."""
+    return w_hat.sum(-1).square_().div_(w_hat.square().sum(-1))
+
+
+def robust_ob_coefficients(
+    log_w: torch.Tensor, logits: torch.Tensor, returns: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The coefficients wₙ (Rₙ − b*) of IW-PGPE-OB (Thm 4.2) as exp(C) ĉₙ, accurate and finite
+    for any finite log-weights.
+
+    b* = Σ sₘ Rₘ with s = softmax(logits) (logits 2 log w + log ‖f‖²). With k the record of the
+    largest logit, R′ = R − R_k (exactly 0 at k) and b* − R_k = Σ_{m≠k} sₘ R′ₘ = exp(γ) b̂, where
+    b̂ = Σ_{m≠k} exp(ℓₘ − ℓ₂) R′ₘ (ℓ₂ the second-largest logit) and γ = ℓ₂ − logsumexp(ℓ):
+
+        wₙ (Rₙ − b*) = exp(log wₙ) R′ₙ − exp(log wₙ + γ) b̂,
+
+    so the dominant record's coefficient −w_k exp(γ) b̂ is formed in log space, never as a huge
+    weight times a rounding error. C is the largest exponent of a non-zero term, so every
+    exp(· − C) ≤ 1: ĉ is finite, and exp(C) ĉ overflows only where the coefficient does.
+
+    Args:
+        log_w, logits, returns: ``[*B, N]``, finite (log_w may be −inf).
+
+    Returns:
+        ``(c_hat [*B, N], log_scale C [*B, 1], baseline b* [*B])``.
+    """
+    neg_inf = torch.full_like(logits, -math.inf)
+    top, k = logits.max(-1, keepdim=True)
+    r_k = returns.gather(-1, k)
+    rc = returns - r_k
+    others = logits.scatter(-1, k, neg_inf[..., :1])
+    l2 = others.amax(-1, keepdim=True)
+    l2_safe = torch.where(torch.isfinite(l2), l2, torch.zeros_like(l2))
+    rho = (others - l2_safe).exp()  # ≤ 1, 0 at k
+    b_hat = (rho * rc).sum(-1, keepdim=True)
+    gamma = (l2 - top) - torch.log1p((l2 - top).exp() * rho.sum(-1, keepdim=True))  # −inf: no other record
+    scale = torch.maximum(
+        torch.where(rc != 0, log_w, neg_inf).amax(-1, keepdim=True), log_w.amax(-1, keepdim=True) + gamma
+    )
+    scale = torch.where(torch.isfinite(scale), scale, torch.zeros_like(scale))
+    c_hat = (log_w - scale).clamp(max=0.0).exp() * rc - (log_w + gamma - scale).exp() * b_hat
+    baseline = r_k[..., 0] + gamma[..., 0].exp() * b_hat[..., 0]
+    return c_hat, scale, baseline
+
+
+def _unscale(x: torch.Tensor, log_scale: torch.Tensor) -> torch.Tensor:
+    """exp(log_scale) x with 0 kept 0 (no 0 · inf)."""
+    return torch.where(x == 0, x, x * log_scale.exp())
+
+
+def _all_finite(*xs: torch.Tensor) -> bool:
+    return math.isfinite(float(sum(x.sum() for x in xs)))
 
 
 def fused_applicable(
@@ -89,16 +175,19 @@ def fused_iw_pgpe_ob(
     sample_log_prob: torch.Tensor,
     truncation: float | None = None,
     chunk_elements: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    details: bool = False,
+) -> FusedResult | None:
     """One pass of IW-PGPE-OB (Thm 4.2; truncated, §4.3.3, with ``truncation=c``).
 
     Inputs must satisfy :func:`fused_applicable`. ``chunk_elements`` is the size of one chunk
     buffer (all trials together); ``None`` means ``DEFAULT_CHUNK_BYTES`` of the dtype.
+    ``details=False`` leaves ``truncated``, ``mean_coef`` and ``ess`` of the result ``None`` (what
+    the loss module needs beyond the estimate).
 
     Returns:
-        ``(grad_eta [*B, d], grad_tau [*B, d], baseline [*B], log_weights [*B, N])`` (the
-        log-weights after truncation), or ``None`` where an output or an input is not finite,
-        for the caller to run the composition (which raises for bad inputs).
+        :class:`FusedResult` (its first four: ``grad_eta [*B, d], grad_tau [*B, d],
+        baseline [*B], log_weights [*B, N]``, the log-weights after truncation), or ``None``
+        where an input is not finite, for the caller to run the composition (which raises).
     """
     if truncation is not None and truncation != math.inf and not truncation > 0:
         raise ValueError(f"truncation c must be > 0 (or None for none); got {truncation!r}")
@@ -108,8 +197,8 @@ def fused_iw_pgpe_ob(
     if not chunk_elements >= 1:
         raise ValueError(f"chunk_elements must be ≥ 1; got {chunk_elements!r}")
     if theta.numel() <= chunk_elements:
-        return _whole(theta, returns, eta, tau, sample_log_prob, log_c)
-    return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements)
+        return _whole(theta, returns, eta, tau, sample_log_prob, log_c, details)
+    return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements, details)
 
 
 def _whole(
@@ -119,11 +208,12 @@ def _whole(
     tau: torch.Tensor,
     sample_log_prob: torch.Tensor,
     log_c: float | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    details: bool,
+) -> FusedResult | None:
     """The records fit one chunk: the same arithmetic on whole tensors, with as few ops as it takes
     (at this size the time is per-op overhead), and the coefficients w (R − b) formed directly."""
     if eta.ndim == 1:
-        return _whole_single(theta, returns, eta, tau, sample_log_prob, log_c)
+        return _whole_single(theta, returns, eta, tau, sample_log_prob, log_c, details)
     n, d = theta.shape[-2:]
     eta = eta.unsqueeze(-2)
     tinv = tau.reciprocal().unsqueeze(-2)  # [*B, 1, d]
@@ -134,22 +224,41 @@ def _whole(
     const = tau.log().sum(-1, keepdim=True).add_(d * (0.5 + _LOG_SQRT_2PI))
     log_w = (y @ torch.ones(d, dtype=theta.dtype, device=theta.device)).mul_(-0.5).sub_(const).sub_(sample_log_prob)
     check = log_w.sum()  # before truncation, which would hide log q = −inf
+    truncated = None
     if log_c is not None:
+        if details:
+            truncated = log_w > log_c
         log_w.clamp_(max=log_c)
     # ‖f‖² = Σ (y + y² + 1)/τ²
     sq_norm = (torch.addcmul(y, y, y) @ tinv2.transpose(-1, -2)).squeeze(-1).add_(tinv2.sum(-1))
     # Thm 4.2, as weighted_mean_log_space around R₀ (its fallback cannot arise: see _chunked)
     r_centred = returns - returns[..., :1]
-    b_centred = (torch.softmax(sq_norm.log_().add_(log_w, alpha=2.0), -1) * r_centred).sum(-1, keepdim=True)
+    logits = sq_norm.log_().add_(log_w, alpha=2.0)
+    s = torch.softmax(logits, -1)
+    b_centred = (s * r_centred).sum(-1, keepdim=True)  # NaN or ±inf where a return is not finite
     m = log_w.amax(-1, keepdim=True)
+    ok_in, m_max, s_max = torch.stack((check + b_centred.sum(), m.amax(), s.amax())).tolist()
+    if not math.isfinite(ok_in):
+        return None
+    if m_max > _big_log_weight(theta.dtype) or s_max > _DOMINANT:  # module docstring
+        c_hat, scale, b = robust_ob_coefficients(log_w, logits, returns)
+        scale = scale - math.log(n)
+        c_hat = c_hat.unsqueeze(-2)
+        g_eta = _unscale((c_hat @ z).mul_(tinv).squeeze(-2), scale)
+        g_tau = _unscale((c_hat @ y).mul_(tinv).squeeze(-2), scale)
+        mean_coef = _unscale(c_hat.sum(-1), scale).squeeze(-1)
+        finite = _all_finite(g_eta, g_tau, mean_coef)
+        if not details:
+            return FusedResult(g_eta, g_tau, b, log_w, None, None, finite)
+        return FusedResult(g_eta, g_tau, b, log_w, truncated, mean_coef, finite, _ess((log_w - m).exp_()))
     # w (R − b)/N, as exp(log w − m) (R − b) exp(m)/N
-    coef = (log_w - m).exp_().mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n))).unsqueeze(-2)
+    w_hat = (log_w - m).exp_()
+    ess = _ess(w_hat) if details else None
+    coef = w_hat.mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n))).unsqueeze(-2)
     g_eta = (coef @ z).mul_(tinv).squeeze(-2)
     g_tau = (coef @ y).mul_(tinv).squeeze(-2)
-    # a non-finite b makes every coefficient, so g, non-finite
-    if not math.isfinite(float(check + g_eta.sum() + g_tau.sum())):
-        return None
-    return g_eta, g_tau, b_centred.squeeze(-1) + returns[..., 0], log_w
+    mean_coef = coef.sum(-1).squeeze(-1) if details else None
+    return FusedResult(g_eta, g_tau, b_centred.squeeze(-1) + returns[..., 0], log_w, truncated, mean_coef, True, ess)
 
 
 def _whole_single(
@@ -159,7 +268,8 @@ def _whole_single(
     tau: torch.Tensor,
     sample_log_prob: torch.Tensor,
     log_c: float | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    details: bool,
+) -> FusedResult | None:
     """:func:`_whole` for one trial (*B = ()), with the matrix-vector ops of 1-D vectors."""
     n, d = theta.shape
     dt, dev = theta.dtype, theta.device
@@ -170,18 +280,65 @@ def _whole_single(
     a = torch.sub(tau.log().sum().add_(d * (0.5 + _LOG_SQRT_2PI)).neg_(), sample_log_prob)
     log_w = torch.addmv(a, y, torch.full((d,), -0.5, dtype=dt, device=dev))
     check = log_w.sum()
+    truncated = None
     if log_c is not None:
+        if details:
+            truncated = log_w > log_c
         log_w.clamp_(max=log_c)
     sq_norm = torch.addcmul(y, y, y).mv(tinv2).add_(tinv2.sum())
     r_centred = returns - returns[0]
-    b_centred = torch.softmax(sq_norm.log_().add_(log_w, alpha=2.0), 0).dot(r_centred)
+    logits = sq_norm.log_().add_(log_w, alpha=2.0)
+    s = torch.softmax(logits, 0)
+    b_centred = s.dot(r_centred)
     m = log_w.max()
-    coef = (log_w - m).exp_().mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n)))
+    ok_in, m_max, s_max = torch.stack((check + b_centred, m, s.max())).tolist()
+    if not math.isfinite(ok_in):
+        return None
+    if m_max > _big_log_weight(dt) or s_max > _DOMINANT:
+        c_hat, scale, b = robust_ob_coefficients(log_w[None], logits[None], returns[None])
+        scale = scale[0] - math.log(n)
+        g_eta = _unscale((c_hat[0] @ z).mul_(tinv), scale)
+        g_tau = _unscale((c_hat[0] @ y).mul_(tinv), scale)
+        mean_coef = _unscale(c_hat[0].sum(), scale[0])
+        finite = _all_finite(g_eta, g_tau, mean_coef)
+        if not details:
+            return FusedResult(g_eta, g_tau, b[0], log_w, None, None, finite)
+        return FusedResult(g_eta, g_tau, b[0], log_w, truncated, mean_coef, finite, _ess((log_w - m).exp_()))
+    w_hat = (log_w - m).exp_()
+    ess = _ess(w_hat) if details else None
+    coef = w_hat.mul_(r_centred - b_centred).mul_(torch.exp(m - math.log(n)))
     g_eta = (coef @ z).mul_(tinv)
     g_tau = (coef @ y).mul_(tinv)
-    if not math.isfinite(float(check + g_eta.sum() + g_tau.sum())):
-        return None
-    return g_eta, g_tau, b_centred + returns[0], log_w
+    return FusedResult(g_eta, g_tau, b_centred + returns[0], log_w, truncated, coef.sum() if details else None, True, ess)
+
+
+def _chunks(th: torch.Tensor, rows: int, k: int, eta, tinv, eta_t, tinv_t, bufs):
+    """Yield (first row, z, y) for each chunk of ``rows`` records: z = (θ − η)/τ (the difference
+    first, as in the composition: no cancellation when |η| ≫ τ) and y = z² − 1, in ``bufs``."""
+    nb, n, d = th.shape
+    z_buf, y_buf = bufs
+    minus_one = _minus_one(th.dtype, th.device)
+    for s in range(0, n, rows):
+        src = th[:, s : s + rows]
+        c = src.shape[1]
+        if c == rows:
+            z, y = z_buf, y_buf
+        else:  # the last, shorter chunk: fresh contiguous buffers (the flat views need them)
+            z = torch.empty(nb, c, d, dtype=th.dtype, device=th.device)
+            y = torch.empty(nb, c, d, dtype=th.dtype, device=th.device)
+        main = c - c % k
+        if k > 1 and main:
+            zt = z[:, :main].view(nb, main // k, k * d)
+            torch.sub(src[:, :main].reshape(nb, main // k, k * d), eta_t, out=zt)
+            zt.mul_(tinv_t)
+        if k == 1:
+            torch.sub(src, eta, out=z)
+            z.mul_(tinv)
+        elif main < c:
+            torch.sub(src[:, main:], eta, out=z[:, main:])
+            z[:, main:].mul_(tinv)
+        torch.addcmul(minus_one, z, z, out=y)  # y = z² − 1
+        yield s, z, y
 
 
 def _chunked(
@@ -192,7 +349,8 @@ def _chunked(
     sample_log_prob: torch.Tensor,
     log_c: float | None,
     chunk_elements: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    details: bool,
+) -> FusedResult | None:
     """One pass over chunks of records, as in the module docstring."""
     batch, (n, d) = eta.shape[:-1], theta.shape[-2:]
     dt, dev = theta.dtype, theta.device
@@ -215,58 +373,40 @@ def _chunked(
     k = -(-_TILE_WIDTH // d) if d < _TILE_WIDTH and min(rows, n) >= 8 * -(-_TILE_WIDTH // d) else 1
     rows = min(max(k, rows - rows % k), n)
     n_chunks = -(-n // rows)
+    eta_t = tinv_t = None
     if k > 1:
         eta_t = eta.expand(nb, k, d).reshape(nb, 1, k * d)
         tinv_t = tinv.expand(nb, k, d).reshape(nb, 1, k * d)
     single = nb == 1
     ones_d = torch.ones(d, dtype=dt, device=dev)
-    minus_one = _minus_one(dt, dev)
     sum_y = torch.empty(nb, n, dtype=dt, device=dev)
     sq_norm = torch.empty(nb, n, dtype=dt, device=dev)
     log_w = torch.empty(nb, n, dtype=dt, device=dev)
+    truncated = None if log_c is None or not details else torch.empty(nb, n, dtype=torch.bool, device=dev)
     chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt, device=dev)
     # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
     acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
-    z_buf = torch.empty(nb, rows, d, dtype=dt, device=dev)
-    y_buf = torch.empty(nb, rows, d, dtype=dt, device=dev)
+    bufs = (torch.empty(nb, rows, d, dtype=dt, device=dev), torch.empty(nb, rows, d, dtype=dt, device=dev))
     v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
-    pieces = zip(
-        th.split(rows, 1), a.split(rows, 1), r_centred.split(rows, 1), sum_y.split(rows, 1),
-        sq_norm.split(rows, 1), log_w.split(rows, 1), chunk_max.unbind(0), acc.unbind(0),
-    )
-    for src, a_j, r_j, sy_j, sq_j, lw_j, m_j, acc_j in pieces:
-        c = src.shape[1]
-        if c == rows:
-            z, y, v = z_buf, y_buf, v_buf
-        else:  # the last, shorter chunk: fresh contiguous buffers (the flat views need them)
-            z = torch.empty(nb, c, d, dtype=dt, device=dev)
-            y = torch.empty(nb, c, d, dtype=dt, device=dev)
-            v = torch.empty(nb, 2, c, dtype=dt, device=dev)
-        # z = (θ − η)/τ, difference first as in the composition (no cancellation when |η| ≫ τ)
-        main = c - c % k
-        if k > 1 and main:
-            zt = z[:, :main].view(nb, main // k, k * d)
-            torch.sub(src[:, :main].reshape(nb, main // k, k * d), eta_t, out=zt)
-            zt.mul_(tinv_t)
-        if k == 1:
-            torch.sub(src, eta, out=z)
-            z.mul_(tinv)
-        elif main < c:
-            torch.sub(src[:, main:], eta, out=z[:, main:])
-            z[:, main:].mul_(tinv)
-        torch.addcmul(minus_one, z, z, out=y)  # y = z² − 1
+    for j, (s, z, y) in enumerate(_chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
+        c = z.shape[1]
+        sl = slice(s, s + c)
+        v = v_buf if c == rows else torch.empty(nb, 2, c, dtype=dt, device=dev)
+        sy_j, lw_j, sq_j, m_j, acc_j = sum_y[:, sl], log_w[:, sl], sq_norm[:, sl], chunk_max[j], acc[j]
         y_flat = y.view(nb * c, d)
         if single:
             torch.mv(y_flat, ones_d, out=sy_j[0])
         else:
             sy_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
-        torch.add(a_j, sy_j, alpha=-0.5, out=lw_j)
+        torch.add(a[:, sl], sy_j, alpha=-0.5, out=lw_j)
         if log_c is not None:
+            if truncated is not None:
+                torch.gt(lw_j, log_c, out=truncated[:, sl])
             lw_j.clamp_(max=log_c)
         torch.amax(lw_j, -1, keepdim=True, out=m_j)
         r_w, w = v.unbind(1)
         torch.sub(lw_j, m_j, out=w).exp_()  # ŵ = exp(log w − mⱼ) ∈ [0, 1]
-        torch.mul(w, r_j, out=r_w)  # ŵ R′, R′ = R − R₀
+        torch.mul(w, r_centred[:, sl], out=r_w)  # ŵ R′, R′ = R − R₀
         torch.bmm(v, z, out=acc_j[:, :, :d])
         torch.bmm(v, y, out=acc_j[:, :, d:])
         y.addcmul_(y, y)  # y + y², for ‖f‖² = Σ (y + y² + 1)/τ²
@@ -280,21 +420,51 @@ def _chunked(
     # weighted_mean_log_space; its all −inf fallback cannot arise here: finite inputs give finite
     # log w and ‖f‖² ≥ ¾ Σ 1/τ² > 0, and anything else fails the final check)
     logits = torch.add(sq_norm.log_(), log_w, alpha=2.0)
-    b_centred = (torch.softmax(logits, -1) * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
+    s = torch.softmax(logits, -1)
+    b_centred = (s * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
     if n_chunks == 1:
         m_all, sums = chunk_max[0], acc[0]  # exp(m₀ − m) = 1
     else:
         m_all = chunk_max.amax(0)  # [nb, 1]
         sums = (acc * torch.exp(chunk_max - m_all).unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
-    g = torch.addcmul(sums[:, 0], b_centred, sums[:, 1], value=-1.0)
-    g.mul_(torch.exp(m_all - math.log(n)))
-    g_eta = g[:, :d] * tinv[:, 0]
-    g_tau = g[:, d:] * tinv[:, 0]
-    b = b_centred[:, 0] + r[:, 0]
     # every bad input makes this non-finite (module docstring); a holds log q before truncation
-    if not math.isfinite(float(g.sum() + b_centred.sum() + log_w.sum() + a.sum())):
+    check = log_w.sum() + a.sum() + b_centred.sum()
+    ok_in, m_max, s_max = torch.stack((check, m_all.amax(), s.amax())).tolist()
+    if not math.isfinite(ok_in):
         return None
-    return g_eta.reshape(*batch, d), g_tau.reshape(*batch, d), b.reshape(batch), log_w.reshape(*batch, n)
+    finite, mean_coef, ess = True, None, None
+    if details:
+        w_hat = (log_w - m_all).exp_()
+        ess = _ess(w_hat)
+    if m_max <= _big_log_weight(dt) and s_max <= _DOMINANT:
+        g = torch.addcmul(sums[:, 0], b_centred, sums[:, 1], value=-1.0)
+        scale = m_all - math.log(n)
+        g.mul_(torch.exp(scale))
+        g_eta = g[:, :d] * tinv[:, 0]
+        g_tau = g[:, d:] * tinv[:, 0]
+        b = b_centred[:, 0] + r[:, 0]
+        if details:  # 1/N Σ w (R − b), from the per-record scalars
+            mean_coef = (w_hat * (r_centred - b_centred)).sum(-1).mul_(torch.exp(scale[:, 0]))
+    else:  # a dominant record (module docstring): robust coefficients, a second pass over θ
+        c_hat, scale, b = robust_ob_coefficients(log_w, logits, r)
+        scale = scale - math.log(n)
+        g = torch.zeros(nb, 1, 2 * d, dtype=dt, device=dev)
+        for s0, z, y in _chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs):
+            cj = c_hat[:, None, s0 : s0 + z.shape[1]]
+            g[..., :d].baddbmm_(cj, z)
+            g[..., d:].baddbmm_(cj, y)
+        g = g[:, 0]
+        g_eta = _unscale(g[:, :d] * tinv[:, 0], scale)
+        g_tau = _unscale(g[:, d:] * tinv[:, 0], scale)
+        mean_coef = _unscale(c_hat.sum(-1, keepdim=True), scale)[:, 0]
+        finite = _all_finite(g_eta, g_tau, mean_coef)
+        mean_coef = mean_coef if details else None
+    return FusedResult(
+        g_eta.reshape(*batch, d), g_tau.reshape(*batch, d), b.reshape(batch), log_w.reshape(*batch, n),
+        None if truncated is None else truncated.reshape(*batch, n),
+        None if mean_coef is None else mean_coef.reshape(batch), finite,
+        None if ess is None else ess.reshape(batch),
+    )
 
 
 _MINUS_ONE: dict[tuple[torch.dtype, torch.device], torch.Tensor] = {}

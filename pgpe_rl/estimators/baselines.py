@@ -12,6 +12,7 @@ the score of that sample. Its accepted forms, relative to the trial dims ``*B``:
 
 from __future__ import annotations
 
+import math
 from typing import Union
 
 import torch
@@ -22,6 +23,7 @@ __all__ = [
     "weighted_mean_log_space",
     "leave_one_out_weighted_mean_log_space",
     "advantage_coefficients",
+    "scaled_advantage_coefficients",
     "optimal_constant_baseline",
 ]
 
@@ -80,7 +82,10 @@ def weighted_mean_log_space(
     linear space (d = 10⁴, stale samples) are fine here.
 
     The mean is taken around a reference value (the first entry) so that when every value
-    is equal the result equals it exactly, whatever the rounding of the weights.
+    is equal the result equals it exactly, whatever the rounding of the weights; and where one
+    weight is 1 in floating point (the others are below half an ulp of 1: one sample holds the
+    whole mass, e.g. a stale θ with log w = 10³) the result is exactly that sample's value, so
+    that its coefficient w (R − b) is exactly 0 and not w times a rounding error of R − b.
 
     Fallback (documented, RELIABILITY.md): where every logit is −inf (the denominator
     Σ w²‖f‖² is exactly zero, e.g. every θ equals η), the ``fallback_logits`` are used (the
@@ -102,7 +107,9 @@ def weighted_mean_log_space(
     logits = torch.where(dead, torch.zeros_like(logits), logits)
     s = torch.softmax(logits, dim=-1)
     ref = values[..., :1]
-    return ref[..., 0] + (s * (values - ref)).sum(-1)
+    out = ref[..., 0] + (s * (values - ref)).sum(-1)
+    top, idx = s.max(-1, keepdim=True)
+    return torch.where(top[..., 0] == 1.0, values.gather(-1, idx)[..., 0], out)
 
 
 def leave_one_out_weighted_mean_log_space(values: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
@@ -169,6 +176,71 @@ def _expand(b: float | torch.Tensor, like: torch.Tensor, nb: int, blockwise: boo
     )
 
 
+def _may_overflow(log_weights: torch.Tensor) -> bool:
+    """Whether the weights exp(log w) may overflow in products with returns and scores: the
+    largest log-weight exceeds ¼ of the log of the dtype's largest value (22 in float32, 177 in
+    float64). Below that, the weights are formed as they are (and the arithmetic keeps its bits)."""
+    return bool(log_weights.amax() > 0.25 * math.log(torch.finfo(log_weights.dtype).max))
+
+
+def unscale(x: torch.Tensor, log_scale: torch.Tensor | None) -> torch.Tensor:
+    """exp(log_scale) · x, with 0 where x is 0 (so that an infinite scale gives ±inf, never
+    0 · inf = NaN); ``log_scale=None`` means a scale of 1."""
+    if log_scale is None:
+        return x
+    return torch.where(x == 0, x, x * log_scale.exp())
+
+
+def _advantages(returns: torch.Tensor, baseline: BaselineLike) -> tuple[torch.Tensor, torch.Tensor]:
+    nb = returns.ndim - 1
+    r = returns[..., None]
+    if isinstance(baseline, tuple):
+        b_eta, b_tau = (_expand(b, returns, nb, True) for b in baseline)
+    else:
+        b_eta = b_tau = _expand(baseline, returns, nb, False)
+    return r - b_eta, r - b_tau
+
+
+def _scale_out(log_w: torch.Tensor, adv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ĉ, m) with w · adv = exp(m) ĉ: m = the largest log-weight among the samples whose
+    advantage is not zero (per trial and column of ``adv``), so ĉ ∈ [−|adv|, |adv|]. A sample
+    whose advantage is exactly 0 does not set the scale: with a dominant weight the optimal
+    baseline is that sample's return (:func:`weighted_mean_log_space`), and the estimate is
+    carried by the other samples, whose weights exp(log w − log w_max) would underflow."""
+    keep = adv != 0
+    m = torch.where(keep, log_w, torch.full_like(log_w, -math.inf)).amax(-2, keepdim=True)
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))  # no sample with a coefficient
+    return (log_w - m).clamp(max=0.0).exp() * adv, m
+
+
+def scaled_advantage_coefficients(
+    returns: torch.Tensor,
+    baseline: BaselineLike = 0.0,
+    log_weights: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """The coefficients of :func:`advantage_coefficients` as exp(log_scale) · ĉ, so that weights
+    beyond the floating-point range give no NaN (§4.2.1; log space to the end).
+
+    Where the weights cannot overflow (:func:`_may_overflow`), or without weights, ĉ = c and the
+    scales are ``None``. Otherwise each block gets a scale per trial and coordinate, the largest
+    log-weight among the samples with a non-zero advantage, and ĉ = exp(log w − scale)(R − b).
+
+    Returns:
+        ``(c_eta, c_tau, log_scale_eta, log_scale_tau)``: coefficients broadcastable to
+        ``[*B, N, d]``; scales broadcastable to ``[*B, 1, d]`` or ``None``.
+    """
+    a_eta, a_tau = _advantages(returns, baseline)
+    if log_weights is None:
+        return a_eta, a_tau, None, None
+    if not _may_overflow(log_weights):
+        w = log_weights.exp()[..., None]
+        return w * a_eta, w * a_tau, None, None
+    lw = log_weights[..., None]
+    c_eta, s_eta = _scale_out(lw, a_eta)
+    c_tau, s_tau = _scale_out(lw, a_tau)
+    return c_eta, c_tau, s_eta, s_tau
+
+
 def advantage_coefficients(
     returns: torch.Tensor,
     baseline: BaselineLike = 0.0,
@@ -183,19 +255,13 @@ def advantage_coefficients(
             here, after any truncation or normalisation has been done in log space.
 
     Returns:
-        ``(c_eta, c_tau)``, each broadcastable to ``[*B, N, d]``.
+        ``(c_eta, c_tau)``, each broadcastable to ``[*B, N, d]``. A coefficient beyond the
+        floating-point range is ±inf; one whose advantage is 0 is 0, whatever its weight
+        (the estimators use :func:`scaled_advantage_coefficients`, which keeps such products
+        finite until the end).
     """
-    nb = returns.ndim - 1
-    r = returns[..., None]
-    if isinstance(baseline, tuple):
-        b_eta, b_tau = (_expand(b, returns, nb, True) for b in baseline)
-    else:
-        b_eta = b_tau = _expand(baseline, returns, nb, False)
-    c_eta, c_tau = r - b_eta, r - b_tau
-    if log_weights is not None:
-        w = log_weights.exp()[..., None]
-        c_eta, c_tau = w * c_eta, w * c_tau
-    return c_eta, c_tau
+    c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, baseline, log_weights)
+    return unscale(c_eta, s_eta), unscale(c_tau, s_tau)
 
 
 def optimal_constant_baseline(

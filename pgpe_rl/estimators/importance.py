@@ -177,9 +177,13 @@ def iw_pgpe_ob_gradient(
     * ``"fused"``: one pass over θ in chunks (:mod:`pgpe_rl.estimators._fused`): no
       ``[*B, N, d]`` temporaries, each weight shifted by its chunk's largest log-weight, the
       baseline applied at the end through Σ w (R − b) x = Σ w R x − b Σ w x, inputs validated by
-      one finiteness check of the results (bad inputs then go to the composition, which raises
-      its usual errors). 3× (N·d = 10⁴) to 35× (N·d ≥ 10⁷) faster than the composition, within
-      ~1.3× of the fastest bare torch expression (``benchmarks/estimator.py``).
+      one finiteness check (bad inputs then go to the composition, which raises its usual
+      errors). 3× (N·d = 10⁴) to 35× (N·d ≥ 10⁷) faster than the composition, within ~1.3× of
+      the fastest bare torch expression (``benchmarks/estimator.py``). Where one record holds
+      most of b*'s mass (a stale θ, untruncated), its coefficients are formed in log space
+      around that record and applied in a second pass: accurate to float rounding for any
+      finite log-weights (the composition forms w_k (R_k − b*) from a rounded b*, which costs
+      up to ~√eps relative in between; both are finite, and exactly the limit at log w ≥ 10³).
     * ``"auto"`` (default): ``"fused"`` from N·d ≥ 4096 per trial, ``"composed"`` below. Below,
       the composition is ~2.5× slower but only by ~0.2 ms a call, and it keeps its exact
       identities (ρ′ = ρ gives PGPE-OB to the bit), which small-problem tests rely on. It also

@@ -25,12 +25,19 @@ from pgpe_rl.estimators._checks import (
     check_returns,
     check_samples,
 )
-from pgpe_rl.estimators.baselines import BaselineLike, advantage_coefficients, optimal_constant_baseline
-from pgpe_rl.estimators.scores import hyper_score
+from pgpe_rl.estimators.baselines import (
+    BaselineLike,
+    advantage_coefficients,
+    optimal_constant_baseline,
+    scaled_advantage_coefficients,
+    unscale,
+)
+from pgpe_rl.estimators.scores import hyper_log_prob_terms, hyper_score
 
 __all__ = [
     "RhoGradient",
     "score_gradient",
+    "score_surrogate",
     "pgpe_gradient",
     "pgpe_optimal_baseline",
     "pgpe_optimal_baseline_per_coordinate",
@@ -81,6 +88,33 @@ def score_gradient(
     return RhoGradient((coef_eta * score_eta).mean(-2), (coef_tau * score_tau).mean(-2))
 
 
+def score_surrogate(
+    theta: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    coef_eta: torch.Tensor,
+    coef_tau: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The surrogate whose autograd gradient is :func:`score_gradient` (the readable form of the
+    PGPE estimators: §2.3.3's log-density, differentiated by autograd instead of by hand).
+
+    S(ρ) = 1/N Σₙ Σᵢ (c^η_{n,i} log N(θₙᵢ; ηᵢ, sg τᵢ) + c^τ_{n,i} log N(θₙᵢ; sg ηᵢ, τᵢ)),
+    sg = stop-gradient, with coefficients held constant: ∇η S = 1/N Σₙ c^η ∇η log p(θₙ|ρ) and
+    ∇τ S = 1/N Σₙ c^τ ∇τ log p(θₙ|ρ), the estimate (Eq. 2.4 with c = w (R − b)).
+
+    Args:
+        theta: ``[*B, N, d]``; eta, tau: ``[*B, d]`` (the tensors to differentiate);
+        coef_eta, coef_tau: broadcastable to ``[*B, N, d]``, without gradient.
+
+    Returns:
+        ``(S_eta, S_tau)``, each ``[*B, d]``: the two blocks' terms per coordinate (S is their
+        sum over both blocks and coordinates).
+    """
+    lp_eta = hyper_log_prob_terms(theta, eta, tau.detach())
+    lp_tau = hyper_log_prob_terms(theta, eta.detach(), tau)
+    return (coef_eta * lp_eta).mean(-2), (coef_tau * lp_tau).mean(-2)
+
+
 def pgpe_gradient(
     theta: torch.Tensor,
     returns: torch.Tensor,
@@ -101,15 +135,21 @@ def pgpe_gradient(
         baseline: b, in any form of :mod:`pgpe_rl.estimators.baselines` (default 0: plain PGPE).
         log_weights: log wₙ (``[*B, N]``) for IW-PGPE, already truncated/normalised if wanted
             (:mod:`pgpe_rl.estimators.importance`); ``None`` means w ≡ 1 (PGPE, or NIW-PGPE on
-            reused samples).
+            reused samples). Weights beyond the floating-point range give no NaN: the sums are
+            scaled by exp(−max log w) over the samples with a non-zero advantage and the scale is
+            applied last (±inf where the estimate itself overflows).
 
     Returns:
         :class:`RhoGradient` with ``eta`` and ``tau`` blocks of shape ``[*B, d]``.
     """
     _validate(theta, returns, eta, tau, log_weights)
     f_eta, f_tau = hyper_score(theta, eta, tau)
-    c_eta, c_tau = advantage_coefficients(returns, baseline, log_weights)
-    return score_gradient(f_eta, f_tau, c_eta, c_tau)
+    # w (R − b) = exp(s) ĉ with a scale s where the weights could overflow (log space to the end)
+    c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, baseline, log_weights)
+    g = score_gradient(f_eta, f_tau, c_eta, c_tau)
+    if s_eta is None:
+        return g
+    return RhoGradient(unscale(g.eta, s_eta.squeeze(-2)), unscale(g.tau, s_tau.squeeze(-2)))
 
 
 def pgpe_optimal_baseline(

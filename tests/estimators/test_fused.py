@@ -10,6 +10,7 @@ import torch
 
 from pgpe_rl.estimators import (
     hyper_log_prob,
+    hyper_score,
     iw_pgpe_ob_gradient,
     log_importance_weights,
     pgpe_gradient,
@@ -150,11 +151,86 @@ def test_stale_sample_with_huge_log_weight(gen):
         fast = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk)
         assert torch.isfinite(fast[0].eta).all() and torch.isfinite(fast[0].tau).all()
         _assert_same(fast, iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, 2.0, method="composed"))
-        # untruncated: exp(5000) overflows in any form; the fused path defers to the composition
-        g, b = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="fused", chunk_elements=chunk)
-        g_ref, b_ref = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="composed")
-        torch.testing.assert_close(g.eta, g_ref.eta, equal_nan=True, rtol=0, atol=0)
-        torch.testing.assert_close(b, b_ref, equal_nan=True, rtol=0, atol=0)
+        # untruncated: exp(5000) overflows, but b* absorbs the stale record (its coefficient is
+        # ~0) and the estimate is finite in both forms (tests/estimators/test_log_space.py)
+        fast = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="fused", chunk_elements=chunk)
+        assert torch.isfinite(fast[0].eta).all() and torch.isfinite(fast[0].tau).all()
+        _assert_same(fast, iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="composed"))
+
+
+def _decimal_reference(theta, returns, eta, tau, log_q, truncation=None, digits=60):
+    """IW-PGPE-OB (Thm 4.2) in 60-digit decimal arithmetic from the float64 log-weights and scores
+    of the library: w = exp(log w), b* = Σ w² ‖f‖² R / Σ w² ‖f‖², ∇ = 1/N Σ w (R − b*) f."""
+    import decimal
+
+    D = decimal.Decimal
+    lw, _ = truncate_log_weights(log_importance_weights(theta, eta, tau, log_q), truncation)
+    f_eta, f_tau = hyper_score(theta, eta, tau)
+    q = f_eta.square().sum(-1) + f_tau.square().sum(-1)
+    n, d = theta.shape[-2:]
+    out = []
+    with decimal.localcontext(decimal.Context(prec=digits)):
+        for t in range(theta.shape[0]):
+            w = [D(float(x)).exp() for x in lw[t]]
+            r = [D(float(x)) for x in returns[t]]
+            qq = [D(float(x)) for x in q[t]]
+            b = sum(wi * wi * qi * ri for wi, qi, ri in zip(w, qq, r)) / sum(wi * wi * qi for wi, qi in zip(w, qq))
+            c = [wi * (ri - b) for wi, ri in zip(w, r)]
+            g = [[float(sum(c[k] * D(float(f[t, k, i])) for k in range(n)) / n) for i in range(d)] for f in (f_eta, f_tau)]
+            out.append((g, float(b)))
+    g_eta = torch.tensor([o[0][0] for o in out], dtype=D64)
+    g_tau = torch.tensor([o[0][1] for o in out], dtype=D64)
+    return g_eta, g_tau, torch.tensor([o[1] for o in out], dtype=D64)
+
+
+@pytest.mark.parametrize("log_w", [4.0, 10.0, 20.0, 40.0, 300.0])
+@pytest.mark.parametrize("chunk", [None, 30])
+@pytest.mark.parametrize("truncation", [None, 2.0])
+def test_a_dominant_record_against_60_digit_arithmetic(gen, log_w, chunk, truncation):
+    """One record holds most of b*'s mass (log w above the others by ``log_w``): the one-pass
+    coefficients (centred at R₀) would lose the other records' share to a rounding error of the
+    dominant one (relative error ~ w_k/w_others · eps) and the composition forms w_k (R_k − b*)
+    from a rounded b*; the fused path's robust coefficients are accurate to ~eps throughout,
+    against an exact (60-digit) evaluation of the same float64 inputs. 30 elements a chunk:
+    several chunks and the second pass; 300 in float64 is beyond its exp range ÷ 4."""
+    theta, returns, eta, tau, log_q = _reuse(gen, 24, 3, (2,), shift=0.1, scale=0.95, offset=-30.0)
+    log_q = log_q.clone()
+    log_q[:, 5] = hyper_log_prob(theta, eta, tau)[:, 5] - log_w
+    ref_eta, ref_tau, ref_b = _decimal_reference(theta, returns, eta, tau, log_q, truncation)
+    for dtype, rtol in ((D64, 1e-12), (torch.float32, 1e-4)):
+        args = [x.to(dtype) for x in (theta, returns, eta, tau, log_q)]
+        g, b = iw_pgpe_ob_gradient(*args, truncation, method="fused", chunk_elements=chunk)
+        for x, x_ref in ((g.eta, ref_eta), (g.tau, ref_tau)):
+            err = ((x.double() - x_ref).abs().max() / x_ref.abs().max()).item()
+            assert err < rtol, (dtype, err)
+        assert ((b.double() - ref_b).abs() / ref_b.abs()).max().item() < rtol
+
+
+def test_fused_details_are_those_of_the_composition(gen):
+    """What the loss module reads besides the estimate: the truncation mask, 1/N Σ w (R − b*),
+    Kish's ESS, on the one-chunk, the chunked and the robust paths."""
+    from pgpe_rl.estimators import advantage_coefficients, effective_sample_size
+
+    theta, returns, eta, tau, log_q = _reuse(gen, 400, 12, (2,))
+    dominated = log_q.clone()
+    dominated[1, 7] -= 60.0
+    for lq in (log_q, dominated):
+        for truncation in (None, 2.0):
+            lw, mask = truncate_log_weights(log_importance_weights(theta, eta, tau, lq), truncation)
+            b = pgpe_optimal_baseline(theta, returns, eta, tau, lw)
+            c, _ = advantage_coefficients(returns, b, lw)
+            for chunk in (None, 500):
+                out = fused_iw_pgpe_ob(theta, returns, eta, tau, lq, truncation, chunk, details=True)
+                assert out.finite
+                if truncation is None:
+                    assert out.truncated is None
+                else:
+                    assert torch.equal(out.truncated, mask)
+                torch.testing.assert_close(out.ess, effective_sample_size(lw), rtol=1e-12, atol=0)
+                torch.testing.assert_close(out.mean_coef, c[..., 0].mean(-1), rtol=1e-10, atol=1e-12)
+                plain = fused_iw_pgpe_ob(theta, returns, eta, tau, lq, truncation, chunk)
+                assert plain.truncated is None and plain.mean_coef is None and plain.ess is None
+                assert torch.equal(plain.grad_eta, out.grad_eta)
 
 
 def _corrupt(theta, returns, eta, tau, log_q, what):
