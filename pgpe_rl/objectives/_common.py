@@ -178,7 +178,9 @@ class SampleReuseLoss(RecordKeysLoss):
             log_w = self_normalize_log_weights(log_w)
         return log_w, truncated
 
-    def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor):
+    def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor, ess=None):
+        """The output TensorDict: the loss and the diagnostics (``ess`` where the estimator
+        computed it already)."""
         from tensordict import TensorDict
 
         from pgpe_rl.estimators import effective_sample_size
@@ -189,9 +191,13 @@ class SampleReuseLoss(RecordKeysLoss):
                 max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
                 frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
             else:
-                ess = effective_sample_size(log_w)
+                if ess is None:
+                    ess = effective_sample_size(log_w)
                 max_lw = log_w.amax(-1)
-                frac = truncated.to(like.dtype).mean(-1)
+                if truncated is None:  # no truncation
+                    frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
+                else:
+                    frac = truncated.to(like.dtype).mean(-1)
         return TensorDict(
             {
                 self._LOSS_KEY: loss,
@@ -203,7 +209,7 @@ class SampleReuseLoss(RecordKeysLoss):
                 "grad_norm": grad_norm,
                 "n_records": torch.tensor(n_used),
             },
-            batch_size=[],
+            batch_size=torch.Size([]),
         )
 
 

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -12,23 +13,98 @@ from tensordict.utils import NestedKey
 
 from pgpe_rl.distributions import GaussianHyperPolicy
 from pgpe_rl.estimators import (
-    advantage_coefficients,
+    RhoGradient,
     centered_ranks,
-    hyper_log_prob_terms,
-    hyper_score,
     log_importance_weights,
     natural_gradient_scale,
     pgpe_optimal_baseline,
     pgpe_optimal_baseline_blockwise,
     pgpe_optimal_baseline_per_coordinate,
-    score_gradient,
+    score_surrogate,
     symmetric_coefficients,
     symmetric_optimal_baseline,
     symmetric_split,
 )
+from pgpe_rl.estimators._fused import fused_applicable, fused_iw_pgpe_ob
+from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
+from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_per_record
 
-__all__ = ["PGPELoss"]
+__all__ = ["PGPELoss", "EstimatorSurrogate", "PGPEEstimate"]
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class PGPEEstimate(NamedTuple):
+    """One estimate with what the loss and its diagnostics need (no gradient; ``[*B, ...]``).
+
+    ``grad`` is the estimate Ĝ (natural-scaled where asked); ``mean_coef_eta``/``_tau`` are
+    1/N Σₙ c_{n,i} per coordinate of each block and ``value`` the surrogate S at ρ (per trial),
+    from which :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (module docstring there).
+    """
+
+    grad: RhoGradient
+    mean_coef_eta: torch.Tensor
+    mean_coef_tau: torch.Tensor
+    value: torch.Tensor
+    baseline: object
+    log_weights: torch.Tensor | None
+    truncated: torch.Tensor | None
+    n_used: int
+    ess: torch.Tensor | None = None
+
+
+class EstimatorSurrogate(torch.autograd.Function):
+    """−Σ_trials S(ρ′) with S the surrogate of :func:`pgpe_rl.estimators.score_surrogate` whose
+    coefficients c were estimated at ρ = (η₀, τ₀); its backward is the estimate, not a second
+    pass over the records.
+
+    With coefficients frozen, S is a quadratic in η′ and a function of τ′ given by a few sums
+    per coordinate (δ = η′ − η₀, c̄ = 1/N Σₙ c_{n,i}, and Σₙ c^τ (z² − 1) = N τ₀ Ĝτ):
+
+        S(ρ′) = S(ρ) + Σᵢ [δ Ĝη − δ² c̄^η / (2τ₀²)]
+                     + Σᵢ [(τ₀ Ĝτ + c̄^τ)/2 · (1 − τ₀²/τ′²) − c̄^τ log(τ′/τ₀)],
+
+        ∇η′ S = Ĝη − δ c̄^η/τ₀²,   ∇τ′ S = Ĝτ (τ₀/τ′)³ + c̄^τ (τ₀² − τ′²)/τ′³,
+
+    which at ρ′ = ρ are exactly (Ĝη, Ĝτ). The loss module passes ρ′ = ρ itself (η₀, τ₀ are its
+    detached views), so the value is S(ρ) and the backward returns −Ĝ bit for bit; other ρ′
+    (``torch.autograd.gradcheck``) take the formulas.
+
+    ``apply(eta, tau, eta0, tau0, estimate)`` with ``estimate`` a :class:`PGPEEstimate` at
+    (eta0, tau0).
+    """
+
+    @staticmethod
+    def forward(ctx, eta, tau, eta0, tau0, estimate):
+        g, value = estimate.grad, estimate.value
+        ctx.same = _same_tensor(eta, eta0) and _same_tensor(tau, tau0)
+        ctx.estimate = estimate
+        if ctx.same:
+            return -value.sum()
+        c_eta, c_tau = estimate.mean_coef_eta, estimate.mean_coef_tau
+        ctx.save_for_backward(eta, tau, eta0, tau0)
+        delta = eta - eta0
+        s_eta = delta * g.eta - delta.square() * c_eta / (2.0 * tau0.square())
+        s_tau = 0.5 * (tau0 * g.tau + c_tau) * (1.0 - (tau0 / tau).square()) - c_tau * (tau / tau0).log()
+        return -(value.sum() + s_eta.sum() + s_tau.sum())
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        g = ctx.estimate.grad
+        if ctx.same:
+            return -grad_output * g.eta, -grad_output * g.tau, None, None, None
+        c_eta, c_tau = ctx.estimate.mean_coef_eta, ctx.estimate.mean_coef_tau
+        eta, tau, eta0, tau0 = ctx.saved_tensors
+        delta = eta - eta0
+        d_eta = torch.where(delta == 0, g.eta, g.eta - delta * c_eta / tau0.square())
+        d_tau = torch.where(tau == tau0, g.tau, g.tau * (tau0 / tau) ** 3 + c_tau * (tau0.square() - tau.square()) / tau**3)
+        return -grad_output * d_eta, -grad_output * d_tau, None, None, None
+
+
+def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether b is a view of a's memory with the same layout (ρ and its detached self)."""
+    return a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride() and a.dtype == b.dtype
 
 Baseline = Literal["none", "moving", "optimal", "optimal_per_coordinate"]
 Weighting = Literal["none", "naive", "importance"]
@@ -55,12 +131,23 @@ class PGPELoss(SampleReuseLoss):
     With ``weighting="none"`` only the records of the newest iteration are used (when an
     ``iteration`` entry is present), so the caller may pass a whole store window.
 
-    Output: ``loss_pgpe`` = −Σ_trials surrogate, where the surrogate
-    1/n Σₙ Σᵢ (c^η_{n,i} log p(θₙᵢ|ηᵢ, sg τᵢ) + c^τ_{n,i} log p(θₙᵢ|sg ηᵢ, τᵢ)) has the
+    Output: ``loss_pgpe`` = −Σ_trials S, where the surrogate
+    S = 1/n Σₙ Σᵢ (c^η_{n,i} log p(θₙᵢ|ηᵢ, sg τᵢ) + c^τ_{n,i} log p(θₙᵢ|sg ηᵢ, τᵢ)) has the
     coefficients c = w (R − b) computed by the estimators without gradient, so that
     −∇ρ loss_pgpe is exactly the estimator (b and w are constants of the estimator, Thm 3.4 /
     4.2). Also the diagnostics ``baseline``, ``ess``, ``max_log_weight``, ``max_weight``,
     ``frac_truncated``, ``grad_norm`` (each ``[*B]``) and ``n_records``.
+
+    The estimate is computed once per call (:meth:`estimate`), and the loss is an
+    :class:`EstimatorSurrogate` whose backward is that estimate. IW-PGPE-OB and its truncated
+    form (``weighting="importance", baseline="optimal"``, without ``symmetric``,
+    ``leave_one_out`` or ``self_normalize``) from n·d ≥ 4096 records × dims per trial take the
+    fused one-pass kernel (:mod:`pgpe_rl.estimators._fused`, as
+    :func:`pgpe_rl.estimators.iw_pgpe_ob_gradient` with ``method="auto"``); every other option
+    combination, and smaller problems, take the composition: the coefficients from the
+    estimator functions and autograd through :func:`pgpe_rl.estimators.score_surrogate` (one
+    pass, forward and backward). Weights beyond the floating-point range give no NaN (log
+    space to the end: :func:`pgpe_rl.estimators.scaled_advantage_coefficients`).
 
     Args:
         hyper_policy: holds η and τ as parameters.
@@ -135,16 +222,18 @@ class PGPELoss(SampleReuseLoss):
 
     # -- the estimator, without gradient -------------------------------------------------
     def coefficients(self, theta, returns, log_q, eta, tau):
-        """(samples used, c_eta, c_tau, baseline, log_weights, truncated mask) — no gradient."""
+        """(samples used, c_eta, c_tau, baseline, log_weights, truncated mask) — no gradient; the
+        coefficients in linear space (±inf where they overflow)."""
         if self.shaping == "centered_rank":
             returns = centered_ranks(returns)
-        used, c_eta, c_tau, b, log_w, truncated = self._coefficients(theta, returns, log_q, eta, tau)
+        used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(theta, returns, log_q, eta, tau)
         if self.natural:
-            s_eta, s_tau = natural_gradient_scale(tau)
-            c_eta, c_tau = c_eta * s_eta.unsqueeze(-2), c_tau * s_tau.unsqueeze(-2)
-        return used, c_eta, c_tau, b, log_w, truncated
+            n_eta, n_tau = natural_gradient_scale(tau)
+            c_eta, c_tau = c_eta * n_eta.unsqueeze(-2), c_tau * n_tau.unsqueeze(-2)
+        return used, unscale(c_eta, s_eta), unscale(c_tau, s_tau), b, log_w, truncated
 
-    def _coefficients(self, theta, returns, log_q, eta, tau):
+    def _scaled_coefficients(self, theta, returns, log_q, eta, tau):
+        """The coefficients as exp(scale) ĉ (:func:`scaled_advantage_coefficients`)."""
         kind = self.baseline_type
         if self.symmetric and self.weighting == "none":
             plus, r_plus, r_minus = symmetric_split(theta, returns, eta, tau)
@@ -158,7 +247,7 @@ class PGPELoss(SampleReuseLoss):
                     theta, returns, eta, tau, per_coordinate=kind == "optimal_per_coordinate", leave_one_out=self.leave_one_out
                 )
             c_eta, c_tau = symmetric_coefficients(r_plus, r_minus, b)
-            return plus, c_eta, c_tau, b, None, None
+            return plus, c_eta, c_tau, None, None, b, None, None
         log_w = truncated = None
         if self.weighting == "importance":
             log_w, truncated = self._post_process(log_importance_weights(theta, eta, tau, log_q))
@@ -172,29 +261,86 @@ class PGPELoss(SampleReuseLoss):
             b = pgpe_optimal_baseline_blockwise(theta, returns, eta, tau, log_w, self.leave_one_out)
         else:
             b = pgpe_optimal_baseline(theta, returns, eta, tau, log_w, self.leave_one_out)
-        c_eta, c_tau = advantage_coefficients(returns, b, log_w)
-        return theta, c_eta, c_tau, b, log_w, truncated
+        c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, b, log_w)
+        return theta, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated
+
+    def _fused_applies(self, theta: torch.Tensor) -> bool:
+        return (
+            self.weighting == "importance" and self.baseline_type == "optimal" and not self.symmetric
+            and not self.leave_one_out and not self.self_normalize
+            and theta.shape[-2] * theta.shape[-1] >= _FUSED_MIN_ELEMENTS
+        )
+
+    def estimate(self, theta, returns, log_q, eta, tau) -> PGPEEstimate:
+        """The estimate at ρ = (eta, tau) (detached), once: the fused kernel where it applies
+        (class docstring), the composition otherwise. Updates the moving-average state."""
+        if self.shaping == "centered_rank":
+            returns = centered_ranks(returns)
+        if self._fused_applies(theta) and fused_applicable(theta, returns, eta, tau, log_q):
+            out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, self.truncation, details=True)
+            if out is not None and out.finite:
+                return self._from_fused(out, tau, theta.shape[-2])
+        return self._composed(theta, returns, log_q, eta, tau)
+
+    def _from_fused(self, out, tau, n: int) -> PGPEEstimate:
+        # scalar coefficients cₙ: both blocks' surrogate per coordinate is
+        # 1/N Σₙ cₙ log N(θₙᵢ; ηᵢ, τᵢ) = −½ (τᵢ Ĝτᵢ + c̄) − c̄ (log τᵢ + ½ log 2π)
+        c_bar = out.mean_coef.unsqueeze(-1)
+        g_eta, g_tau = out.grad_eta, out.grad_tau
+        if self.natural:
+            per_coord = torch.addcmul(c_bar, tau, g_tau).mul_(-0.5).sub_(c_bar * (tau.log() + _LOG_SQRT_2PI))
+            n_eta, n_tau = natural_gradient_scale(tau)
+            g_eta, g_tau, c_eta, c_tau = g_eta * n_eta, g_tau * n_tau, c_bar * n_eta, c_bar * n_tau
+            value = ((n_eta + n_tau) * per_coord).sum(-1)
+        else:  # the same, summed over the d coordinates and both blocks
+            d = tau.shape[-1]
+            value = torch.add((tau * g_tau).sum(-1), out.mean_coef * tau.log().sum(-1).mul_(2.0).add_(d * (1.0 + 2.0 * _LOG_SQRT_2PI)))
+            value.neg_()
+            c_eta = c_tau = c_bar.expand_as(tau)
+        return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess)
+
+    def _composed(self, theta, returns, log_q, eta, tau) -> PGPEEstimate:
+        used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(theta, returns, log_q, eta, tau)
+        if self.natural:
+            n_eta, n_tau = natural_gradient_scale(tau)
+            c_eta, c_tau = c_eta * n_eta.unsqueeze(-2), c_tau * n_tau.unsqueeze(-2)
+        with torch.enable_grad():
+            eta_, tau_ = eta.detach().requires_grad_(), tau.detach().requires_grad_()
+            v_eta, v_tau = score_surrogate(used, eta_, tau_, c_eta, c_tau)
+            d_eta, d_tau = torch.autograd.grad(-(v_eta.sum() + v_tau.sum()), (eta_, tau_))
+        v_eta, v_tau = v_eta.detach(), v_tau.detach()
+        m_eta = c_eta.mean(-2).expand_as(tau)
+        m_tau = c_tau.mean(-2).expand_as(tau)
+        if s_eta is None:  # coefficients as they are
+            g = RhoGradient(-d_eta, -d_tau)
+            value = v_eta.sum(-1) + v_tau.sum(-1)
+        else:  # c = exp(s) ĉ: scale last (the value with one scale per trial: no ∞ − ∞)
+            s_eta, s_tau = s_eta.squeeze(-2).expand_as(tau), s_tau.squeeze(-2).expand_as(tau)
+            g = RhoGradient(unscale(-d_eta, s_eta), unscale(-d_tau, s_tau))
+            m_eta, m_tau = unscale(m_eta, s_eta), unscale(m_tau, s_tau)
+            top = torch.maximum(s_eta.amax(-1), s_tau.amax(-1)).unsqueeze(-1)
+            value = unscale(((s_eta - top).exp() * v_eta + (s_tau - top).exp() * v_tau).sum(-1), top.squeeze(-1))
+        return PGPEEstimate(g, m_eta, m_tau, value, b, log_w, truncated, used.shape[-2])
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         hp = self.hyper_policy
         keys = self.tensor_keys
+        eta, tau = hp.eta, hp.tau
+        batch = eta.shape[:-1]  # the trial dims *B
         td = tensordict
         if self.weighting == "none":
-            td = newest_iteration(td, keys.iteration, hp.batch_shape)
-        dt = hp.eta.dtype
-        theta = read_per_record(td, keys.theta, hp.batch_shape, (hp.dim,), "theta", dt)
-        returns = read_per_record(td, keys.returns, hp.batch_shape, (), "return", dt)
+            td = newest_iteration(td, keys.iteration, batch)
+        dt = eta.dtype
+        theta = read_per_record(td, keys.theta, batch, (eta.shape[-1],), "theta", dt)
+        returns = read_per_record(td, keys.returns, batch, (), "return", dt)
         log_q = None
         if self.weighting == "importance":
-            log_q = read_per_record(td, keys.sample_log_prob, hp.batch_shape, (), "sample_log_prob", dt)
-        eta, tau = hp.eta, hp.tau
+            log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
+        eta_d, tau_d = eta.detach(), tau.detach()
         with torch.no_grad():
-            eta_d, tau_d = eta.detach(), tau.detach()
-            used, c_eta, c_tau, b, log_w, truncated = self.coefficients(theta, returns, log_q, eta_d, tau_d)
-            f_eta, f_tau = hyper_score(used, eta_d, tau_d)
-            grad = score_gradient(f_eta, f_tau, c_eta, c_tau)
-        lp_eta = hyper_log_prob_terms(used, eta, tau_d)
-        lp_tau = hyper_log_prob_terms(used, eta_d, tau)
-        surrogate = ((c_eta * lp_eta).sum(-1) + (c_tau * lp_tau).sum(-1)).mean(-1)
-        return self._output(-surrogate.sum(), b, log_w, truncated, grad.norm(), used.shape[-2], hp.batch_shape, eta)
+            est = self.estimate(theta, returns, log_q, eta_d, tau_d)
+        loss = EstimatorSurrogate.apply(eta, tau, eta_d, tau_d, est)
+        g = est.grad
+        grad_norm = torch.linalg.vector_norm(torch.cat((g.eta, g.tau), -1), dim=-1)  # ‖∇ρĴ‖ over both blocks
+        return self._output(loss, est.baseline, est.log_weights, est.truncated, grad_norm, est.n_used, batch, eta, est.ess)

@@ -10,8 +10,10 @@ from tensordict import TensorDict
 
 from pgpe_rl.distributions import GaussianHyperPolicy
 from pgpe_rl.estimators import (
+    advantage_coefficients,
     effective_sample_size,
     hyper_log_prob,
+    hyper_log_prob_terms,
     log_importance_weights,
     moving_average_baseline,
     pgpe_gradient,
@@ -19,6 +21,7 @@ from pgpe_rl.estimators import (
     pgpe_optimal_baseline_blockwise,
     pgpe_optimal_baseline_per_coordinate,
     self_normalize_log_weights,
+    symmetric_coefficients,
     symmetric_optimal_baseline,
     symmetric_pgpe_gradient,
     truncate_log_weights,
@@ -271,3 +274,224 @@ def test_shaping_and_natural_gradient_options(gen, weighting):
     torch.testing.assert_close(-hp.tau.grad, s_tau * g.tau, rtol=0, atol=1e-10)
     with pytest.raises(ValueError, match="shaping"):
         PGPELoss(hp, shaping="ranks")
+
+
+# -- one estimator path: the estimate once, the loss an autograd.Function whose backward is it --
+
+
+def _reference_coefficients(td, eta, tau, baseline, symmetric, weighting, truncation, self_normalize, loo, xi=0.1):
+    """The coefficients c = w (R − b) from the pure functions, and the samples they multiply."""
+    if weighting == "none":
+        td = td[..., td["iteration"][0] == ITERS - 1]
+    theta, r = td["theta"], td["return"]
+    if symmetric and weighting == "none":
+        p = theta.shape[-2] // 2
+        r_plus, r_minus = r[..., :p], r[..., p:]
+        if baseline == "none":
+            b = 0.0
+        elif baseline == "moving":
+            b, _ = moving_average_baseline(0.5 * (r_plus + r_minus), None, xi)
+        else:
+            b = symmetric_optimal_baseline(theta, r, eta, tau, per_coordinate=baseline == "optimal_per_coordinate", leave_one_out=loo)
+        c_eta, c_tau = symmetric_coefficients(r_plus, r_minus, b)
+        return theta[..., :p, :], c_eta, c_tau
+    lw = None
+    if weighting == "importance":
+        lw, _ = truncate_log_weights(log_importance_weights(theta, eta, tau, td["sample_log_prob"]), truncation)
+        if self_normalize:
+            lw = self_normalize_log_weights(lw)
+    if baseline == "none":
+        b = 0.0
+    elif baseline == "moving":
+        b, _ = moving_average_baseline(r, None, xi)
+    elif baseline == "optimal_per_coordinate":
+        b = pgpe_optimal_baseline_per_coordinate(theta, r, eta, tau, lw, loo)
+    elif symmetric:
+        b = pgpe_optimal_baseline_blockwise(theta, r, eta, tau, lw, loo)
+    else:
+        b = pgpe_optimal_baseline(theta, r, eta, tau, lw, loo)
+    c_eta, c_tau = advantage_coefficients(r, b, lw)
+    return theta, c_eta, c_tau
+
+
+def _old_surrogate_gradient(theta, c_eta, c_tau, eta, tau):
+    """What PGPELoss did before the estimate was computed once: autograd through
+    −Σ_trials 1/n Σₙ Σᵢ (c^η log p(θ|η, sg τ) + c^τ log p(θ|sg η, τ))."""
+    eta_, tau_ = eta.clone().requires_grad_(), tau.clone().requires_grad_()
+    lp_eta = hyper_log_prob_terms(theta, eta_, tau_.detach())
+    lp_tau = hyper_log_prob_terms(theta, eta_.detach(), tau_)
+    surrogate = ((c_eta * lp_eta).sum(-1) + (c_tau * lp_tau).sum(-1)).mean(-1)
+    (-surrogate.sum()).backward()
+    return eta_.grad, tau_.grad, surrogate.detach()
+
+
+@pytest.mark.parametrize("baseline,symmetric,weighting,truncation,self_normalize,loo", COMBOS)
+def test_the_composed_path_trains_as_before_to_the_bit(gen, baseline, symmetric, weighting, truncation, self_normalize, loo):
+    """Where the fused kernel does not apply the loss's gradient is autograd's through the
+    surrogate, once, bit for bit what the loss gave before (the ρ trajectories of the thesis'
+    configs on this path are unchanged); its value is the surrogate's."""
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    out = PGPELoss(
+        hp, baseline=baseline, symmetric=symmetric, weighting=weighting, truncation=truncation, self_normalize=self_normalize, leave_one_out=loo
+    )(td)
+    out["loss_pgpe"].backward()
+    eta, tau = hp.eta.detach(), hp.tau.detach()
+    theta, c_eta, c_tau = _reference_coefficients(td, eta, tau, baseline, symmetric, weighting, truncation, self_normalize, loo)
+    g_eta, g_tau, surrogate = _old_surrogate_gradient(theta, c_eta, c_tau, eta, tau)
+    assert torch.equal(hp.eta.grad, g_eta) and torch.equal(hp.tau.grad, g_tau)
+    torch.testing.assert_close(out["loss_pgpe"], -surrogate.sum(), rtol=1e-13, atol=1e-13)
+
+
+def _big_reuse(gen, n=400, dtype=D64, batch=(3,), d=12):
+    """IW records above the fused path's threshold (n·d ≥ 4096)."""
+    eta = torch.randn(*batch, d, generator=gen, dtype=dtype)
+    tau = 0.5 + torch.rand(*batch, d, generator=gen, dtype=dtype)
+    eta_p = eta + 0.3 * tau * torch.randn(*batch, d, generator=gen, dtype=dtype)
+    tau_p = tau * (0.9 + 0.2 * torch.rand(*batch, d, generator=gen, dtype=dtype))
+    theta = eta_p.unsqueeze(-2) + tau_p.unsqueeze(-2) * torch.randn(*batch, n, d, generator=gen, dtype=dtype)
+    td = TensorDict(
+        {
+            "theta": theta,
+            "return": -(theta - 0.5).square().sum(-1) + 0.1 * torch.randn(*batch, n, generator=gen, dtype=dtype),
+            "sample_log_prob": hyper_log_prob(theta, eta_p, tau_p),
+        },
+        batch_size=[*batch, n],
+    )
+    return GaussianHyperPolicy(eta, tau), td
+
+
+@pytest.fixture
+def fused_calls(monkeypatch):
+    import pgpe_rl.objectives.pgpe as module
+
+    calls = []
+    real = module.fused_iw_pgpe_ob
+
+    def spy(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, "fused_iw_pgpe_ob", spy)
+    return calls
+
+
+@pytest.mark.parametrize("truncation", [None, 2.0])
+@pytest.mark.parametrize("natural,shaping", [(False, "none"), (True, "none"), (False, "centered_rank")])
+def test_the_fused_path_is_the_composed_estimate_within_rounding(gen, fused_calls, truncation, natural, shaping):
+    """IW-PGPE-OB above the threshold takes the fused kernel, once per call; its −∇ρ loss and its
+    diagnostics are the composition's up to float rounding (the bound on the rounding change of
+    the thesis' IW-PGPE-OB trajectories once their window reaches n·d = 4096: measured ≤ 1e-14
+    relative here, bounded at 1e-12)."""
+    from pgpe_rl.estimators import centered_ranks, natural_gradient_scale
+
+    hp, td = _big_reuse(gen)
+    out = PGPELoss(hp, baseline="optimal", weighting="importance", truncation=truncation, natural=natural, shaping=shaping)(td)
+    out["loss_pgpe"].backward()
+    assert len(fused_calls) == 1
+    eta, tau = hp.eta.detach(), hp.tau.detach()
+    theta, r, log_q = td["theta"], td["return"], td["sample_log_prob"]
+    if shaping == "centered_rank":
+        r = centered_ranks(r)
+    lw, mask = truncate_log_weights(log_importance_weights(theta, eta, tau, log_q), truncation)
+    b = pgpe_optimal_baseline(theta, r, eta, tau, lw)
+    c_eta, c_tau = advantage_coefficients(r, b, lw)
+    if natural:
+        s_eta, s_tau = natural_gradient_scale(tau)
+        c_eta, c_tau = c_eta * s_eta.unsqueeze(-2), c_tau * s_tau.unsqueeze(-2)
+    g_eta, g_tau, surrogate = _old_surrogate_gradient(theta, c_eta, c_tau, eta, tau)
+    for x, ref in ((hp.eta.grad, g_eta), (hp.tau.grad, g_tau)):
+        assert ((x - ref).abs().max() / ref.abs().max()).item() < 1e-12
+    torch.testing.assert_close(out["loss_pgpe"], -surrogate.sum(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(out["baseline"], b, rtol=1e-12, atol=0)
+    torch.testing.assert_close(out["ess"], effective_sample_size(lw), rtol=1e-12, atol=0)
+    torch.testing.assert_close(out["max_log_weight"], lw.amax(-1), rtol=0, atol=1e-12)
+    assert torch.equal(out["frac_truncated"], mask.to(D64).mean(-1))
+    torch.testing.assert_close(out["grad_norm"], torch.sqrt(g_eta.square().sum(-1) + g_tau.square().sum(-1)), rtol=1e-12, atol=0)
+    assert out["n_records"].item() == theta.shape[-2]
+
+
+def test_below_the_threshold_and_other_options_take_the_composition(gen, fused_calls):
+    hp, td = _big_reuse(gen, n=300)  # n·d = 3600 < 4096
+    PGPELoss(hp, baseline="optimal", weighting="importance")(td)
+    assert fused_calls == []
+    hp, td = _big_reuse(gen)
+    for kwargs in (dict(leave_one_out=True), dict(self_normalize=True), dict(baseline="optimal_per_coordinate"), dict(baseline="none")):
+        PGPELoss(hp, weighting="importance", **{"baseline": "optimal", **kwargs})(td)
+    PGPELoss(hp, baseline="optimal", weighting="naive")(td)
+    assert fused_calls == []
+
+
+def _frozen_surrogate(theta, c_eta, c_tau, eta0, tau0):
+    """S(η, τ) = 1/n Σ (c^η log p(θ|η, τ₀) + c^τ log p(θ|η₀, τ)) summed over trials, with c and
+    ρ₀ frozen: the composed surrogate as a function of ρ (what finite differences see)."""
+
+    def s(eta, tau):
+        lp_eta = hyper_log_prob_terms(theta, eta, tau0)
+        lp_tau = hyper_log_prob_terms(theta, eta0, tau)
+        return ((c_eta * lp_eta).sum(-1) + (c_tau * lp_tau).sum(-1)).mean(-1).sum()
+
+    return s
+
+
+def _estimate(gen, kind):
+    """(loss module, ρ₀, estimate, θ used, c_eta, c_tau) for the fused path, a per-coordinate
+    composed one, and the natural gradient on the fused path."""
+    from pgpe_rl.estimators import natural_gradient_scale
+
+    if kind == "per_coordinate":
+        hp = _hp(gen)
+        td = _records(gen, hp)
+        loss = PGPELoss(hp, baseline="optimal_per_coordinate", weighting="importance", truncation=2.0)
+        args = dict(baseline="optimal_per_coordinate", symmetric=False, weighting="importance", truncation=2.0, self_normalize=False, loo=False)
+    else:
+        hp, td = _big_reuse(gen, n=400, batch=(2,), d=11)
+        loss = PGPELoss(hp, baseline="optimal", weighting="importance", natural=kind == "natural")
+        args = dict(baseline="optimal", symmetric=False, weighting="importance", truncation=None, self_normalize=False, loo=False)
+    eta0, tau0 = hp.eta.detach().clone(), hp.tau.detach().clone()
+    with torch.no_grad():
+        est = loss.estimate(td["theta"], td["return"], td["sample_log_prob"], eta0, tau0)
+    theta, c_eta, c_tau = _reference_coefficients(td, eta0, tau0, **args)
+    if kind == "natural":
+        s_eta, s_tau = natural_gradient_scale(tau0)
+        c_eta, c_tau = c_eta * s_eta.unsqueeze(-2), c_tau * s_tau.unsqueeze(-2)
+    return eta0, tau0, est, theta, c_eta, c_tau
+
+
+@pytest.mark.parametrize("kind", ["fused", "per_coordinate", "natural"])
+def test_estimator_surrogate_passes_gradcheck(gen, kind):
+    """The Function's value at any ρ′ is the frozen composed surrogate, and its backward is the
+    derivative of its value (torch.autograd.gradcheck, float64; at ρ′ = ρ₀ it is the estimate)."""
+    from pgpe_rl.objectives.pgpe import EstimatorSurrogate
+
+    eta0, tau0, est, theta, c_eta, c_tau = _estimate(gen, kind)
+    frozen = _frozen_surrogate(theta, c_eta, c_tau, eta0, tau0)
+
+    def f(eta, tau):
+        return EstimatorSurrogate.apply(eta, tau, eta0, tau0, est)
+
+    eta = (eta0 + 0.05 * torch.randn(eta0.shape, generator=gen, dtype=D64)).requires_grad_()
+    tau = (tau0 * (1.0 + 0.05 * torch.rand(tau0.shape, generator=gen, dtype=D64))).requires_grad_()
+    torch.testing.assert_close(f(eta, tau), -frozen(eta, tau), rtol=1e-11, atol=1e-11)
+    assert torch.autograd.gradcheck(f, (eta, tau))
+    assert torch.autograd.gradcheck(f, (eta0.clone().requires_grad_(), tau0.clone().requires_grad_()))
+
+
+@pytest.mark.parametrize("kind", ["fused", "per_coordinate", "natural"])
+def test_the_estimate_passes_gradcheck_against_the_composed_surrogate(gen, kind):
+    """gradcheck with the composed surrogate's value (frozen coefficients, by finite differences)
+    against the loss module's estimate as the backward: the fused kernel's estimate is the
+    derivative of the readable form."""
+    eta0, tau0, est, theta, c_eta, c_tau = _estimate(gen, kind)
+    frozen = _frozen_surrogate(theta, c_eta, c_tau, eta0, tau0)
+
+    class Check(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, eta, tau):
+            return -frozen(eta, tau)
+
+        @staticmethod
+        def backward(ctx, grad_output):  # the estimate at ρ₀, where gradcheck evaluates it
+            return -grad_output * est.grad.eta, -grad_output * est.grad.tau
+
+    assert torch.autograd.gradcheck(Check.apply, (eta0.clone().requires_grad_(), tau0.clone().requires_grad_()), rtol=1e-6, atol=1e-8)
