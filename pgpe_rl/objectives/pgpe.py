@@ -39,8 +39,9 @@ class PGPEEstimate(NamedTuple):
     """One estimate with what the loss and its diagnostics need (no gradient; ``[*B, ...]``).
 
     ``grad`` is the estimate Ĝ (natural-scaled where asked); ``mean_coef_eta``/``_tau`` are
-    1/N Σₙ c_{n,i} per coordinate of each block and ``value`` the surrogate S at ρ (per trial),
-    from which :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (module docstring there).
+    1/N Σₙ c_{n,i} per coordinate of each block and ``value`` the surrogate S at ρ (per trial;
+    S = exp(value_log_scale) · value where the weights overflow), from which
+    :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (see there).
     """
 
     grad: RhoGradient
@@ -52,6 +53,7 @@ class PGPEEstimate(NamedTuple):
     truncated: torch.Tensor | None
     n_used: int
     ess: torch.Tensor | None = None
+    value_log_scale: torch.Tensor | None = None  # S = exp(this) · value where S overflows; [*B]
 
 
 class EstimatorSurrogate(torch.autograd.Function):
@@ -81,7 +83,13 @@ class EstimatorSurrogate(torch.autograd.Function):
         ctx.same = _same_tensor(eta, eta0) and _same_tensor(tau, tau0)
         ctx.estimate = estimate
         if ctx.same:
-            return -value.sum()
+            scale = estimate.value_log_scale
+            if scale is None:
+                return -value.sum()
+            top = scale.amax()  # trials on one scale: ±inf, never +inf − inf
+            return -unscale((value * (scale - top).exp()).sum(), top)
+        if estimate.value_log_scale is not None:
+            value = unscale(value, estimate.value_log_scale)
         c_eta, c_tau = estimate.mean_coef_eta, estimate.mean_coef_tau
         ctx.save_for_backward(eta, tau, eta0, tau0)
         delta = eta - eta0
@@ -318,8 +326,9 @@ class PGPELoss(SampleReuseLoss):
             s_eta, s_tau = s_eta.squeeze(-2).expand_as(tau), s_tau.squeeze(-2).expand_as(tau)
             g = RhoGradient(unscale(-d_eta, s_eta), unscale(-d_tau, s_tau))
             m_eta, m_tau = unscale(m_eta, s_eta), unscale(m_tau, s_tau)
-            top = torch.maximum(s_eta.amax(-1), s_tau.amax(-1)).unsqueeze(-1)
-            value = unscale(((s_eta - top).exp() * v_eta + (s_tau - top).exp() * v_tau).sum(-1), top.squeeze(-1))
+            top = torch.maximum(s_eta.amax(-1), s_tau.amax(-1))
+            value = ((s_eta - top.unsqueeze(-1)).exp() * v_eta + (s_tau - top.unsqueeze(-1)).exp() * v_tau).sum(-1)
+            return PGPEEstimate(g, m_eta, m_tau, value, b, log_w, truncated, used.shape[-2], None, top)
         return PGPEEstimate(g, m_eta, m_tau, value, b, log_w, truncated, used.shape[-2])
 
     @dispatch

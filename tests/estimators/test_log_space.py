@@ -213,3 +213,26 @@ def test_pgpe_loss_other_options_have_no_nan(gen, dtype, kwargs):
         assert not x.isnan().any()
     if kwargs.get("baseline") != "none" and not kwargs.get("leave_one_out"):
         assert torch.isfinite(hp.eta.grad).all() and torch.isfinite(out["loss_pgpe"])
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("chunk", [None, 300])
+def test_two_stale_records_overflow_without_nan(gen, dtype, chunk):
+    """Two records at log w = 10³ with different returns: the estimate itself is ~e^{10³}, so
+    ±inf; a coordinate where every θ equals η has an estimate of exactly 0 for η (Σ c z = 0),
+    which must stay 0 and not become 0 · inf."""
+    theta, returns, eta, tau, log_q = _records(gen, 200, 5, (2,), 1e3)
+    theta[..., 2] = eta[..., None, 2]  # z = 0 in coordinate 2
+    log_q = log_q.clone()
+    log_q[..., K + 1] = hyper_log_prob(theta, eta, tau)[..., K + 1] - 1e3
+    log_q[..., K] = hyper_log_prob(theta, eta, tau)[..., K] - 1e3
+    args = _cast((theta, returns, eta, tau, log_q), dtype)
+    for method in ("fused", "composed"):
+        g, b = iw_pgpe_ob_gradient(*args, method=method, chunk_elements=chunk)
+        assert not g.eta.isnan().any() and not g.tau.isnan().any() and torch.isfinite(b).all()
+        assert torch.equal(g.eta[..., 2], torch.zeros_like(b)) and g.eta.isinf().any()
+    td, hp = _loss_records(args)
+    out = PGPELoss(hp, baseline="optimal", weighting="importance")(td)
+    out["loss_pgpe"].backward()
+    for x in (out["loss_pgpe"], out["grad_norm"], hp.eta.grad, hp.tau.grad):
+        assert not x.isnan().any()
