@@ -411,8 +411,9 @@ class _Processes:
         try:
             out = self.env.step(request)
         except Exception as err:
-            # A killed worker's pipe reports EOF a moment before its exit can be collected.
-            deadline = time.monotonic() + 5.0
+            # A killed worker's pipe reports EOF a moment before its exit can be collected (a
+            # moment that grows with the machine's load; the wait ends as soon as it is seen).
+            deadline = time.monotonic() + 30.0
             while not (dead := self._dead()) and time.monotonic() < deadline:
                 time.sleep(0.05)
             if dead:
@@ -432,9 +433,12 @@ class _Processes:
         try:
             if not self.env.is_closed:
                 self.env.close(raise_if_closed=False)
-        except (RuntimeError, OSError, EOFError) as err:
+        except (RuntimeError, OSError, EOFError, ValueError) as err:
             # After a death: "At least one process failed", or a broken pipe to the dead worker,
-            # which can stop ParallelEnv's shutdown before it reached the others.
+            # which can stop ParallelEnv's shutdown before it reached the others; or, on a loaded
+            # machine, torchrl's check for a faulty worker terminating the others and closing them
+            # 0.1 s later, before they have exited ("Cannot close a process while it is still
+            # running", a ValueError). The loop below finishes what it left.
             log.debug("closing the collection workers: %s", err)
         finally:
             torch.set_num_threads(threads)  # ParallelEnv.close() raises the thread count
@@ -442,10 +446,10 @@ class _Processes:
                 try:
                     if proc.is_alive():
                         proc.terminate()
-                        proc.join(5.0)
+                        proc.join(30.0)
                         if proc.is_alive():
                             proc.kill()
-                            proc.join(5.0)
+                            proc.join(30.0)
                 except ValueError:  # closed by ParallelEnv: it was joined
                     pass
 

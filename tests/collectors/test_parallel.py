@@ -206,3 +206,23 @@ def test_a_worker_killed_mid_collection_is_replaced_or_the_collection_fails_whol
     finally:
         sc.close()
     assert not (left := W.wait_for_no_descendants(before)), W.describe(left)
+
+
+def test_close_finishes_the_workers_when_torchrl_shutdown_raises_cannot_close(monkeypatch):
+    """On a loaded machine torchrl's faulty-worker check terminates the other workers and closes
+    them 0.1 s later, before they have exited: ``ValueError: Cannot close a process while it is
+    still running`` (seen once in the kill test above). Closing must still end every worker."""
+    before = W.descendants()
+    sc = _toy_collector(2, 2, "local")
+    try:
+        pids = sc.worker_pids()
+        assert len(pids) == 2
+        env = sc._start().env
+
+        def shutdown_that_gives_up(*args, **kwargs):
+            raise ValueError("Cannot close a process while it is still running. You should first call join() or terminate().")
+
+        monkeypatch.setattr(env, "close", shutdown_that_gives_up)
+    finally:
+        sc.close()  # must not raise
+    assert not (left := W.wait_for_no_descendants(before)), W.describe(left)
