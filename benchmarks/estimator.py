@@ -5,11 +5,15 @@ truncation at c = 2 (§4.3.3), the optimal baseline b* of Thm 4.2, and ∇η Ĵ,
 records of dimension d (float32, one trial). For each (M, d) this times, interleaved in the same
 run:
 
+* ``loss``: the call a user makes, ``PGPELoss(hp, baseline="optimal", weighting="importance",
+  truncation=2.0)`` on a TensorDict of M records (``theta``, ``return``, ``sample_log_prob``),
+  then ``backward()`` of its ``loss_pgpe`` into η and τ: reading the records, the estimate
+  (the fused one-pass path from M·d ≥ 4096), the diagnostics, the autograd graph;
 * ``ours``: :func:`pgpe_rl.estimators.iw_pgpe_ob_gradient` as a caller gets it (``method="auto"``:
   validation, dispatch, the fused one-pass path from M·d ≥ 4096);
 * ``composed``: the same function with ``method="composed"``, the composition of
   ``log_importance_weights``, ``truncate_log_weights``, ``pgpe_optimal_baseline`` and
-  ``pgpe_gradient`` (the library's implementation before the fused path, for scale);
+  ``pgpe_gradient`` (the readable reference, for scale);
 * ``bare_direct``: the fastest whole-tensor expression written here: z = (θ − η)/τ and
   y = z² − 1 once, row sums by matrix-vector products, the coefficients w (R − b), two
   vector-matrix products, constants hoisted out of the call; no checks;
@@ -18,19 +22,21 @@ run:
   (Σ w (R − b) x = Σ w R x − b Σ w x), short rows tiled for the broadcast ops; no checks.
 
 It prints the times (median of ``--repeats`` interleaved timings, each the mean over ≥ 50 ms of
-calls for the small shapes), ours / min(bare) (the target is ≤ 1.5), and the effective bandwidth
-of ours, bytes of θ, R and log q read once divided by its time, beside the streaming read rate of
-``x.sum()`` over a 400 MB float32 tensor measured in the same run (the target at (10⁵, 10³) is
-≥ 10% of it). It also prints the largest relative error of ``ours`` and the bare forms against
+calls for the small shapes), loss / min(bare) and ours / min(bare) (the target for both is
+≤ 1.5), and the effective bandwidth of the loss, bytes of θ, R and log q read once divided by its
+time, beside the streaming read rate of ``x.sum()`` over a 400 MB float32 tensor measured in the
+same run with the same number of threads (the target at (10⁵, 10³) is ≥ 30 % of it). It also
+prints the largest relative error of the loss's −∇ρ, of ``ours`` and of the bare forms against
 ``composed`` (against ``bare_direct`` at the largest shape, where the composition takes seconds
 and is timed once).
 
-Every number is given twice: by wall clock and by the CPU time of the (single) benchmark thread.
-The machine this was written on is shared (2 cores, load often 5–12): wall times there move by
-2–4× with the load while CPU times, which leave out the time the thread waits for a core, move
-by ~20%; the ratios are measured within one run, interleaved.
+Every number is given twice: by wall clock and by the CPU time of the benchmark process (all its
+threads). The machine this was written on is shared (2 cores, load often 5–12): wall times there
+move by 2–4× with the load while CPU times, which leave out the time the threads wait for a
+core, move by ~20%; the ratios are measured within one run, interleaved. ``--threads 1 2`` gives
+one table per thread count.
 
-    python benchmarks/estimator.py [--repeats 7] [--threads 1] [--shapes 1000x12 100000x1000]
+    python benchmarks/estimator.py [--repeats 7] [--threads 1 2] [--shapes 1000x12 100000x1000]
 """
 
 from __future__ import annotations
@@ -38,12 +44,19 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-import torch
+# Run as a script, this file's folder comes first on sys.path and benchmarks/mujoco.py would
+# shadow the mujoco package (which torchrl, behind the loss module, imports): drop the folder.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-from pgpe_rl.estimators import hyper_log_prob, iw_pgpe_ob_gradient
+import torch  # noqa: E402
+
+from pgpe_rl.estimators import hyper_log_prob, iw_pgpe_ob_gradient  # noqa: E402
 
 TRUNCATION = 2.0
 SHAPES = ((1_000, 12), (100_000, 12), (10_000, 1_000), (100_000, 1_000))
@@ -130,20 +143,20 @@ def bare_chunked(theta, returns, eta, tau, log_q, c: float = TRUNCATION, chunk: 
 
 def _time(fn: Callable[[], object], min_seconds: float) -> tuple[float, float]:
     """(wall, CPU) seconds per call, calling ``fn`` until ``min_seconds`` of wall time have passed
-    (at least once). CPU time is this thread's (``time.thread_time``): with one torch thread every
-    op runs on it, and time spent descheduled by other processes is not counted."""
-    calls, start, cpu = 0, time.perf_counter(), time.thread_time()
+    (at least once). CPU time is the process's (``time.process_time``, all torch threads): time
+    spent descheduled by other processes is not counted."""
+    calls, start, cpu = 0, time.perf_counter(), time.process_time()
     while True:
         fn()
         calls += 1
         elapsed = time.perf_counter() - start
         if elapsed >= min_seconds:
-            return elapsed / calls, (time.thread_time() - cpu) / calls
+            return elapsed / calls, (time.process_time() - cpu) / calls
 
 
 def streaming_read_rate(repeats: int) -> tuple[float, float]:
     """Bytes per second of ``x.sum()`` over 10⁸ float32 (400 MB), median of ``repeats``, by wall
-    and by CPU time."""
+    and by CPU time (with the current number of torch threads; CPU time over all of them)."""
     x = torch.randn(100_000_000)
     x.sum()
     times = [_time(x.sum, 0.0) for _ in range(repeats)]
@@ -155,6 +168,27 @@ def _rel_err(g: Grad, ref: Grad) -> float:
     num = max(float((a - b).abs().max()) for a, b in zip(g[:2], ref[:2]))
     den = max(float(b.abs().max()) for b in ref[:2])
     return num / den
+
+
+def loss_call(theta, returns, eta, tau, log_q) -> Callable[[], Grad]:
+    """The loss module's call on a TensorDict of records, with backward into ρ: returns −∇ρ loss
+    (the estimate) and the logged baseline."""
+    from tensordict import TensorDict
+
+    from pgpe_rl.distributions import GaussianHyperPolicy
+    from pgpe_rl.objectives import PGPELoss
+
+    hp = GaussianHyperPolicy(eta, tau)
+    loss = PGPELoss(hp, baseline="optimal", weighting="importance", truncation=TRUNCATION)
+    records = TensorDict({"theta": theta, "return": returns, "sample_log_prob": log_q}, batch_size=[theta.shape[0]])
+
+    def call() -> Grad:
+        hp.eta.grad = hp.tau.grad = None
+        out = loss(records)
+        out["loss_pgpe"].backward()
+        return -hp.eta.grad, -hp.tau.grad, out["baseline"]
+
+    return call
 
 
 def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object]:
@@ -171,6 +205,7 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
         return g.eta, g.tau, b
 
     variants: dict[str, Callable[[], Grad]] = {
+        "loss": loss_call(theta, returns, eta, tau, log_q),
         "ours": ours,
         "bare_direct": lambda: bare_direct(theta, returns, eta, tau, log_q),
         "bare_chunked": lambda: bare_chunked(theta, returns, eta, tau, log_q),
@@ -190,20 +225,11 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
     return {"times": med, "errors": errors, "bytes": (theta.numel() + returns.numel() + log_q.numel()) * theta.element_size()}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--shapes", nargs="+", default=[f"{m}x{d}" for m, d in SHAPES], help="MxD ...")
-    parser.add_argument(
-        "--time-composed-below", type=float, default=2e7,
-        help="M·d from which the composition (seconds per call there) is timed once only",
-    )
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+def table(threads: int, args) -> None:
+    torch.set_num_threads(threads)
     stream = streaming_read_rate(args.repeats)
     print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), float32, truncation c = {TRUNCATION}, "
+        f"\ntorch {torch.__version__}, {torch.get_num_threads()} thread(s), float32, truncation c = {TRUNCATION}, "
         f"median of {args.repeats} interleaved timings"
     )
     print(f"streaming read rate (x.sum() over 400 MB): wall {stream[0] / 1e9:.2f} GB/s, CPU {stream[1] / 1e9:.2f} GB/s")
@@ -214,27 +240,41 @@ def main() -> None:
         r = bench(m, d, args.repeats, time_composed=not big)
         if big:  # one call of the composition, for scale
             records = make_records(m, d)
-            wall, cpu = time.perf_counter(), time.thread_time()
+            wall, cpu = time.perf_counter(), time.process_time()
             iw_pgpe_ob_gradient(*records, truncation=TRUNCATION, method="composed")
-            r["times"]["composed"] = (time.perf_counter() - wall, time.thread_time() - cpu)
+            r["times"]["composed"] = (time.perf_counter() - wall, time.process_time() - cpu)
             del records
         rows.append((m, d, r))
-    for k, clock in enumerate(("wall-clock", "CPU time of the benchmark thread")):
+    for k, clock in enumerate(("wall-clock", f"CPU time of the benchmark process ({threads} thread(s))")):
         print(f"\n{clock}")
         print(
-            f"{'M':>8}{'d':>6}{'ours ms':>10}{'direct ms':>11}{'chunked ms':>12}{'composed ms':>13}"
-            f"{'ours/bare':>11}{'GB/s':>7}{'% stream':>10}" + (f"{'max rel err':>13}" if k == 0 else "")
+            f"{'M':>8}{'d':>6}{'loss ms':>10}{'ours ms':>10}{'direct ms':>11}{'chunked ms':>12}{'composed ms':>13}"
+            f"{'loss/bare':>11}{'ours/bare':>11}{'GB/s':>7}{'% stream':>10}" + (f"{'max rel err':>13}" if k == 0 else "")
         )
         for m, d, r in rows:
             t = {name: v[k] for name, v in r["times"].items()}
             bare = min(t["bare_direct"], t["bare_chunked"])
-            bw = r["bytes"] / t["ours"]
+            bw = r["bytes"] / t["loss"]
             err = max(v for name, v in r["errors"].items() if name != "composed")
             print(
-                f"{m:>8}{d:>6}{t['ours'] * 1e3:>10.3f}{t['bare_direct'] * 1e3:>11.3f}{t['bare_chunked'] * 1e3:>12.3f}"
-                f"{t['composed'] * 1e3:>13.1f}{t['ours'] / bare:>11.2f}{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%"
-                + (f"{err:>13.1e}" if k == 0 else "")
+                f"{m:>8}{d:>6}{t['loss'] * 1e3:>10.3f}{t['ours'] * 1e3:>10.3f}{t['bare_direct'] * 1e3:>11.3f}"
+                f"{t['bare_chunked'] * 1e3:>12.3f}{t['composed'] * 1e3:>13.1f}{t['loss'] / bare:>11.2f}{t['ours'] / bare:>11.2f}"
+                f"{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%" + (f"{err:>13.1e}" if k == 0 else "")
             )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="one table per thread count")
+    parser.add_argument("--shapes", nargs="+", default=[f"{m}x{d}" for m, d in SHAPES], help="MxD ...")
+    parser.add_argument(
+        "--time-composed-below", type=float, default=2e7,
+        help="M·d from which the composition (seconds per call there) is timed once only",
+    )
+    args = parser.parse_args()
+    for threads in args.threads:
+        table(threads, args)
 
 
 if __name__ == "__main__":

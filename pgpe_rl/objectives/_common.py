@@ -197,7 +197,7 @@ class SampleReuseLoss(RecordKeysLoss):
                 if truncated is None:  # no truncation
                     frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
                 else:
-                    frac = truncated.to(like.dtype).mean(-1)
+                    frac = truncated.sum(-1, dtype=like.dtype).div_(truncated.shape[-1])
         return TensorDict(
             {
                 self._LOSS_KEY: loss,

@@ -300,10 +300,9 @@ class PGPELoss(SampleReuseLoss):
             n_eta, n_tau = natural_gradient_scale(tau)
             g_eta, g_tau, c_eta, c_tau = g_eta * n_eta, g_tau * n_tau, c_bar * n_eta, c_bar * n_tau
             value = ((n_eta + n_tau) * per_coord).sum(-1)
-        else:  # the same, summed over the d coordinates and both blocks
-            d = tau.shape[-1]
-            value = torch.add((tau * g_tau).sum(-1), out.mean_coef * tau.log().sum(-1).mul_(2.0).add_(d * (1.0 + 2.0 * _LOG_SQRT_2PI)))
-            value.neg_()
+        else:  # the same, summed over the d coordinates and both blocks: −Σ τ Ĝτ − 2 c̄ Σ (½ + log τ + ½ log 2π)
+            c_log = tau.log().sum(-1).add_(tau.shape[-1] * (0.5 + _LOG_SQRT_2PI))
+            value = torch.addcmul((tau * g_tau).sum(-1), out.mean_coef, c_log, value=2.0).neg_()
             c_eta = c_tau = c_bar.expand_as(tau)
         return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess)
 
