@@ -6,7 +6,7 @@ import importlib
 import importlib.util
 from types import ModuleType
 
-__all__ = ["OPTIONAL", "install_hint", "missing", "require"]
+__all__ = ["OPTIONAL", "check_launcher", "install_hint", "missing", "require"]
 
 # module -> (the extra that installs it, what pgpe_rl uses it for)
 OPTIONAL: dict[str, tuple[str, str]] = {
@@ -35,3 +35,21 @@ def require(module: str) -> ModuleType:
     if missing(module):
         raise ModuleNotFoundError(install_hint(module), name=module)
     return importlib.import_module(module)
+
+
+# hydra/launcher=<name> on the command line -> the plugin that provides it
+_LAUNCHERS = {
+    "joblib": "hydra_plugins.hydra_joblib_launcher",
+    "slurm": "hydra_plugins.hydra_submitit_launcher",  # configs/hydra/launcher/slurm.yaml
+    "submitit_slurm": "hydra_plugins.hydra_submitit_launcher",
+    "submitit_local": "hydra_plugins.hydra_submitit_launcher",
+}
+
+
+def check_launcher(argv: list[str]) -> None:
+    """Before Hydra composes: a ``hydra/launcher=`` whose plugin is missing fails with the pip
+    command (Hydra alone says only that the config ``hydra/launcher/<name>`` is not found)."""
+    for arg in argv:
+        key, _, name = arg.partition("=")
+        if key.lstrip("+~") == "hydra/launcher" and name in _LAUNCHERS and missing(_LAUNCHERS[name]):
+            raise ModuleNotFoundError(install_hint(_LAUNCHERS[name]), name=_LAUNCHERS[name])

@@ -46,3 +46,15 @@ def test_ray_collection_without_ray_says_how_to_install_it(monkeypatch):
 def test_present_packages_import():
     assert require("ray").__name__ == "ray"
     assert "Gymnasium" in install_hint("gymnasium")
+
+
+@pytest.mark.parametrize("launcher, module", [("joblib", "hydra_plugins.hydra_joblib_launcher"),
+                                              ("slurm", "hydra_plugins.hydra_submitit_launcher")])
+def test_a_launcher_without_its_plugin_names_the_extra(launcher, module, monkeypatch):
+    from pgpe_rl._optional import check_launcher
+
+    check_launcher(["-m", f"hydra/launcher={launcher}", "seed=0,1"])  # installed: nothing to say
+    monkeypatch.setitem(sys.modules, module, None)
+    with pytest.raises(ModuleNotFoundError, match=r"pip install -c constraints.txt 'pgpe_rl\[launchers\]'"):
+        check_launcher(["-m", f"hydra/launcher={launcher}", "seed=0,1"])
+    check_launcher(["-m", "seed=0,1"])  # no launcher asked for
