@@ -21,9 +21,9 @@ run:
   cache), accumulating Σ wR [z|y] and Σ w [z|y] per chunk and applying b at the end
   (Σ w (R − b) x = Σ w R x − b Σ w x), short rows tiled for the broadcast ops; no checks.
 
-It prints the times (median of ``--repeats`` interleaved timings, each the mean over ≥ 50 ms of
-calls for the small shapes), loss / min(bare) and ours / min(bare) (the target for both is
-≤ 1.5), and the effective bandwidth of the loss, bytes of θ, R and log q read once divided by its
+It prints the times (median of ``--repeats`` interleaved rounds, each timing the mean over
+≥ 50 ms of calls for the small shapes), loss / min(bare) and ours / min(bare) (the median over
+the rounds of each round's ratio; the target for both is ≤ 1.5), and the effective bandwidth of the loss, bytes of θ, R and log q read once divided by its
 time, beside the streaming read rate of ``x.sum()`` over a 400 MB float32 tensor measured in the
 same run with the same number of threads (the target at (10⁵, 10³) is ≥ 30 % of it). It also
 prints the largest relative error of the loss's −∇ρ, of ``ours`` and of the bare forms against
@@ -222,7 +222,14 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
         for name in names:
             times[name].append(_time(variants[name], min_seconds))
     med = {name: (statistics.median(t[0] for t in ts), statistics.median(t[1] for t in ts)) for name, ts in times.items()}
-    return {"times": med, "errors": errors, "bytes": (theta.numel() + returns.numel() + log_q.numel()) * theta.element_size()}
+    # the ratios as medians over the rounds of each round's ratio (paired: a burst of load on the
+    # shared machine slows every variant of a round alike)
+    bare = [tuple(min(a[k], b[k]) for k in (0, 1)) for a, b in zip(times["bare_direct"], times["bare_chunked"])]
+    ratios = {
+        name: tuple(statistics.median(t[k] / b[k] for t, b in zip(times[name], bare)) for k in (0, 1)) for name in ("loss", "ours")
+    }
+    nbytes = (theta.numel() + returns.numel() + log_q.numel()) * theta.element_size()
+    return {"times": med, "ratios": ratios, "errors": errors, "bytes": nbytes}
 
 
 def table(threads: int, args) -> None:
@@ -253,13 +260,12 @@ def table(threads: int, args) -> None:
         )
         for m, d, r in rows:
             t = {name: v[k] for name, v in r["times"].items()}
-            bare = min(t["bare_direct"], t["bare_chunked"])
             bw = r["bytes"] / t["loss"]
             err = max(v for name, v in r["errors"].items() if name != "composed")
             print(
                 f"{m:>8}{d:>6}{t['loss'] * 1e3:>10.3f}{t['ours'] * 1e3:>10.3f}{t['bare_direct'] * 1e3:>11.3f}"
-                f"{t['bare_chunked'] * 1e3:>12.3f}{t['composed'] * 1e3:>13.1f}{t['loss'] / bare:>11.2f}{t['ours'] / bare:>11.2f}"
-                f"{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%" + (f"{err:>13.1e}" if k == 0 else "")
+                f"{t['bare_chunked'] * 1e3:>12.3f}{t['composed'] * 1e3:>13.1f}{r['ratios']['loss'][k]:>11.2f}"
+                f"{r['ratios']['ours'][k]:>11.2f}{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%" + (f"{err:>13.1e}" if k == 0 else "")
             )
 
 

@@ -85,9 +85,16 @@ class FusedResult(NamedTuple):
     ess: torch.Tensor | None = None  # (Σ w)² / Σ w² [*B]; None without details
 
 
+def _rowdot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Σₙ xₙ yₙ over the last dim, as a (batched) matrix product: one pass, no temporary."""
+    if x.ndim == 1:
+        return torch.dot(x, y)
+    return (x.unsqueeze(-2) @ y.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+
+
 def _ess(w_hat: torch.Tensor) -> torch.Tensor:
     """Kish's (Σ w)²/Σ w² from ŵ = exp(log w − max log w) ∈ (0, 1] (one of them is 1)."""
-    return w_hat.sum(-1).square_().div_(w_hat.square().sum(-1))
+    return w_hat.sum(-1).square_().div_(_rowdot(w_hat, w_hat))
 
 
 def robust_ob_coefficients(
@@ -443,8 +450,9 @@ def _chunked(
         g_eta = g[:, :d] * tinv[:, 0]
         g_tau = g[:, d:] * tinv[:, 0]
         b = b_centred[:, 0] + r[:, 0]
-        if details:  # 1/N Σ w (R − b), from the per-record scalars
-            mean_coef = (w_hat * (r_centred - b_centred)).sum(-1).mul_(torch.exp(scale[:, 0]))
+        if details:  # 1/N Σ w (R − b) = exp(m)/N (Σ ŵ R′ − b′ Σ ŵ), from the per-record scalars
+            mean_coef = torch.addcmul(_rowdot(w_hat, r_centred), b_centred[:, 0], w_hat.sum(-1), value=-1.0)
+            mean_coef.mul_(torch.exp(scale[:, 0]))
     else:  # a dominant record (module docstring): robust coefficients, a second pass over θ
         c_hat, scale, b = robust_ob_coefficients(log_w, logits, r)
         scale = scale - math.log(n)
