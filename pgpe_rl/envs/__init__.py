@@ -4,6 +4,8 @@ Batch = number of parallel episodes; observation ``"observation"`` is the raw st
 ``"action"``; fixed-length episodes (never done).
 
 * toy system (§3.4.1), cart-pole swing-up (§3.4.2), mountain car (§4.3.2): pure torch;
+* any Gymnasium task, in-process, one episode per slot (:func:`make_gym_env`, which may end
+  early), and a running observation normaliser (:class:`ObservationNormalizer`);
 * upper-body humanoid reaching in MuJoCo (§4.3.3): ``HumanoidReachEnv`` with the tasks
   ``reach-2dof``, ``reach-4dof``, ``reach-9dof``; pictures of its episodes in
   :mod:`pgpe_rl.envs.render`. Imported on first use, so that ``import pgpe_rl.envs`` does not
@@ -14,7 +16,14 @@ from __future__ import annotations
 
 from pgpe_rl.envs.base import Actor, BatchedTaskEnv
 from pgpe_rl.envs.cartpole import CartPoleSwingUpEnv, wrap_angle
-from pgpe_rl.envs.features import CartPoleKernels, IdentityFeatures, MountainCarKernels
+from pgpe_rl.envs.features import (
+    CartPoleKernels,
+    IdentityBiasFeatures,
+    IdentityFeatures,
+    MountainCarKernels,
+)
+from pgpe_rl.envs.gym import GymEpisodesEnv, GymSpaceError, check_gym_id, make_gym_env
+from pgpe_rl.envs.normalizer import ObservationNormalizer
 from pgpe_rl.envs.mountain_car import VALLEY_BOTTOM, MountainCarEnv
 from pgpe_rl.envs.toy import ToyEnv
 
@@ -25,11 +34,17 @@ __all__ = [
     "BatchedTaskEnv",
     "CartPoleKernels",
     "CartPoleSwingUpEnv",
+    "GymEpisodesEnv",
+    "GymSpaceError",
+    "IdentityBiasFeatures",
     "IdentityFeatures",
     "MountainCarEnv",
     "MountainCarKernels",
+    "ObservationNormalizer",
     "ToyEnv",
     "VALLEY_BOTTOM",
+    "check_gym_id",
+    "make_gym_env",
     "wrap_angle",
     *_HUMANOID,
 ]

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["IdentityFeatures", "CartPoleKernels", "MountainCarKernels"]
+__all__ = ["IdentityFeatures", "IdentityBiasFeatures", "CartPoleKernels", "MountainCarKernels"]
 
 
 class IdentityFeatures(nn.Module):
@@ -32,6 +32,30 @@ class IdentityFeatures(nn.Module):
                 f"observation must end in {self.in_features}; got {tuple(observation.shape)}"
             )
         return observation
+
+
+class IdentityBiasFeatures(nn.Module):
+    """φ(s) = [s, 1]: a linear policy with a bias term, a = Θᵀ[s; 1] (ℓ = obs_dim + 1).
+
+    Not in the thesis (its tasks are symmetric about s = 0 and use φ(s) = s or kernels); the
+    usual linear policy of Gymnasium tasks (ARS, evotorch's linear policies). The bias is the last
+    feature, so Θ's last row is the action offset.
+    """
+
+    def __init__(self, in_features: int) -> None:
+        super().__init__()
+        if in_features < 1:
+            raise ValueError(f"in_features must be >= 1; got {in_features}")
+        self.in_features = in_features
+        self.out_features = in_features + 1
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        if observation.shape[-1] != self.in_features:
+            raise ValueError(
+                f"observation must end in {self.in_features}; got {tuple(observation.shape)}"
+            )
+        ones = observation.new_ones((*observation.shape[:-1], 1))
+        return torch.cat([observation, ones], dim=-1)
 
 
 class CartPoleKernels(nn.Module):

@@ -53,3 +53,25 @@ def test_feature_maps_broadcast_over_leading_dims():
     assert IdentityFeatures(2)(x) is x
     with pytest.raises(ValueError, match="end in 3"):
         IdentityFeatures(3)(x)
+
+
+def test_identity_bias_features_append_a_one():
+    from pgpe_rl.envs import IdentityBiasFeatures
+
+    phi = IdentityBiasFeatures(3)
+    assert phi.out_features == 4
+    s = torch.tensor([[1.0, -2.0, 3.5], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    out = phi(s)
+    assert out.dtype == torch.float64 and out.tolist() == [[1.0, -2.0, 3.5, 1.0], [0.0, 0.0, 0.0, 1.0]]
+    assert phi(torch.zeros(2, 5, 3, dtype=torch.float32)).shape == (2, 5, 4)
+    # with θ = [W; b] (row-major [ℓ, k]), the linear policy's action is Wᵀs + b
+    from pgpe_rl.policies import LinearPolicy
+
+    w = torch.tensor([[0.5, -1.0], [2.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
+    b = torch.tensor([0.25, -3.0], dtype=torch.float64)
+    policy = LinearPolicy(phi, torch.cat([w, b[None]]).reshape(1, -1).expand(2, -1), action_dim=2)
+    torch.testing.assert_close(policy.act(s)["action"], s @ w + b, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="in_features must be >= 1"):
+        IdentityBiasFeatures(0)
+    with pytest.raises(ValueError, match="observation must end in 3"):
+        phi(torch.zeros(2, 4))

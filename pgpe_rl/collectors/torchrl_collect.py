@@ -1,0 +1,485 @@
+"""One episode per θ, by TorchRL's collectors, for any env outside the thesis' fused tasks.
+
+The thesis' tasks run in a fused tensor loop (:func:`pgpe_rl.collectors.collect_linear`), which
+stays where it is measurably faster. Every other TorchRL ``EnvBase`` (a Gymnasium task through
+:func:`pgpe_rl.envs.make_gym_env`, a DeepMind Control task, a user's env) is collected here by
+TorchRL's own collectors:
+
+* ``workers=0``: ``torchrl.collectors.Collector`` in this process (the env is vectorised in
+  process: no process per episode);
+* ``workers=K``: ``torchrl.collectors.MultiSyncCollector``, K worker processes with E/K
+  episodes each;
+* ``workers=K, backend="ray"``: ``torchrl.collectors.distributed.RayCollector``, K Ray actors (on
+  this machine or a cluster).
+
+**One θ per episode, one episode per θ.** Episode e (flat index b·N + n of θ ``[*B, N, d]``) runs
+in env slot e with θ[e] from its first step to its end: the policy (:class:`EpisodePolicy`) holds
+θ for all E episodes and looks each row's up by ``"episode_index"``, which
+:class:`EpisodeIndex` writes on every worker's env. θ changes only between collections (a weight
+update, then a full reset), never inside one. An episode ends at its first ``done``
+(``terminated`` or ``truncated``) or at the horizon T; what the collector records after that
+(an auto-reset env's next episode, still under the same θ, or a retired
+:class:`~pgpe_rl.envs.GymEpisodesEnv` slot) is masked out: the record keeps the first episode of
+each slot only.
+
+**Chunks.** The collector runs ``chunk`` steps per batch (``reset_at_each_iter=False``; a full
+``collector.reset()`` starts every collection) and the collection stops after the batch in which
+the last episode ended, or at T: a task whose episodes end early (InvertedPendulum, Hopper, a
+MountainCarContinuous that reaches the goal) does not pay for T steps. Ray's collector has no
+reset, so with Ray a batch is the whole horizon with ``reset_at_each_iter=True``.
+
+**Records** (``docs/DESIGN.md``), ``[*B, N]``: ``theta``, ``return`` = Σ_{t<L} γ^t r_t over the
+episode's L steps, ``length`` L (int64), ``iteration``, ``sampler_eta``/``sampler_tau`` and
+``sample_log_prob`` = log p(θ|ρ′) (so log w = log p(θ|ρ) − log p(θ|ρ′) depends on θ only, not on
+L), ``trajectory`` (``observation`` ``[T, o]``, ``action`` ``[T, k]``, ``reward`` ``[T]``, zero
+after step L, and ``mask`` ``[T]`` bool, true for the L steps), and, with a normaliser,
+``obs_loc``/``obs_scale`` ``[o]``: the feature map the episode ran under.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import Unbounded
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.transforms import Transform
+
+from pgpe_rl.collectors.episodes import EpisodeBatch, check_finite_rollout, discounted_return
+from pgpe_rl.estimators.scores import hyper_log_prob
+from pgpe_rl.policies.episode import EpisodePolicy
+
+__all__ = [
+    "Backend",
+    "EnvFactory",
+    "EpisodeCollector",
+    "EpisodeIndex",
+    "collect_episodes",
+    "episode_batch",
+    "episode_policy",
+]
+
+Backend = Literal["local", "ray"]
+#: ``create_env(num_envs, first_index=i)``: an env of batch ``[num_envs]`` whose slot j runs
+#: episode i + j (a Gymnasium factory seeds slot j with seed + i + j, so that K workers
+#: reproduce one process' episodes): e.g. ``functools.partial(make_gym_env, "Hopper-v5", seed=0)``.
+EnvFactory = Callable[..., EnvBase]
+
+
+class EpisodeIndex(Transform):
+    """Writes ``"episode_index"`` ``[E_w]`` = first_index + arange(E_w) at every reset and step,
+    so a worker's policy knows which θ rows its slots run."""
+
+    def __init__(self, first_index: int, num_envs: int, key: str = "episode_index") -> None:
+        super().__init__(in_keys=[], out_keys=[key])
+        self.key = key
+        self.register_buffer("index", torch.arange(first_index, first_index + num_envs, dtype=torch.int64))
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.key, self.index.clone())
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        tensordict_reset.set(self.key, self.index.clone())
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[self.key] = Unbounded(shape=self.index.shape, dtype=torch.int64, device=observation_spec.device)
+        return observation_spec
+
+
+def _indexed_env(create_env: EnvFactory, num_envs: int, first_index: int) -> EnvBase:
+    env = create_env(num_envs, first_index=first_index)
+    if tuple(env.batch_size) != (num_envs,):
+        raise ValueError(f"create_env({num_envs}, first_index={first_index}) built an env of batch {tuple(env.batch_size)}")
+    return TransformedEnv(env, EpisodeIndex(first_index, num_envs))
+
+
+def episode_policy(
+    env: EnvBase,
+    feature_map: nn.Module,
+    num_episodes: int,
+    *,
+    dtype: torch.dtype = torch.float64,
+    normalize_obs: bool = False,
+    normalizer: nn.Module | None = None,
+    clip_actions: bool = True,
+    policy: nn.Module | None = None,
+) -> EpisodePolicy:
+    """The :class:`EpisodePolicy` for ``env``'s specs: observation dimension, action dimension,
+    bounds (clipped to if ``clip_actions`` and the action spec is bounded) and dtype.
+
+    Args:
+        env: any env of the task (its specs are read, it is not stepped).
+        feature_map: φ (``out_features`` = ℓ); θ has d = ℓ·k (or ``policy.param_dim``).
+        num_episodes: E.
+        dtype: the policy's dtype (observations are cast to it).
+        normalize_obs: put a new :class:`~pgpe_rl.envs.ObservationNormalizer` before φ.
+        normalizer: put this one there instead (e.g. the training policy's, in the evaluation
+            policy: the same module, so the same map).
+        clip_actions: clip a to the action spec's bounds.
+        policy: a θ-policy other than ``LinearPolicy(feature_map)`` (e.g. an ``MLPPolicy``).
+    """
+    from pgpe_rl.envs.normalizer import ObservationNormalizer
+    from pgpe_rl.policies.linear import LinearPolicy
+
+    action_spec = env.full_action_spec["action"]
+    if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
+        raise ValueError(f"the env's action spec must be continuous (a floating Box); got {action_spec}")
+    k = int(action_spec.shape[-1])
+    obs_dim = int(env.full_observation_spec["observation"].shape[-1])
+    low = high = None
+    space = getattr(action_spec, "space", None)
+    if clip_actions and hasattr(space, "low"):
+        low = space.low.reshape(-1, k)[0].to(torch.float64)
+        high = space.high.reshape(-1, k)[0].to(torch.float64)
+        if not bool(torch.isfinite(low).any() | torch.isfinite(high).any()):
+            low = high = None  # an unbounded Box: nothing to clip
+    inner = LinearPolicy(feature_map, action_dim=k) if policy is None else policy
+    return EpisodePolicy(
+        inner,
+        num_episodes,
+        dtype=dtype,
+        normalizer=normalizer if normalizer is not None else ObservationNormalizer(obs_dim) if normalize_obs else None,
+        action_low=low,
+        action_high=high,
+        action_dtype=action_spec.dtype,
+    )
+
+
+class EpisodeCollector:
+    """E episodes per collection, one θ each, through TorchRL's collectors (module docstring).
+
+    Args:
+        create_env: an :data:`EnvFactory` (``create_env(num_envs, first_index=i)``), or, for
+            ``workers=0`` only, an env of batch ``[E]`` itself.
+        policy: the :class:`EpisodePolicy` of E episodes (:func:`episode_policy`).
+        horizon: T, the longest episode.
+        workers: 0: one ``Collector`` in this process; K ≥ 1: K processes
+            (``MultiSyncCollector``) or K Ray actors (``backend="ray"``), E/K episodes each.
+        backend: ``"local"`` or ``"ray"`` (``workers`` ≥ 1).
+        chunk: steps per collector batch (``None``: min(T, 50)); collection stops after the
+            batch in which every episode has ended. Ray always takes the whole horizon.
+        ray_options: keyword arguments of ``RayCollector`` (e.g. ``ray_init_config``,
+            ``remote_configs``).
+    """
+
+    def __init__(
+        self,
+        create_env: EnvFactory | EnvBase,
+        policy: EpisodePolicy,
+        *,
+        horizon: int,
+        workers: int = 0,
+        backend: Backend = "local",
+        chunk: int | None = None,
+        ray_options: dict[str, Any] | None = None,
+    ) -> None:
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive int; got {horizon!r}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"collector.workers must be an int >= 0; got {workers!r}")
+        if backend not in ("local", "ray"):
+            raise ValueError(f"collector.backend must be 'local' or 'ray'; got {backend!r}")
+        if not isinstance(policy, EpisodePolicy):
+            raise TypeError(f"policy must be an EpisodePolicy; got {type(policy).__name__}")
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+            raise ValueError(f"chunk must be a positive int or None; got {chunk!r}")
+        num = policy.num_episodes
+        if workers and num % workers:
+            raise ValueError(
+                f"collector.workers={workers} must divide the {num} parallel episodes "
+                "(trials·episodes): each worker runs an equal share"
+            )
+        if isinstance(create_env, EnvBase) and workers:
+            raise ValueError("workers >= 1 needs an env factory (each worker builds its own env), not an env")
+        self.policy, self.horizon, self.workers, self.backend = policy, horizon, workers, backend
+        self.num_episodes = num
+        self.chunk = horizon if backend == "ray" and workers else min(horizon, chunk or 50)
+        self.env: EnvBase | None = None
+        self._owns_env = False
+        self._iterator = None
+        common = dict(
+            frames_per_batch=num * self.chunk,
+            total_frames=-1,
+            # Ray's collector cannot be reset: each batch is a whole collection, started fresh.
+            reset_at_each_iter=self.chunk == horizon and backend == "ray" and bool(workers),
+            split_trajs=False,
+        )
+        if workers == 0:
+            from torchrl.collectors import Collector
+
+            if isinstance(create_env, EnvBase):
+                env = create_env
+            else:
+                env, self._owns_env = create_env(num, first_index=0), True
+            if tuple(env.batch_size) != (num,):
+                raise ValueError(
+                    f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
+                )
+            self.env = env
+            self._collector = Collector(
+                env,
+                policy,
+                **common,
+                auto_register_policy_transforms=False,
+                trust_policy=True,
+            )
+        elif backend == "local":
+            from torchrl.collectors import MultiSyncCollector
+            from torchrl.weight_update import SharedMemWeightSyncScheme
+
+            share = num // workers
+            self._collector = MultiSyncCollector(
+                [functools.partial(_indexed_env, create_env, share, w * share) for w in range(workers)],
+                policy,
+                **common,
+                cat_results="stack",
+                auto_register_policy_transforms=False,
+                trust_policy=True,
+                # Workers see new θ only at update_policy_weights_(), between collections.
+                weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            )
+        else:
+            from pgpe_rl._optional import require
+
+            require("ray")
+            from torchrl.collectors.distributed import RayCollector
+
+            share = num // workers
+            options = dict(ray_options or {})
+            options.setdefault("remote_configs", {"num_cpus": 1, "num_gpus": 0})
+            collector_kwargs = options.pop("collector_kwargs", {})
+            collector_kwargs.setdefault("auto_register_policy_transforms", False)
+            collector_kwargs.setdefault("trust_policy", True)
+            # RayCollector stops at once with total_frames=-1 (it compares collected < total).
+            common["total_frames"] = 2**62
+            self._collector = RayCollector(
+                [functools.partial(_indexed_env, create_env, share, w * share) for w in range(workers)],
+                policy,
+                **common,
+                sync=True,
+                collector_kwargs=collector_kwargs,
+                **options,
+            )
+
+    # ------------------------------------------------------------------ collection
+    def _batches(self):
+        if self._iterator is None:
+            self._iterator = iter(self._collector)
+        return self._iterator
+
+    def _flat(self, data: TensorDictBase) -> TensorDictBase:
+        """A collector batch as ``[E, chunk]``, episodes in index order (a copy)."""
+        keys = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done")]
+        if self.workers:
+            keys.append("episode_index")
+        data = data.select(*keys)
+        if data.batch_dims == 3:  # MultiSync's stack / Ray's: [K, E/K, chunk]
+            data = data.reshape(-1, data.shape[-1])
+        if self.workers:
+            order = data.get("episode_index")[:, 0].argsort()
+            data = data[order].exclude("episode_index")
+        return data.clone()
+
+    def rollout(self, theta: torch.Tensor) -> TensorDictBase:
+        """Run one episode per row of θ ``[E, d]``; the collected frames ``[E, t]`` (t ≤ T)."""
+        self.policy.set_theta(theta)
+        if self.workers:
+            self._collector.update_policy_weights_()
+        if not (self.backend == "ray" and self.workers):
+            self._collector.reset()  # a fresh episode in every slot, under the new θ
+        batches, steps = [], 0
+        ended = torch.zeros(self.num_episodes, dtype=torch.bool)
+        iterator = self._batches()
+        while steps < self.horizon:
+            data = self._flat(next(iterator))
+            batches.append(data)
+            steps += data.shape[-1]
+            ended |= data.get(("next", "done")).reshape(self.num_episodes, -1).any(-1)
+            if bool(ended.all()):
+                break
+        data = batches[0] if len(batches) == 1 else torch.cat(batches, dim=1)
+        return data[:, : self.horizon]
+
+    def collect(
+        self,
+        theta: torch.Tensor,
+        *,
+        gamma: float,
+        iteration: int = 0,
+        eta: torch.Tensor | None = None,
+        tau: torch.Tensor | None = None,
+        update_normalizer: bool = True,
+    ) -> EpisodeBatch:
+        """One episode per θ ``[*B, N, d]`` (prod(B)·N = E): :func:`episode_batch` of the frames.
+
+        ``update_normalizer``: add the collected states to the policy's normaliser's running
+        statistics (its applied ``loc``/``scale`` change only at its ``refresh()``); pass
+        ``False`` for an evaluation.
+        """
+        if theta.ndim < 2 or math.prod(theta.shape[:-1]) != self.num_episodes:
+            raise ValueError(
+                f"theta must have shape [*B, N, d] with prod(B)·N = {self.num_episodes} episodes; got "
+                f"{tuple(theta.shape)}"
+            )
+        if theta.shape[-1] != self.policy.param_dim:
+            raise ValueError(f"theta's last dimension must be d = {self.policy.param_dim}; got {tuple(theta.shape)}")
+        if not bool(torch.isfinite(theta).all()):
+            raise ValueError("theta contains NaN or inf")
+        _check_sampler(theta, eta, tau)
+        normalizer = self.policy.normalizer
+        stats = None if normalizer is None else (normalizer.loc.clone(), normalizer.scale.clone())
+        data = self.rollout(theta.detach().reshape(self.num_episodes, -1).to(self.policy.dtype))
+        batch = episode_batch(
+            data, theta, horizon=self.horizon, gamma=gamma, iteration=iteration, eta=eta, tau=tau, obs_stats=stats
+        )
+        if normalizer is not None and update_normalizer:
+            traj = batch.records.get("trajectory")
+            normalizer.update(traj.get("observation"), traj.get("mask"))
+        return batch
+
+    # ------------------------------------------------------------------ lifetime
+    def shutdown(self) -> None:
+        """Stop the collector (its workers, if any) and close an env built here."""
+        collector, self._collector = getattr(self, "_collector", None), None
+        if collector is not None:
+            if self.backend == "ray" and self.workers:
+                collector.shutdown(shutdown_ray=False)
+            elif self.workers:
+                collector.shutdown()
+            else:
+                collector.shutdown(close_env=self._owns_env)
+        if self._owns_env and self.env is not None and not self.env.is_closed:
+            self.env.close()
+
+    def __enter__(self) -> EpisodeCollector:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+
+def _check_sampler(theta: torch.Tensor, eta: torch.Tensor | None, tau: torch.Tensor | None) -> None:
+    if (eta is None) != (tau is None):
+        raise ValueError("give both eta and tau (the sampler ρ′), or neither")
+    want = (*theta.shape[:-2], theta.shape[-1])
+    if eta is not None and (tuple(eta.shape) != want or tuple(tau.shape) != want):
+        raise ValueError(f"eta and tau must have shape [*B, d] = {list(want)}; got {tuple(eta.shape)} and {tuple(tau.shape)}")
+
+
+def episode_batch(
+    data: TensorDictBase,
+    theta: torch.Tensor,
+    *,
+    horizon: int,
+    gamma: float,
+    iteration: int = 0,
+    eta: torch.Tensor | None = None,
+    tau: torch.Tensor | None = None,
+    obs_stats: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> EpisodeBatch:
+    """Records of frames ``data`` ``[E, t]`` (t ≤ T; slot e ran θ[e] of θ ``[*B, N, d]``).
+
+    Episode e is the frames up to and including its first ``("next", "done")`` (or all T): its
+    length L, its mask, its return Σ_{t<L} γ^t r_t (the zero-padded rewards through
+    :func:`~pgpe_rl.collectors.discounted_return`). Frames after the end, whatever the env wrote
+    there, are zeroed before the non-finite check, so only the episode itself is checked.
+    """
+    _check_sampler(theta, eta, tau)
+    batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
+    num, steps = data.shape
+    if num != math.prod(batch_shape) * n:
+        raise ValueError(f"data has {num} episodes; theta {tuple(theta.shape)} has {math.prod(batch_shape) * n}")
+    if steps > horizon:
+        raise ValueError(f"data has {steps} steps, more than the horizon {horizon}")
+    done = data.get(("next", "done")).reshape(num, steps)
+    ended = done.any(-1)
+    if steps < horizon and not bool(ended.all()):
+        raise ValueError(f"data stops at step {steps} < T = {horizon} while an episode is still running")
+    # argmax of a bool row: its first True (torch returns the first maximal index)
+    last = torch.where(ended, done.to(torch.uint8).argmax(-1), torch.full_like(ended, steps - 1, dtype=torch.int64))
+    length = last + 1
+    mask = torch.arange(horizon).expand(num, horizon) < length.unsqueeze(-1)
+
+    def padded(x: torch.Tensor) -> torch.Tensor:
+        if steps < horizon:
+            x = torch.cat([x, x.new_zeros((num, horizon - steps, *x.shape[2:]))], dim=1)
+        m = mask.reshape(num, horizon, *([1] * (x.ndim - 2)))
+        return torch.where(m, x, torch.zeros((), dtype=x.dtype))
+
+    obs = padded(data.get("observation"))
+    action = padded(data.get("action"))
+    reward = padded(data.get(("next", "reward")).reshape(num, steps))
+    clean = TensorDict(
+        {
+            "observation": obs,
+            "action": action,
+            "next": {"observation": padded(data.get(("next", "observation"))), "reward": reward.unsqueeze(-1)},
+        },
+        batch_size=(num, horizon),
+    )
+    check_finite_rollout(clean, iteration=iteration, batch_shape=batch_shape)
+
+    full = (*batch_shape, n)
+    reward_b = reward.reshape(*full, horizon)
+    returns = discounted_return(reward_b.to(theta.dtype), gamma)
+    trajectory = TensorDict(
+        {
+            "observation": obs.reshape(*full, horizon, -1),
+            "action": action.reshape(*full, horizon, -1),
+            "reward": reward_b,
+            "mask": mask.reshape(*full, horizon),
+        },
+        batch_size=(*full, horizon),
+    )
+    records = TensorDict(
+        {
+            "theta": theta.detach(),
+            "return": returns,
+            "length": length.reshape(full),
+            "iteration": torch.full(full, iteration, dtype=torch.int64, device=theta.device),
+            "trajectory": trajectory,
+        },
+        batch_size=full,
+    )
+    if eta is not None:
+        records.set("sampler_eta", eta.detach().unsqueeze(-2).expand(*full, d))
+        records.set("sampler_tau", tau.detach().unsqueeze(-2).expand(*full, d))
+        records.set("sample_log_prob", hyper_log_prob(theta.detach(), eta.detach(), tau.detach()))
+    if obs_stats is not None:
+        loc, scale = obs_stats
+        records.set("obs_loc", loc.to(theta.dtype).expand(*full, loc.shape[-1]))
+        records.set("obs_scale", scale.to(theta.dtype).expand(*full, scale.shape[-1]))
+    trajectories = TensorDict(
+        {"observation": trajectory.get("observation"), "action": trajectory.get("action"),
+         "next": {"reward": reward_b.unsqueeze(-1)}, "mask": trajectory.get("mask")},
+        batch_size=(*full, horizon),
+    )
+    return EpisodeBatch(trajectories=trajectories, returns=returns, records=records)
+
+
+def collect_episodes(
+    env: EnvBase,
+    feature_map: nn.Module,
+    theta: torch.Tensor,
+    *,
+    horizon: int,
+    gamma: float,
+    iteration: int = 0,
+    eta: torch.Tensor | None = None,
+    tau: torch.Tensor | None = None,
+    clip_actions: bool = True,
+    dtype: torch.dtype | None = None,
+) -> EpisodeBatch:
+    """One collection with a fresh single-process collector (a convenience; a training loop keeps
+    one :class:`EpisodeCollector`). ``env`` has batch ``[prod(B)·N]``; ``dtype``: θ's by default."""
+    num = math.prod(theta.shape[:-1])
+    policy = episode_policy(env, feature_map, num, dtype=dtype or theta.dtype, clip_actions=clip_actions)
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        return collector.collect(theta, gamma=gamma, iteration=iteration, eta=eta, tau=tau)

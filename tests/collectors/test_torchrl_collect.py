@@ -1,0 +1,306 @@
+"""Collection by TorchRL's collectors (pgpe_rl.collectors.torchrl_collect): episodes that end early
+against a hand loop over gymnasium itself (same seed, same θ), clipping, records in the store and
+their importance weights, the normaliser, one θ per episode with K worker processes and with Ray,
+and no process per episode by default."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+gym = pytest.importorskip("gymnasium", reason="Gymnasium is not installed (pip install 'pgpe_rl[gym]')")
+
+from pgpe_rl.collectors import EpisodeCollector, collect_episodes, episode_policy  # noqa: E402
+from pgpe_rl.data import EpisodeStore  # noqa: E402
+from pgpe_rl.distributions import GaussianHyperPolicy  # noqa: E402
+from pgpe_rl.envs import IdentityBiasFeatures, make_gym_env  # noqa: E402
+from pgpe_rl.estimators import hyper_log_prob, log_importance_weights  # noqa: E402
+from pgpe_rl.objectives import PGPELoss  # noqa: E402
+
+from . import _gym_workers as G  # noqa: E402
+from ._workers import descendants, wait_for_no_descendants  # noqa: E402
+
+
+def hand_episode(env_id, seed, theta, horizon, *, resets_before=0, clip=True, max_episode_steps=None):
+    """One episode of a = clip(Θᵀ[s; 1]) on gymnasium.make(env_id) directly: (obs, actions, rewards, ended)."""
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = gym.make(env_id, **kwargs)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(resets_before):
+        obs, _ = env.reset()
+    k = env.action_space.shape[0]
+    w = np.asarray(theta, dtype=np.float64).reshape(-1, k)
+    observations, actions, rewards, ended = [], [], [], False
+    for _ in range(horizon):
+        a = np.append(np.asarray(obs, dtype=np.float64), 1.0) @ w
+        if clip:
+            a = np.clip(a, env.action_space.low, env.action_space.high)
+        a = a.astype(env.action_space.dtype)
+        observations.append(np.asarray(obs, dtype=np.float64))
+        actions.append(a)
+        obs, r, terminated, truncated, _ = env.step(a)
+        rewards.append(float(r))
+        if terminated or truncated:
+            ended = True
+            break
+    env.close()
+    return np.array(observations), np.array(actions), np.array(rewards), ended
+
+
+def assert_record_is_the_hand_episode(record, hand, gamma, horizon):
+    observations, actions, rewards, _ = hand
+    length = len(rewards)
+    traj = record["trajectory"]
+    assert record["length"].item() == length
+    assert traj["mask"].tolist() == [True] * length + [False] * (horizon - length)
+    assert torch.equal(traj["observation"][:length], torch.from_numpy(observations))
+    assert torch.equal(traj["action"][:length], torch.from_numpy(actions))
+    assert torch.equal(traj["reward"][:length], torch.from_numpy(rewards))
+    # nothing after the end: zeros, whatever the env did there
+    assert not traj["observation"][length:].any() and not traj["action"][length:].any() and not traj["reward"][length:].any()
+    want = sum(gamma**t * r for t, r in enumerate(rewards))
+    assert record["return"].item() == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
+def _theta(gen, shape, scale):
+    return scale * torch.randn(*shape, generator=gen, dtype=torch.float64)
+
+
+def test_early_terminating_episodes_match_gymnasium(gen):
+    """InvertedPendulum-v5 ends when the pole falls: each record is the episode up to its end,
+    with its own θ; the second collection is each env's second episode (its second reset)."""
+    n, horizon, gamma = 3, 1000, 0.99
+    env = make_gym_env("InvertedPendulum-v5", n, seed=7)
+    policy = episode_policy(env, IdentityBiasFeatures(4), n)
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        for it in range(2):
+            theta = _theta(gen, (n, 5), 0.3)
+            batch = collector.collect(theta, gamma=gamma, iteration=it)
+            records = batch.records
+            assert records.batch_size == (n,) and torch.equal(records["theta"], theta)
+            assert records["iteration"].tolist() == [it] * n
+            assert (records["length"] < horizon).all()  # they did end early
+            for e in range(n):
+                hand = hand_episode("InvertedPendulum-v5", 7 + e, theta[e].numpy(), horizon, resets_before=it)
+                assert hand[3]
+                assert_record_is_the_hand_episode(records[e], hand, gamma, horizon)
+            torch.testing.assert_close(batch.returns, records["return"], rtol=0, atol=0)
+
+
+def test_hopper_mujoco_matches_gymnasium(gen):
+    n, horizon, gamma = 2, 300, 1.0
+    env = make_gym_env("Hopper-v5", n, seed=3)
+    theta = _theta(gen, (n, 12 * 3), 0.05)
+    batch = collect_episodes(env, IdentityBiasFeatures(11), theta, horizon=horizon, gamma=gamma)
+    for e in range(n):
+        hand = hand_episode("Hopper-v5", 3 + e, theta[e].numpy(), horizon)
+        assert_record_is_the_hand_episode(batch.records[e], hand, gamma, horizon)
+    env.close()
+
+
+def test_mountain_car_charges_its_cost_on_the_clipped_action():
+    """a = 1000·ẋ (bang-bang once clipped) reaches the goal, which ends the episode; the env
+    charges 0.1·a² on the action it receives, so clipping changes the return."""
+    horizon, gamma = 999, 1.0
+    theta = torch.tensor([[0.0, 1000.0, 0.0]], dtype=torch.float64)
+    out = {}
+    for clip in (True, False):
+        env = make_gym_env("MountainCarContinuous-v0", 1, seed=5)
+        batch = collect_episodes(env, IdentityBiasFeatures(2), theta, horizon=horizon, gamma=gamma, clip_actions=clip)
+        hand = hand_episode("MountainCarContinuous-v0", 5, theta[0].numpy(), horizon, clip=clip)
+        assert hand[3] and len(hand[2]) < horizon  # the goal was reached: an early end
+        assert_record_is_the_hand_episode(batch.records[0], hand, gamma, horizon)
+        out[clip] = batch.returns[0].item()
+        if clip:
+            assert batch.records["trajectory", "action"].abs().max().item() == 1.0
+        env.close()
+    assert out[True] > 90.0 > out[False]  # +100 for the goal, −0.1 per step at |a| = 1 at most
+
+
+def test_pendulum_runs_to_the_horizon_or_its_time_limit(gen):
+    """Pendulum-v1 never terminates: T = 30 gives 30 steps; T = 250 stops at its 200-step
+    TimeLimit (truncated), the record padded to 250."""
+    theta = _theta(gen, (2, 4), 0.5)
+    for horizon, length in ((30, 30), (250, 200)):
+        env = make_gym_env("Pendulum-v1", 2, seed=1)
+        batch = collect_episodes(env, IdentityBiasFeatures(3), theta, horizon=horizon, gamma=0.9)
+        assert batch.records["length"].tolist() == [length, length]
+        assert batch.records["trajectory", "mask"].sum(-1).tolist() == [length, length]
+        for e in range(2):
+            hand = hand_episode("Pendulum-v1", 1 + e, theta[e].numpy(), horizon)
+            assert_record_is_the_hand_episode(batch.records[e], hand, 0.9, horizon)
+        env.close()
+
+
+@pytest.mark.parametrize("chunk", [None, 4, 5])
+def test_a_generic_env_auto_reset_into_a_second_episode_keeps_the_first_only(gen, chunk):
+    """CountdownEnv (not ours: the collector resets its done slots into new episodes that earn a
+    bonus) with a = clip(c_e): episode e's return is Σ_{t<L(e)} γ^t clip(c_e), no bonus leaked,
+    in chunks of any size; a second collection runs the new θ from a fresh start."""
+    n, horizon, gamma = 6, 12, 0.9
+    env = G.countdown(n)
+    policy = episode_policy(env, IdentityBiasFeatures(2), n)
+    with EpisodeCollector(env, policy, horizon=horizon, chunk=chunk) as collector:
+        for it in range(2):
+            bias = torch.tensor([1.0, -2.0, 20.0, 0.5, -30.0, 3.0], dtype=torch.float64) * (it + 1)
+            theta = torch.zeros(n, 3, dtype=torch.float64)
+            theta[:, 2] = bias
+            records = collector.collect(theta.reshape(2, 3, 3), gamma=gamma, iteration=it).records
+            lengths = [G.countdown_length(e) for e in range(n)]
+            assert records["length"].reshape(-1).tolist() == lengths
+            for e in range(n):
+                a = float(torch.tensor(bias[e].clamp(-10, 10).item(), dtype=torch.float32))
+                want = sum(gamma**t * a for t in range(lengths[e]))
+                assert records["return"].reshape(-1)[e].item() == pytest.approx(want, rel=1e-12)
+                steps = records["trajectory", "observation"].reshape(n, horizon, 2)[e, :, 0]
+                assert steps[: lengths[e]].tolist() == list(range(lengths[e]))
+
+
+def test_records_store_with_their_mask_and_weigh_by_theta_only(gen):
+    """Variable-length records go through the store unchanged; log w = log p(θ|ρ) − log p(θ|ρ′),
+    the same for two episodes of one θ that lasted differently long; PGPELoss reads the window."""
+    trials, n, horizon = 2, 4, 1000
+    env = make_gym_env("InvertedPendulum-v5", trials * n, seed=11)
+    hp = GaussianHyperPolicy(torch.zeros(trials, 5, dtype=torch.float64), tau=0.3)
+    policy = episode_policy(env, IdentityBiasFeatures(4), trials * n)
+    store = EpisodeStore(window=2)
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        for it in range(3):
+            theta = hp.sample(n, generator=gen)
+            theta[:, 1] = theta[:, 0]  # one θ, two episodes (different initial states)
+            batch = collector.collect(theta, gamma=1.0, iteration=it, eta=hp.eta.detach(), tau=hp.tau.detach())
+            store.add(batch.records)
+            with torch.no_grad():
+                hp.eta.add_(0.05)
+    window = store.read()
+    assert window.batch_size == (trials, 2 * n) and window["iteration"][0].tolist() == [1] * n + [2] * n
+    assert torch.equal(window["trajectory", "mask"][:, n:], batch.records["trajectory", "mask"])
+    assert torch.equal(window["length"][:, n:], batch.records["length"])
+    assert torch.equal(window["trajectory", "mask"].sum(-1), window["length"])
+    log_w = log_importance_weights(window["theta"], hp.eta.detach(), hp.tau.detach(), window["sample_log_prob"])
+    # each record under the ρ′ that drew it: *B = (trials, records), one sample each
+    log_q = hyper_log_prob(window["theta"].unsqueeze(-2), window["sampler_eta"], window["sampler_tau"]).squeeze(-1)
+    want = hyper_log_prob(window["theta"], hp.eta.detach(), hp.tau.detach()) - log_q
+    torch.testing.assert_close(log_w, want, rtol=1e-12, atol=1e-12)
+    assert (window["length"][:, 0] != window["length"][:, 1]).any()  # the two episodes of one θ differ ...
+    assert torch.equal(log_w[:, 0], log_w[:, 1]) and torch.equal(log_w[:, n], log_w[:, n + 1])  # ... not their weight
+    assert not torch.equal(log_w[:, 0], torch.zeros(trials))
+    out = PGPELoss(hp, baseline="optimal", weighting="importance")(window)
+    assert torch.isfinite(out["loss_pgpe"]).all()
+    lean = EpisodeStore(window=2, keep_trajectories=False)
+    lean.add(batch.records)
+    assert "trajectory" not in lean.read().keys() and torch.equal(lean.read()["length"], batch.records["length"])
+
+
+def test_normaliser_is_frozen_per_collection_recorded_and_applied_identically_in_evaluation(gen):
+    n, horizon = 4, 1000
+    train_env = make_gym_env("InvertedPendulum-v5", n, seed=2)
+    eval_env = make_gym_env("InvertedPendulum-v5", n, seed=2)
+    policy = episode_policy(train_env, IdentityBiasFeatures(4), n, normalize_obs=True)
+    norm = policy.normalizer
+    evaluation = episode_policy(eval_env, IdentityBiasFeatures(4), n, normalizer=norm)
+    assert evaluation.normalizer is norm
+    theta = _theta(gen, (n, 5), 0.3)
+    with EpisodeCollector(train_env, policy, horizon=horizon) as train, EpisodeCollector(eval_env, evaluation, horizon=horizon) as ev:
+        first = train.collect(theta, gamma=1.0).records
+        assert torch.equal(first["obs_loc"], torch.zeros(n, 4, dtype=torch.float64))  # identity at first
+        assert torch.equal(first["obs_scale"], torch.ones(n, 4, dtype=torch.float64))
+        assert norm.count.item() == first["length"].sum().item()  # the collected states, masked
+        states = first["trajectory", "observation"][first["trajectory", "mask"]]
+        torch.testing.assert_close(norm.mean, states.mean(0), rtol=1e-12, atol=1e-15)
+        norm.refresh()
+        ev.collect(theta, gamma=1.0, update_normalizer=False)  # eval's first episodes (seed 2 + e)
+        count = norm.count.clone()
+        second = train.collect(theta, gamma=1.0).records
+        evaluated = ev.collect(theta, gamma=1.0, update_normalizer=False).records
+        assert torch.equal(norm.count, count + second["length"].sum())  # eval added nothing
+        assert torch.equal(second["obs_loc"][0], norm.loc) and torch.equal(second["obs_scale"][0], norm.scale)
+        # same θ, same initial states, same frozen map: the same episodes, bit for bit
+        for key in ("length", "return", ("trajectory", "action"), ("trajectory", "observation")):
+            assert torch.equal(evaluated[key], second[key])
+    # the policy's state_dict (θ table and normaliser) is what a checkpoint restores
+    restored = episode_policy(train_env, IdentityBiasFeatures(4), n, normalize_obs=True)
+    restored.load_state_dict(policy.state_dict())
+    s = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    assert torch.equal(restored.act(s)["action"], policy.act(s)["action"])
+    assert torch.equal(restored.normalizer.m2, norm.m2)
+
+
+def test_no_process_is_started_by_default(gen):
+    before = descendants()
+    env = make_gym_env("Hopper-v5", 10, seed=0)
+    policy = episode_policy(env, IdentityBiasFeatures(11), 10)
+    with EpisodeCollector(env, policy, horizon=50) as collector:
+        collector.collect(_theta(gen, (10, 36), 0.05), gamma=1.0)
+        assert descendants() == before
+    env.close()
+
+
+def test_k_worker_processes_collect_the_one_process_bits(gen):
+    """MultiSyncCollector, 2 workers of 2 episodes: θ reaches each worker's slots through the
+    weight update, and the records equal one process' bit for bit, collection after collection."""
+    n, horizon = 4, 400
+    factory = functools.partial(make_gym_env, "InvertedPendulum-v5", seed=0)
+    thetas = [_theta(gen, (n, 5), 0.3) for _ in range(2)]
+    results = {}
+    before = descendants()
+    for workers in (0, 2):
+        policy = episode_policy(factory(1), IdentityBiasFeatures(4), n)
+        with EpisodeCollector(factory, policy, horizon=horizon, workers=workers) as collector:
+            results[workers] = [collector.collect(t, gamma=0.99, iteration=i).records for i, t in enumerate(thetas)]
+            if workers:
+                assert len(descendants() - before) >= workers
+    assert not wait_for_no_descendants(before)
+    for single, multi in zip(results[0], results[2]):
+        assert set(single.keys(True, True)) == set(multi.keys(True, True))
+        for key in single.keys(True, True):
+            assert torch.equal(single[key], multi[key]), key
+    assert not torch.equal(results[2][0]["length"], results[2][1]["length"])
+
+
+def test_k_workers_of_a_generic_env():
+    n, horizon = 4, 10
+    theta = torch.zeros(n, 3, dtype=torch.float64)
+    theta[:, 2] = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    policy = episode_policy(G.countdown(1), IdentityBiasFeatures(2), n)
+    with EpisodeCollector(G.countdown, policy, horizon=horizon, workers=2, chunk=3) as collector:
+        records = collector.collect(theta, gamma=1.0).records
+    assert records["length"].tolist() == [G.countdown_length(e) for e in range(n)]
+    assert records["return"].tolist() == [c * G.countdown_length(e) for e, c in enumerate([1.0, 2.0, 3.0, 4.0])]
+
+
+def test_ray_actors_collect_the_one_process_bits(local_ray, gen):
+    n, horizon = 4, 200
+    thetas = [_theta(gen, (n, 5), 0.3) for _ in range(2)]
+    results = {}
+    for workers, backend in ((0, "local"), (2, "ray")):
+        policy = episode_policy(G.inverted_pendulum(1), IdentityBiasFeatures(4), n)
+        with EpisodeCollector(G.inverted_pendulum, policy, horizon=horizon, workers=workers, backend=backend) as collector:
+            results[workers] = [collector.collect(t, gamma=0.99, iteration=i).records for i, t in enumerate(thetas)]
+    for single, multi in zip(results[0], results[2]):
+        for key in single.keys(True, True):
+            assert torch.equal(single[key], multi[key]), key
+
+
+def test_bad_input_names_the_field():
+    env = G.countdown(4)
+    policy = episode_policy(env, IdentityBiasFeatures(2), 4)
+    with pytest.raises(ValueError, match=r"collector\.workers=3 must divide the 4 parallel episodes"):
+        EpisodeCollector(G.countdown, policy, horizon=5, workers=3)
+    with pytest.raises(ValueError, match=r"collector\.workers must be an int >= 0"):
+        EpisodeCollector(G.countdown, policy, horizon=5, workers=-1)
+    with pytest.raises(ValueError, match=r"collector\.backend must be 'local' or 'ray'"):
+        EpisodeCollector(G.countdown, policy, horizon=5, workers=2, backend="slurm")
+    with pytest.raises(ValueError, match=r"the env must have batch \[E\] = \[4\]"):
+        EpisodeCollector(G.countdown(3), policy, horizon=5)
+    with EpisodeCollector(env, policy, horizon=5) as collector:
+        with pytest.raises(ValueError, match=r"prod\(B\)·N = 4 episodes"):
+            collector.collect(torch.zeros(3, 3, dtype=torch.float64), gamma=1.0)
+        with pytest.raises(ValueError, match="theta's last dimension must be d = 3"):
+            collector.collect(torch.zeros(4, 2, dtype=torch.float64), gamma=1.0)
+        with pytest.raises(ValueError, match="NaN or inf"):
+            collector.collect(torch.full((4, 3), math.nan, dtype=torch.float64), gamma=1.0)
