@@ -1,0 +1,191 @@
+"""Tests written for mutants that survived the mutation run (docs/testing.md, "Mutation testing"):
+each checks a property of the estimators' arithmetic, shapes or defaults that no other test
+pinned down. The mutant each one kills is named in its docstring (mutmut's name)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from pgpe_rl.estimators import (
+    hyper_log_prob,
+    iw_pgpe_gradient,
+    log_importance_weight_range,
+    log_importance_weights,
+    moving_average_baseline,
+    pgpe_gradient,
+    policy_log_prob,
+    policy_score,
+    self_normalize_log_weights,
+    symmetric_coefficients,
+    symmetric_pgpe_gradient,
+)
+
+D64 = torch.float64
+
+
+def _symmetric(gen, batch=(3,), p=4, d=2):
+    eta = torch.randn(*batch, d, generator=gen, dtype=D64)
+    tau = 0.5 + torch.rand(*batch, d, generator=gen, dtype=D64)
+    eps = tau.unsqueeze(-2) * torch.randn(*batch, p, d, generator=gen, dtype=D64)
+    theta = torch.cat([eta.unsqueeze(-2) + eps, eta.unsqueeze(-2) - eps], -2)
+    returns = 2.0 + torch.randn(*batch, 2 * p, generator=gen, dtype=D64)
+    return theta, returns, eta, tau
+
+
+def test_symmetric_defaults_are_no_baseline(gen):
+    """pgpe.x_symmetric_coefficients__mutmut_1, x_symmetric_pgpe_gradient__mutmut_1 (default b = 1):
+    without a baseline the τ-coefficient is the pair mean itself (§3.4.1)."""
+    theta, r, eta, tau = _symmetric(gen)
+    default, zero = symmetric_pgpe_gradient(theta, r, eta, tau), symmetric_pgpe_gradient(theta, r, eta, tau, 0.0)
+    assert torch.equal(default.eta, zero.eta) and torch.equal(default.tau, zero.tau)
+    rp, rm = r[..., :4], r[..., 4:]
+    c_eta, c_tau = symmetric_coefficients(rp, rm)
+    torch.testing.assert_close(c_tau.squeeze(-1), 0.5 * (rp + rm), rtol=0, atol=0)
+    torch.testing.assert_close(c_eta.squeeze(-1), 0.5 * (rp - rm), rtol=0, atol=0)
+
+
+def test_policy_score_shapes_without_trial_dims_and_with_several_actions(gen):
+    """scores.x_policy_score__mutmut_6 (σ unsqueezed at dim 2 instead of −2): with *B = () and
+    k = 2 actions the σ of each action must meet its own residual. Checked against autograd."""
+    n, t, ell, k = 3, 4, 2, 2
+    action = torch.randn(n, t, k, generator=gen, dtype=D64)
+    features = torch.randn(n, t, ell, generator=gen, dtype=D64)
+    mu = torch.randn(ell, k, generator=gen, dtype=D64, requires_grad=True)
+    sigma = torch.tensor([0.5, 1.7], dtype=D64, requires_grad=True)
+    s_mu, s_sigma = policy_score(action, features, mu.detach(), sigma.detach())
+    assert s_mu.shape == (n, t, ell, k) and s_sigma.shape == (n, t, k)
+    g_mu, g_sigma = torch.autograd.grad(policy_log_prob(action, features, mu, sigma).sum(), (mu, sigma))
+    torch.testing.assert_close(s_mu.sum((0, 1)), g_mu, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(s_sigma.sum((0, 1)), g_sigma, rtol=1e-12, atol=1e-12)
+
+
+def test_moving_average_accepts_xi_one_and_a_single_sample():
+    """baselines.x_moving_average_baseline__mutmut_4 (ξ = 1 rejected), __mutmut_13 (N = 1
+    rejected): ξ ∈ (0, 1] and N ≥ 1. With ξ = 1 each sample's baseline is the previous return."""
+    r = torch.tensor([[1.0, 4.0, -2.0]], dtype=D64)
+    b, nxt = moving_average_baseline(r, torch.tensor([0.5], dtype=D64), 1.0)
+    assert b.tolist() == [[0.5, 1.0, 4.0]] and nxt.tolist() == [-2.0]
+    b1, nxt1 = moving_average_baseline(r[:, :1], 0.5, 0.25)
+    assert b1.tolist() == [[0.5]] and nxt1.tolist() == [0.5 + 0.25 * (1.0 - 0.5)]
+
+
+def test_self_normalised_iw_pgpe_uses_the_normalised_weights(gen):
+    """importance.x_iw_pgpe_gradient__mutmut_17 (self_normalize drops the weights): the estimate
+    is IW-PGPE with w̃ = N w / Σ w, and differs from plain IW-PGPE."""
+    eta, tau = torch.zeros(2, 3, dtype=D64), torch.ones(2, 3, dtype=D64)
+    eta_p, tau_p = eta + 0.3, 1.4 * tau
+    theta = eta_p.unsqueeze(-2) + tau_p.unsqueeze(-2) * torch.randn(2, 8, 3, generator=gen, dtype=D64)
+    r = torch.randn(2, 8, generator=gen, dtype=D64)
+    log_q = hyper_log_prob(theta, eta_p, tau_p)
+    lw = log_importance_weights(theta, eta, tau, log_q)
+    got = iw_pgpe_gradient(theta, r, eta, tau, log_q, self_normalize=True)
+    want = pgpe_gradient(theta, r, eta, tau, log_weights=self_normalize_log_weights(lw))
+    torch.testing.assert_close(got.eta, want.eta, rtol=1e-12, atol=0)
+    torch.testing.assert_close(got.tau, want.tau, rtol=1e-12, atol=0)
+    plain = iw_pgpe_gradient(theta, r, eta, tau, log_q)
+    assert not torch.allclose(got.eta, plain.eta)
+
+
+def test_weights_beyond_the_float_range_are_scaled_per_trial(gen):
+    """baselines.x__scale_out__mutmut_5 and _7 (one scale over all trials): a trial whose weights
+    are ~e^700 must not push another trial's weights (~e^-100) below the float range. Each trial of
+    a batch equals the same trial estimated alone."""
+    eta, tau = torch.zeros(2, 2, dtype=D64), torch.ones(2, 2, dtype=D64)
+    theta = torch.randn(2, 6, 2, generator=gen, dtype=D64)
+    r = torch.randn(2, 6, generator=gen, dtype=D64)
+    lw = 0.1 * torch.randn(2, 6, generator=gen, dtype=D64) + torch.tensor([[700.0], [-100.0]], dtype=D64)
+    r = r * torch.tensor([[1e-3], [1.0]], dtype=D64)  # trial 0's estimate stays finite (~e^700)
+    both = pgpe_gradient(theta, r, eta, tau, log_weights=lw)
+    for i in range(2):
+        alone = pgpe_gradient(theta[i:i + 1], r[i:i + 1], eta[i:i + 1], tau[i:i + 1], log_weights=lw[i:i + 1])
+        torch.testing.assert_close(both.eta[i:i + 1], alone.eta, rtol=1e-12, atol=0)
+        torch.testing.assert_close(both.tau[i:i + 1], alone.tau, rtol=1e-12, atol=0)
+    assert bool((both.eta[1] != 0).all()) and bool(torch.isfinite(both.eta).all())
+
+
+def test_weight_range_with_equal_means_and_a_wider_sampler():
+    """importance.x_log_importance_weight_range__mutmut_27 (`same` as gap = 0 *or* equal means):
+    η = η′ with τ′ > τ still has inf w = 0 (log −inf); only ρ = ρ′ gives the range {1}."""
+    eta = torch.tensor([0.3, -1.0], dtype=D64)
+    tau, tau_p = torch.tensor([0.5, 1.0], dtype=D64), torch.tensor([0.8, 1.0], dtype=D64)
+    lo, hi = log_importance_weight_range(eta, tau, eta, tau_p)
+    assert lo.item() == -math.inf
+    assert hi.item() == pytest.approx(math.log(0.8 / 0.5), rel=1e-14)  # the second coordinate (ρ = ρ′) adds 0
+
+
+def test_symmetric_split_rejects_non_mirrored_samples_of_small_magnitude():
+    """pgpe.x_symmetric_split__mutmut_18 (scale − 1 instead of + 1: non-positive for small
+    values, so no error): samples near 0 that are not mirror images are rejected, and the message
+    names the layout and P."""
+    eta = torch.zeros(1, 2, dtype=D64)
+    theta = torch.tensor([[[0.01, 0.02], [0.03, -0.01], [0.01, 0.02], [0.03, -0.01]]], dtype=D64)  # θ⁻ = θ⁺
+    with pytest.raises(ValueError, match=r"laid out as \[θ⁺₁…θ⁺_P, θ⁻₁…θ⁻_P\].*\(P = 2\)"):
+        symmetric_pgpe_gradient(theta, torch.zeros(1, 4, dtype=D64), eta, torch.ones(1, 2, dtype=D64))
+
+
+def test_moving_average_rejects_an_empty_batch_naming_its_shape():
+    """baselines.x_moving_average_baseline__mutmut_7 (`and`: no error for N = 0), _14, _15 (the
+    message loses the shape)."""
+    with pytest.raises(ValueError, match=r"N ≥ 1; got \(3, 0\)"):
+        moving_average_baseline(torch.zeros(3, 0, dtype=D64), None, 0.1)
+
+
+def test_moving_average_keeps_a_python_float_initial_state_in_the_returns_dtype():
+    """baselines.x_moving_average_baseline__mutmut_30, _33 (the state built in the default dtype):
+    b(1) = 0.1 exactly in float64, not float32's 0.10000000149."""
+    b, _ = moving_average_baseline(torch.ones(2, 3, dtype=D64), 0.1, 0.5)
+    assert b.dtype == D64 and b[0, 0].item() == 0.1
+
+
+def _h2(gamma, t):
+    return ((1 - gamma**t) / (1 - gamma)) ** 2
+
+
+def test_every_bound_against_its_formula_at_generic_values():
+    """bounds.x_reinforce_variance_bounds__mutmut_13, _15, _18 and their kin: the hand-computed
+    test uses α = 1, β = 2, at which α² = α³ = 1/α² and β² = 2β; here every argument is generic,
+    and each theorem is written out from the thesis again."""
+    from pgpe_rl.estimators import (
+        iw_pgpe_ob_reduction_bounds,
+        iw_pgpe_ob_variance_upper_bounds,
+        iw_pgpe_variance_upper_bounds,
+        ob_variance_upper_bounds,
+        pgpe_ob_reduction_bounds,
+        pgpe_variance_upper_bounds,
+        reinforce_ob_reduction_bounds,
+        reinforce_variance_bounds,
+    )
+    from pgpe_rl.estimators.bounds import excess_variance, expected_sq_score_norm, inverse_variance_trace
+
+    a, b, g, t, n, s, c, d, w_lo, w_hi = 0.7, 1.9, 0.8, 7, 13, 0.45, 2.5, 6.5, 0.3, 2.2
+    tau = torch.tensor([0.6, 1.3], dtype=D64)
+    big_b = 0.6**-2 + 1.3**-2
+    h2 = _h2(g, t)
+    approx = lambda x: pytest.approx(x, rel=1e-12)  # noqa: E731
+    assert inverse_variance_trace(tau).item() == approx(big_b)
+    assert expected_sq_score_norm(tau).item() == approx(3 * big_b)
+    assert excess_variance(1.5, -0.5, 4.0, 8) == approx(2.0)
+    up = pgpe_variance_upper_bounds(b, g, t, tau, n)  # Thm 3.1
+    assert (up.eta.item(), up.tau.item()) == (approx(b**2 * h2 * big_b / n), approx(2 * b**2 * h2 * big_b / n))
+    rb = reinforce_variance_bounds(a, b, g, t, s, n, c, d)  # Thm 3.2
+    k = h2 / (n * s**2)
+    assert rb.mu_lower.item() == approx(k * (c * a**2 - d * b**2 / (2 * math.pi)))
+    assert rb.mu_upper.item() == approx(k * d * b**2) and rb.sigma_upper.item() == approx(k * 2 * t * b**2)
+    lo, hi = pgpe_ob_reduction_bounds(a, b, g, t, tau, n)  # Thm 3.5
+    assert (lo.item(), hi.item()) == (approx(a**2 * h2 * big_b / n), approx(b**2 * h2 * big_b / n))
+    lo, hi = reinforce_ob_reduction_bounds(a, b, g, t, s, n, c, d)  # Thm 3.6
+    assert (lo.item(), hi.item()) == (approx(k * c * a**2), approx(k * d * b**2))
+    ob = ob_variance_upper_bounds(a, b, g, t, tau, s, n, c, d)  # Thm 3.7
+    assert ob.pgpe.item() == approx(h2 * (b**2 - a**2) * big_b / n)
+    assert ob.reinforce.item() == approx(h2 * (b**2 * d - a**2 * c) / (n * s**2))
+    iw = iw_pgpe_variance_upper_bounds(b, g, t, tau, n, w_hi)  # Thm 4.1
+    assert (iw.eta.item(), iw.tau.item()) == (approx(b**2 * h2 * big_b * w_hi / n), approx(2 * b**2 * h2 * big_b * w_hi / n))
+    red = iw_pgpe_ob_reduction_bounds(a, b, g, t, tau, n, w_lo, w_hi)  # Thm 4.3
+    assert red.lower.eta.item() == approx(a**2 * h2 * big_b * w_lo / n) and red.lower.tau.item() == approx(2 * red.lower.eta.item())
+    assert red.upper.eta.item() == approx(b**2 * h2 * big_b * w_hi / n) and red.upper.tau.item() == approx(2 * red.upper.eta.item())
+    cor = iw_pgpe_ob_variance_upper_bounds(a, b, g, t, tau, n, w_lo, w_hi)  # Cor. 4.4
+    assert cor.eta.item() == approx(h2 * big_b * (b**2 * w_hi - a**2 * w_lo) / n) and cor.tau.item() == approx(2 * cor.eta.item())
+    assert pgpe_variance_upper_bounds(b, 1.0, t, tau, n).eta.item() == approx(b**2 * t**2 * big_b / n)  # γ = 1
