@@ -1,6 +1,7 @@
-# The training system's root config. Groups: algo/ (the method), env/ (the task), logger/,
+# The training system's root config. Groups: algo/ (the method: the estimator's options and its
+# sections algo.optim, algo.explore, algo.restart), env/ (the task), logger/,
 # collector/ (where episodes are collected: local processes or Ray; docs/scaling_out.md),
-# experiment/ (overrides for one thesis experiment). The schema (types, key names) is
+# experiment/ (overrides for one thesis experiment). The schema (types, key names, choices) is
 # pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate, for every job of a
 # run or sweep, before Hydra makes a directory (the callback below).
 defaults:
@@ -19,6 +20,10 @@ trials: 10            # independent runs, batched as tensors
 eval_episodes: 100    # fresh test episodes per trial and evaluation (thesis: 100)
 eval_every: 1
 checkpoint_every: 1
+
+store:                    # the replay store of the records (pgpe_rl.data.EpisodeStore)
+  keep_trajectories: true # false: PGPE records without their trajectory (no loss reads it; 4x less memory at d=162, T=100)
+  memmap_dir: null        # a directory: the records in memory-mapped files there (stores larger than memory)
 
 hydra:
   run:

@@ -1,16 +1,23 @@
 """Structured-config schemas of the training system and their validation.
 
-OmegaConf checks key names and types against these dataclasses (an unknown or misspelt key, or
-a wrong type, fails with the full key, e.g. ``algo.lrr``); :func:`validate` checks ranges and
-combinations (every float of the schema finite, τ₀ not below its floor, the optional packages a
-choice needs) and raises :class:`ConfigError` naming the full key and the value. Both happen
-before any env, logger or file is created: ``pgpe-train`` runs :func:`validate` on every job's
-config before Hydra makes a run directory (``pgpe_rl.train.ValidateFirst``).
+Layout: ``algo`` holds the estimator's options and three sections by concern, ``algo.optim``
+(:class:`OptimConfig`: the step), ``algo.explore`` (:class:`ExploreConfig`: τ's start, floor and
+growth) and ``algo.restart`` (:class:`RestartConfig`); then ``env``, ``policy``, ``logger``,
+``collector``, ``store`` and the run's counts.
+
+OmegaConf checks key names, types and choices against these dataclasses (an unknown or misspelt
+key, a wrong type or a choice a StrEnum does not list fails with the full key, e.g. ``algo.lrr``,
+``algo.baseline``) while Hydra composes; :func:`validate` checks ranges and combinations (every
+float of the schema finite, τ₀ not below its floor, the optional packages a choice needs) and
+raises :class:`ConfigError` naming the full key and the value. Both happen before any env,
+logger or file is created: ``pgpe-train`` runs :func:`validate` on every job's config before
+Hydra makes a run directory (``pgpe_rl.train.ValidateFirst``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import importlib.util
 import math
 import typing
@@ -21,45 +28,180 @@ from omegaconf import DictConfig, OmegaConf
 
 __all__ = [
     "AlgoConfig",
+    "OptimConfig",
+    "ExploreConfig",
+    "RestartConfig",
     "EnvConfig",
     "PolicyConfig",
     "LoggerConfig",
     "CollectorConfig",
+    "StoreConfig",
     "TrainConfig",
+    "Family",
+    "Baseline",
+    "Weighting",
+    "OptimizerKind",
+    "Shaping",
+    "UpdateRule",
+    "RewardTransform",
+    "EnvName",
+    "Features",
+    "DType",
+    "PolicyKind",
+    "Backend",
     "ConfigError",
     "register_configs",
     "validate",
     "to_yaml",
     "from_yaml",
+    "migrate_layout",
 ]
 
-FAMILIES = ("pgpe", "reinforce")
-BASELINES = ("none", "moving", "optimal", "optimal_per_coordinate")
-WEIGHTINGS = ("none", "naive", "importance")
-OPTIMIZERS = ("normalized", "sgd", "adam", "clipup", "trust_region")
-SHAPINGS = ("none", "centered_rank")
-UPDATES = ("gradient", "natural", "em")
-REWARD_TRANSFORMS = ("shift", "exp", "none")
-ENVS = ("toy", "cartpole", "mountain_car", "reach_2dof", "reach_4dof", "reach_9dof", "gym")
-FEATURES = ("auto", "identity", "cartpole_kernels", "mountain_car_kernels")
-POLICIES = ("linear", "mlp")
-DTYPES = ("float32", "float64")
-COLLECTOR_BACKENDS = ("local", "ray")
+
+# ---------------------------------------------------------------------------- choices
+# Every string choice of the schema is a StrEnum whose member names are its values: OmegaConf
+# converts a string to a member by name, so ``algo.baseline=mean`` fails while Hydra composes,
+# naming ``algo.baseline`` and the allowed values. A member is a ``str`` equal to its value
+# (``Baseline.optimal == "optimal"``, ``str(...)``, ``f"{...}"`` and hashing as the plain string),
+# so library code receiving one treats it as that string.
+class Family(enum.StrEnum):
+    pgpe = "pgpe"
+    reinforce = "reinforce"
+
+
+class Baseline(enum.StrEnum):
+    none = "none"
+    moving = "moving"
+    optimal = "optimal"
+    optimal_per_coordinate = "optimal_per_coordinate"
+
+
+class Weighting(enum.StrEnum):
+    none = "none"
+    naive = "naive"
+    importance = "importance"
+
+
+class OptimizerKind(enum.StrEnum):
+    normalized = "normalized"
+    sgd = "sgd"
+    adam = "adam"
+    clipup = "clipup"
+    trust_region = "trust_region"
+
+
+class Shaping(enum.StrEnum):
+    none = "none"
+    centered_rank = "centered_rank"
+
+
+class UpdateRule(enum.StrEnum):
+    gradient = "gradient"
+    natural = "natural"
+    em = "em"
+
+
+class RewardTransform(enum.StrEnum):
+    shift = "shift"
+    exp = "exp"
+    none = "none"
+
+
+class EnvName(enum.StrEnum):
+    toy = "toy"
+    cartpole = "cartpole"
+    mountain_car = "mountain_car"
+    reach_2dof = "reach_2dof"
+    reach_4dof = "reach_4dof"
+    reach_9dof = "reach_9dof"
+    gym = "gym"
+
+
+class Features(enum.StrEnum):
+    auto = "auto"
+    identity = "identity"
+    cartpole_kernels = "cartpole_kernels"
+    mountain_car_kernels = "mountain_car_kernels"
+
+
+class DType(enum.StrEnum):
+    float32 = "float32"
+    float64 = "float64"
+
+
+class PolicyKind(enum.StrEnum):
+    linear = "linear"
+    mlp = "mlp"
+
+
+class Backend(enum.StrEnum):
+    local = "local"
+    ray = "ray"
 
 
 class ConfigError(ValueError):
     """A configuration value out of range, naming the full key and the value."""
 
 
+# ---------------------------------------------------------------------------- schema
+@dataclass
+class OptimConfig:
+    """``algo.optim``: how ρ is stepped from the estimate (the REINFORCE family: (M, σ))."""
+
+    # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam | clipup | trust_region (the same step,
+    # measured in the Fisher metric of p(θ|ρ): KL ≈ lr²/2 per step; PGPE only, natural=false)
+    kind: OptimizerKind = OptimizerKind.normalized
+    lr: Optional[float] = None  # None: the task's env.default_lr (the thesis' c per task)
+    # Beyond the thesis (off by default), from modern ES practice:
+    momentum: float = 0.9  # ClipUp's momentum
+    max_speed: Optional[float] = None  # ClipUp's speed cap; None: 2·lr (evotorch's default)
+    tau_lr: Optional[float] = None  # τ stepped on its own: τ ← τ + tau_lr·ĝ_τ; None: with η
+    tau_max_change: Optional[float] = None  # bound on |Δτ/τ| per iteration (evotorch: 0.2)
+    lr_decay: float = 1.0  # step size × lr_decay after every iteration
+    # Beyond the thesis, what importance weighting allows (off by default): K steps per iteration
+    # on the same window, each re-weighted at the current ρ; a trial stops when its ESS < min_ess·n.
+    updates_per_iteration: int = 1
+    min_ess: Optional[float] = None
+
+
+@dataclass
+class ExploreConfig:
+    """``algo.explore``: the search distribution's start and its bounds."""
+
+    tau0: float = 1.0  # initial τ (or σ for REINFORCE)
+    tau_floor: float = 0.05
+    eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
+    # Beyond the thesis (off by default): where every return used is equal (a plateau, zero
+    # gradient), τ ← min(growth·τ, tau_max) after the update.
+    growth: Optional[float] = None
+    tau_max: float = 8.0
+
+
+@dataclass
+class RestartConfig:
+    """``algo.restart``, beyond the thesis (off by default): a trial whose best sampled return has
+    not risen for ``patience`` iterations gets τ ← max(τ, algo.explore.tau0) again (a restart
+    around its η)."""
+
+    patience: Optional[int] = None
+    # a restart also re-draws η ~ N(0, eta0_std²): a fresh search, whose stagnation is measured
+    # against its own best return, not the run's (the optimizer's state is kept)
+    fresh_eta: bool = False
+    # keep the best ended search (η, τ and the mean return of the iteration it ended at) and end
+    # the run on it where the last search has not done better (IPOP-CMA-ES returns its best too)
+    keep_best: bool = False
+
+
 @dataclass
 class AlgoConfig:
-    """The method: a row of EXPERIMENTS.md, as options of the loss modules and the update."""
+    """The method: a row of EXPERIMENTS.md. The estimator's options are here, the update's in
+    ``optim``, the search distribution's in ``explore``, the restarts in ``restart``."""
 
     name: str = "iw_pgpe_ob"  # a label for logs and plots
-    family: str = "pgpe"  # pgpe | reinforce
-    baseline: str = "optimal"  # none | moving | optimal | optimal_per_coordinate
+    family: Family = Family.pgpe
+    baseline: Baseline = Baseline.optimal
     symmetric: bool = False  # symmetric sampling (§3.4.1), PGPE only
-    weighting: str = "importance"  # none | naive | importance
+    weighting: Weighting = Weighting.importance
     truncation: Optional[float] = None  # w ← min{w, c}
     self_normalize: bool = False
     leave_one_out: bool = False
@@ -67,50 +209,20 @@ class AlgoConfig:
     # Sehnke et al.'s PGPE implementation.
     xi: float = 0.1
     window: Optional[int] = None  # iterations of records reused (K); None keeps all
-    # normalized (ε = lr/‖∇ρĴ‖, the thesis) | sgd | adam | clipup | trust_region (the same step,
-    # measured in the Fisher metric of p(θ|ρ): KL ≈ lr²/2 per step; PGPE only, natural=false)
-    optimizer: str = "normalized"
-    lr: Optional[float] = None  # None: the task's env.default_lr (the thesis' c per task)
-    # Beyond the thesis (off by default), from modern ES practice:
-    momentum: float = 0.9  # ClipUp's momentum
-    max_speed: Optional[float] = None  # ClipUp's speed cap; None: 2·lr (evotorch's default)
-    tau_lr: Optional[float] = None  # τ stepped on its own: τ ← τ + tau_lr·ĝ_τ; None: with η
-    tau_max_change: Optional[float] = None  # bound on |Δτ/τ| per update (evotorch: 0.2)
-    lr_decay: float = 1.0  # step size × lr_decay after every iteration
-    shaping: str = "none"  # none | centered_rank (fitness shaping of the returns)
+    shaping: Shaping = Shaping.none  # fitness shaping of the returns (beyond the thesis)
     natural: bool = False  # natural gradient of p(θ|ρ): (τ², τ²/2) per coordinate
-    # Beyond the thesis, what importance weighting allows (off by default): K steps per iteration
-    # on the same window, each re-weighted at the current ρ; a trial stops when its ESS < min_ess·n.
-    updates_per_iteration: int = 1
-    min_ess: Optional[float] = None
-    # Beyond the thesis (off by default): where every return used is equal (a plateau, zero
-    # gradient), τ ← min(explore_growth·τ, explore_tau_max) after the update.
-    explore_growth: Optional[float] = None
-    explore_tau_max: float = 8.0
-    # Beyond the thesis (off by default): a trial whose best sampled return has not risen for
-    # restart_patience iterations gets τ ← max(τ, algo.tau0) again (a restart around its η).
-    restart_patience: Optional[int] = None
-    # a restart also re-draws η ~ N(0, eta0_std²): a fresh search, whose stagnation is measured
-    # against its own best return, not the run's (the optimizer's state is kept)
-    restart_eta: bool = False
-    # keep the best ended search (η, τ and the mean return of the iteration it ended at) and end
-    # the run on it where the last search has not done better (IPOP-CMA-ES returns its best too)
-    restart_keep_best: bool = False
-    tau0: float = 1.0  # initial τ (or σ for REINFORCE)
-    tau_floor: float = 0.05
-    eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
     # How the REINFORCE family updates (M, σ): gradient (the loss module + optimizer: REINFORCE,
     # -OB, IW-REINFORCE-OB) | natural (eNAC / TIW-eNAC, §2.3.2: the loss's gradient is the
     # natural gradient, stepped by the optimizer) | em (RWR / R³, §2.3.4: a closed-form EM
-    # replacement of (M, σ); optimizer and lr are not used).
-    update_rule: str = "gradient"
+    # replacement of (M, σ); algo.optim is not used).
+    update_rule: UpdateRule = UpdateRule.gradient
     # λ of the relative ridge λ·tr(A)/dim·I on the eNAC and RWR regressions (the thesis has none;
     # it only guards singular systems, e.g. N = 10 < 14 unknowns in eNAC's first iteration).
     ridge: float = 1e-6
     # RWR / R³ only. The EM bound needs weights ≥ 0 and mountain car's returns are < 0 (§2.3.4
     # weights by R): shift (R − min R, the default) | exp (exp(β(R − max R)/(max R − min R))) |
     # none (R itself, refused if negative); reward_beta is that β.
-    reward_transform: str = "shift"
+    reward_transform: RewardTransform = RewardTransform.shift
     reward_beta: float = 10.0
     # R³: ν of the flattened importance weights wᵛ (Hachiya et al. 2011 choose ν by
     # importance-weighted cross-validation; fixed here, 1 = plain weights).
@@ -118,17 +230,20 @@ class AlgoConfig:
     # RWR / R³: σ² = Σ u Σₜ resid² / (T Σ u), the EM maximiser; false: the printed formula of
     # §2.3.4, which lacks the 1/T (an erratum).
     sigma_per_step: bool = True
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    explore: ExploreConfig = field(default_factory=ExploreConfig)
+    restart: RestartConfig = field(default_factory=RestartConfig)
 
 
 @dataclass
 class EnvConfig:
     """The task."""
 
-    name: str = "mountain_car"  # toy | cartpole | mountain_car | reach_2dof | reach_4dof | reach_9dof | gym
+    name: EnvName = EnvName.mountain_car
     horizon: int = 40  # T
     gamma: float = 0.95
-    features: str = "auto"  # auto (the thesis' features for the task) | identity | ...
-    dtype: str = "float32"
+    features: Features = Features.auto  # auto: the thesis' features for the task
+    dtype: DType = DType.float32
     # The thesis' step constant c of ε = c/‖∇ρĴ‖ for this task: 1 for mountain car, 0.1 for the
     # toy and the humanoid (§4.3). It states none for cart-pole (§3.4.2); 0.1 is our choice.
     default_lr: float = 1.0
@@ -140,7 +255,7 @@ class EnvConfig:
 class PolicyConfig:
     """The deterministic policy whose parameters θ PGPE searches."""
 
-    kind: str = "linear"  # linear a = Θᵀφ(s) | mlp (PGPE over its flattened weights)
+    kind: PolicyKind = PolicyKind.linear  # linear a = Θᵀφ(s) | mlp (PGPE over its flattened weights)
     hidden: list[int] = field(default_factory=lambda: [16])
     action_scale: float = 1.0  # MLP output tanh(·) × action_scale
 
@@ -163,7 +278,7 @@ class CollectorConfig:
     """
 
     workers: int = 1  # K: worker processes (backend=local) or Ray actors (backend=ray); 1 = here
-    backend: str = "local"  # local (TorchRL ParallelEnv on this machine) | ray (pgpe_rl[ray])
+    backend: Backend = Backend.local  # local (TorchRL ParallelEnv on this machine) | ray (pgpe_rl[ray])
     # S: each iteration's episodes in S contiguous shards, each with its own env/action seeds;
     # null = workers. Fix it to compare runs with different numbers of workers on a task whose
     # rollouts draw random numbers (toy, cart-pole, the REINFORCE family).
@@ -171,6 +286,17 @@ class CollectorConfig:
     retries: int = 1  # a collection whose worker died is rerun this often, then the run fails
     ray_address: Optional[str] = None  # backend=ray: null = a local instance; "auto" = the cluster
     ray_cpus_per_worker: float = 1.0
+
+
+@dataclass
+class StoreConfig:
+    """The replay store of the records (``pgpe_rl.data.EpisodeStore``)."""
+
+    # false: PGPE records without their trajectory (no loss reads it; 10⁵ records at d = 162,
+    # T = 100 take 0.39 GB instead of 1.51 GB, benchmarks/store_memory.py)
+    keep_trajectories: bool = True
+    # a directory: the records in memory-mapped files there (stores larger than memory)
+    memmap_dir: Optional[str] = None
 
 
 @dataclass
@@ -182,6 +308,7 @@ class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
+    store: StoreConfig = field(default_factory=StoreConfig)
     seed: int = 0
     iterations: int = 100
     episodes: int = 10  # N per iteration and trial
@@ -202,12 +329,15 @@ def register_configs() -> None:
 
 
 def _fail(key: str, value: Any, why: str) -> None:
+    if isinstance(value, enum.Enum):  # a choice reads as the string it was given as
+        value = value.value
     raise ConfigError(f"{key}={value!r}: {why}")
 
 
 def _check_schema(c: DictConfig) -> None:
     """Hydra's ``+key=value`` adds keys even to a structured config; re-merging the plain values
-    into a fresh schema refuses anything the schema does not have, naming the full key."""
+    into a fresh schema refuses anything the schema does not have (or a choice it does not list),
+    naming the full key."""
     from omegaconf.errors import OmegaConfBaseException
 
     plain = OmegaConf.to_container(c, resolve=True)
@@ -249,66 +379,66 @@ def _need_package(key: str, value: Any, module: str, what: str, extra: str) -> N
 
 
 def validate(cfg: DictConfig | TrainConfig) -> None:
-    """Range and combination checks; raises :class:`ConfigError` naming the full key."""
+    """Range and combination checks; raises :class:`ConfigError` naming the full key.
+
+    Key names, types and the string choices (the StrEnums above) are the schema's: OmegaConf
+    refuses a wrong one while Hydra composes, and :func:`_check_schema` here for a config built
+    another way."""
     c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
     _check_schema(c)
     _check_finite(c)
-    a, e, p = c.algo, c.env, c.policy
+    _validate_algo(c)
+    _validate_run(c)
+    _validate_collector(c)
 
-    def choice(key, value, options):
-        if value not in options:
-            _fail(key, value, f"must be one of {', '.join(options)}")
 
-    choice("algo.family", a.family, FAMILIES)
-    choice("algo.baseline", a.baseline, BASELINES)
-    choice("algo.weighting", a.weighting, WEIGHTINGS)
-    choice("algo.optimizer", a.optimizer, OPTIMIZERS)
-    choice("algo.update_rule", a.update_rule, UPDATES)
-    choice("algo.reward_transform", a.reward_transform, REWARD_TRANSFORMS)
-    choice("env.name", e.name, ENVS)
-    choice("env.features", e.features, FEATURES)
-    choice("env.dtype", e.dtype, DTYPES)
-    choice("policy.kind", p.kind, POLICIES)
-    if a.lr is not None and not (a.lr > 0 and math.isfinite(a.lr)):
-        _fail("algo.lr", a.lr, "must be > 0 (or null for env.default_lr)")
-    if not (e.default_lr > 0 and math.isfinite(e.default_lr)):
-        _fail("env.default_lr", e.default_lr, "must be > 0")
-    if not a.tau0 > 0:
-        _fail("algo.tau0", a.tau0, "must be > 0 (a standard deviation)")
-    if not a.tau_floor > 0:
-        _fail("algo.tau_floor", a.tau_floor, "must be > 0")
-    if a.tau0 < a.tau_floor:
+def _validate_algo(c: DictConfig) -> None:
+    a, p = c.algo, c.policy
+    o, x, r = a.optim, a.explore, a.restart
+    # -- algo.optim
+    if o.lr is not None and not o.lr > 0:
+        _fail("algo.optim.lr", o.lr, "must be > 0 (or null for env.default_lr)")
+    if not 0 <= o.momentum < 1:
+        _fail("algo.optim.momentum", o.momentum, "must be in [0, 1)")
+    for key in ("max_speed", "tau_lr", "tau_max_change"):
+        if o[key] is not None and not o[key] > 0:
+            _fail(f"algo.optim.{key}", o[key], "must be > 0 or null")
+    if not 0 < o.lr_decay <= 1:
+        _fail("algo.optim.lr_decay", o.lr_decay, "must be in (0, 1]")
+    if o.updates_per_iteration < 1:
+        _fail("algo.optim.updates_per_iteration", o.updates_per_iteration, "must be ≥ 1")
+    if o.updates_per_iteration > 1 and a.weighting != "importance":
+        _fail("algo.optim.updates_per_iteration", o.updates_per_iteration,
+              f"steps beyond the first reuse the records at a new ρ: they need algo.weighting=importance, not {a.weighting}")
+    if o.min_ess is not None and not 0 < o.min_ess <= 1:
+        _fail("algo.optim.min_ess", o.min_ess, "must be in (0, 1] (a fraction of the records) or null")
+    if o.kind == "trust_region" and a.natural:
+        _fail("algo.natural", a.natural, "algo.optim.kind=trust_region applies the inverse Fisher itself; set algo.natural=false")
+    # -- algo.explore
+    if not x.tau0 > 0:
+        _fail("algo.explore.tau0", x.tau0, "must be > 0 (a standard deviation)")
+    if not x.tau_floor > 0:
+        _fail("algo.explore.tau_floor", x.tau_floor, "must be > 0")
+    if x.tau0 < x.tau_floor:
         # training clamps τ (σ) to the floor after every update, so a τ₀ below it is a start the
         # run never returns to: the first iteration would sample below the floor
-        _fail("algo.tau0", a.tau0, f"below the floor algo.tau_floor={a.tau_floor}: set algo.tau0 ≥ algo.tau_floor")
-    if not a.eta0_std >= 0:
-        _fail("algo.eta0_std", a.eta0_std, "must be ≥ 0")
-    choice("algo.shaping", a.shaping, SHAPINGS)
-    if not 0 <= a.momentum < 1:
-        _fail("algo.momentum", a.momentum, "must be in [0, 1)")
-    for key in ("max_speed", "tau_lr", "tau_max_change"):
-        if a[key] is not None and not a[key] > 0:
-            _fail(f"algo.{key}", a[key], "must be > 0 or null")
-    if not 0 < a.lr_decay <= 1:
-        _fail("algo.lr_decay", a.lr_decay, "must be in (0, 1]")
-    if a.updates_per_iteration < 1:
-        _fail("algo.updates_per_iteration", a.updates_per_iteration, "must be ≥ 1")
-    if a.updates_per_iteration > 1 and a.weighting != "importance":
-        _fail("algo.updates_per_iteration", a.updates_per_iteration,
-              f"steps beyond the first reuse the records at a new ρ: they need algo.weighting=importance, not {a.weighting}")
-    if a.explore_growth is not None and not a.explore_growth > 1:
-        _fail("algo.explore_growth", a.explore_growth, "must be > 1 or null")
-    if a.restart_patience is not None and a.restart_patience < 1:
-        _fail("algo.restart_patience", a.restart_patience, "must be ≥ 1 or null")
-    if a.restart_patience is None and (a.restart_eta or a.restart_keep_best):
-        key = "algo.restart_eta" if a.restart_eta else "algo.restart_keep_best"
-        _fail(key, True, "applies to restarts: set algo.restart_patience too")
-    if not a.explore_tau_max > 0:
-        _fail("algo.explore_tau_max", a.explore_tau_max, "must be > 0")
-    if a.explore_growth is not None and a.explore_tau_max < a.tau_floor:
-        _fail("algo.explore_tau_max", a.explore_tau_max, f"the cap of τ's growth is below the floor algo.tau_floor={a.tau_floor}")
-    if a.min_ess is not None and not 0 < a.min_ess <= 1:
-        _fail("algo.min_ess", a.min_ess, "must be in (0, 1] (a fraction of the records) or null")
+        _fail("algo.explore.tau0", x.tau0,
+              f"below the floor algo.explore.tau_floor={x.tau_floor}: set algo.explore.tau0 ≥ algo.explore.tau_floor")
+    if not x.eta0_std >= 0:
+        _fail("algo.explore.eta0_std", x.eta0_std, "must be ≥ 0")
+    if x.growth is not None and not x.growth > 1:
+        _fail("algo.explore.growth", x.growth, "must be > 1 or null")
+    if not x.tau_max > 0:
+        _fail("algo.explore.tau_max", x.tau_max, "must be > 0")
+    if x.growth is not None and x.tau_max < x.tau_floor:
+        _fail("algo.explore.tau_max", x.tau_max, f"the cap of τ's growth is below the floor algo.explore.tau_floor={x.tau_floor}")
+    # -- algo.restart
+    if r.patience is not None and r.patience < 1:
+        _fail("algo.restart.patience", r.patience, "must be ≥ 1 or null")
+    if r.patience is None and (r.fresh_eta or r.keep_best):
+        key = "algo.restart.fresh_eta" if r.fresh_eta else "algo.restart.keep_best"
+        _fail(key, True, "applies to restarts: set algo.restart.patience too")
+    # -- the estimator
     if not 0 < a.xi <= 1:
         _fail("algo.xi", a.xi, "must be in (0, 1]")
     if a.truncation is not None and not a.truncation > 0:
@@ -335,8 +465,8 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail("algo.baseline", a.baseline, f"{method} takes no baseline (eNAC fits its own constant); set algo.baseline=none")
         if a.self_normalize:
             _fail("algo.self_normalize", a.self_normalize, f"{method} is invariant to the scale of the weights; self-normalising does nothing")
-        if a.update_rule == "em" and a.updates_per_iteration > 1:
-            _fail("algo.updates_per_iteration", a.updates_per_iteration, f"{method} replaces (M, σ) in closed form: one update per iteration")
+        if a.update_rule == "em" and o.updates_per_iteration > 1:
+            _fail("algo.optim.updates_per_iteration", o.updates_per_iteration, f"{method} replaces (M, σ) in closed form: one update per iteration")
     if a.family == "reinforce":
         if a.symmetric:
             _fail("algo.symmetric", a.symmetric, "symmetric sampling is a PGPE method (algo.family=pgpe)")
@@ -344,17 +474,23 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
             _fail("algo.baseline", a.baseline, "REINFORCE supports none | moving | optimal")
         if p.kind != "linear":
             _fail("policy.kind", p.kind, "REINFORCE uses the linear Gaussian policy")
-        if a.optimizer == "trust_region":
-            _fail("algo.optimizer", a.optimizer, "the Fisher metric is that of p(θ|ρ): a PGPE option (algo.family=pgpe)")
-        if a.explore_growth is not None:
-            _fail("algo.explore_growth", a.explore_growth, "τ growth on a plateau is an option of the PGPE family")
-        if a.restart_patience is not None:
-            _fail("algo.restart_patience", a.restart_patience, "restarts of τ are an option of the PGPE family")
+        if o.kind == "trust_region":
+            _fail("algo.optim.kind", o.kind, "the Fisher metric is that of p(θ|ρ): a PGPE option (algo.family=pgpe)")
+        if o.tau_max_change is not None:
+            _fail("algo.optim.tau_max_change", o.tau_max_change, "bounds τ of p(θ|ρ): a PGPE option (σ has its floor only)")
+        if x.growth is not None:
+            _fail("algo.explore.growth", x.growth, "τ growth on a plateau is an option of the PGPE family")
+        if r.patience is not None:
+            _fail("algo.restart.patience", r.patience, "restarts of τ are an option of the PGPE family")
         if a.shaping != "none" or a.natural:
             _fail("algo.shaping" if a.shaping != "none" else "algo.natural", a.shaping if a.shaping != "none" else a.natural,
                   "fitness shaping and the natural gradient are options of the PGPE family")
-    if a.optimizer == "trust_region" and a.natural:
-        _fail("algo.natural", a.natural, "optimizer=trust_region applies the inverse Fisher itself; set algo.natural=false")
+
+
+def _validate_run(c: DictConfig) -> None:
+    a, e, p = c.algo, c.env, c.policy
+    if not e.default_lr > 0:
+        _fail("env.default_lr", e.default_lr, "must be > 0")
     if c.episodes < 1:
         _fail("episodes", c.episodes, "must be ≥ 1")
     if a.symmetric and c.episodes % 2:
@@ -382,13 +518,10 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:
         _fail("policy.action_scale", p.action_scale, "must be > 0")
-    _validate_collector(c)
 
 
 def _validate_collector(c: DictConfig) -> None:
     col = c.collector
-    if col.backend not in COLLECTOR_BACKENDS:
-        _fail("collector.backend", col.backend, f"must be one of {', '.join(COLLECTOR_BACKENDS)}")
     if col.workers < 1:
         _fail("collector.workers", col.workers, "must be ≥ 1")
     if col.shards is not None and col.shards < col.workers:
@@ -413,6 +546,44 @@ def to_yaml(cfg: DictConfig | TrainConfig) -> str:
     return OmegaConf.to_yaml(c, resolve=True)
 
 
+# The keys of ``algo`` before it was split by concern, and where each went: the config of a
+# checkpoint or a run's config.yaml written before then is moved on reading (:func:`from_yaml`).
+_MOVED = {
+    "optimizer": ("optim", "kind"),
+    "lr": ("optim", "lr"),
+    "momentum": ("optim", "momentum"),
+    "max_speed": ("optim", "max_speed"),
+    "tau_lr": ("optim", "tau_lr"),
+    "tau_max_change": ("optim", "tau_max_change"),
+    "lr_decay": ("optim", "lr_decay"),
+    "updates_per_iteration": ("optim", "updates_per_iteration"),
+    "min_ess": ("optim", "min_ess"),
+    "tau0": ("explore", "tau0"),
+    "tau_floor": ("explore", "tau_floor"),
+    "eta0_std": ("explore", "eta0_std"),
+    "explore_growth": ("explore", "growth"),
+    "explore_tau_max": ("explore", "tau_max"),
+    "restart_patience": ("restart", "patience"),
+    "restart_eta": ("restart", "fresh_eta"),
+    "restart_keep_best": ("restart", "keep_best"),
+}
+
+
+def migrate_layout(plain: dict) -> dict:
+    """A config as plain containers with the keys of the earlier flat ``algo`` layout moved to
+    their sections (``algo.restart_patience`` → ``algo.restart.patience``, see ``_MOVED``); a
+    config of the current layout is returned as it is. Sections added since (``store``) take
+    their defaults when merged into the schema."""
+    algo = plain.get("algo")
+    if isinstance(algo, dict):
+        for old, (section, new) in _MOVED.items():
+            if old in algo:
+                algo.setdefault(section, {})[new] = algo.pop(old)
+    return plain
+
+
 def from_yaml(text: str) -> DictConfig:
-    """Parse YAML text into a config typed by :class:`TrainConfig` (unknown keys fail)."""
-    return OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.create(text))
+    """Parse YAML text into a config typed by :class:`TrainConfig` (unknown keys and choices fail);
+    a config of the earlier flat ``algo`` layout is migrated (:func:`migrate_layout`)."""
+    plain = migrate_layout(OmegaConf.to_container(OmegaConf.create(text)))
+    return OmegaConf.merge(OmegaConf.structured(TrainConfig), plain)

@@ -1,4 +1,4 @@
-"""The training loop: sample θ → collect → store → loss → update ρ → evaluate → log → checkpoint.
+"""The training loop: sample θ → collect → store → loss → step ρ → evaluate → log → checkpoint.
 
 Every method row of ``EXPERIMENTS.md`` is a config (``configs/algo/``); M independent trials run
 as one batched computation (ρ of shape ``[M, d]``, M·N episodes per rollout).
@@ -161,16 +161,18 @@ def build_sharded_collector(cfg: DictConfig, family: str):
 
 # ---------------------------------------------------------------------------- the run
 class _Run:
-    """Everything built from one config; the loop lives in :meth:`iterate`."""
+    """Everything built from one config: envs, features, ρ, the loss, the optimizers, the store,
+    the options; one iteration is :meth:`iterate`, the loop around it :func:`train`."""
 
     def __init__(self, cfg: DictConfig, run_dir: str):
         from pgpe_rl.data import EpisodeStore
         from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
         from pgpe_rl.objectives import PGPELoss
         from pgpe_rl.policies import LinearPolicy, MLPPolicy
+        from pgpe_rl.trainers import TauBounds, iteration_options
 
         self.cfg, self.run_dir = cfg, run_dir
-        a, e = cfg.algo, cfg.env
+        a, e, x = cfg.algo, cfg.env, cfg.algo.explore
         self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
         self.family = a.family
         self.train_env = build_env(e, self.m * self.n)
@@ -179,50 +181,50 @@ class _Run:
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)
         self.ell = int(self.features.out_features)
-        lr = a.lr if a.lr is not None else e.default_lr
+        lr = a.optim.lr if a.optim.lr is not None else e.default_lr
         init = _gen(cfg.seed, "init", 0)
+        store = {"keep_trajectories": cfg.store.keep_trajectories, "memmap_dir": cfg.store.memmap_dir}
         if self.family == "pgpe":
             if cfg.policy.kind == "mlp":
                 self.policy = MLPPolicy(self.features, list(cfg.policy.hidden), action_dim=self.k, action_scale=cfg.policy.action_scale)
             else:
                 self.policy = LinearPolicy(self.features, action_dim=self.k)
             d = self.policy.param_dim
-            eta0 = a.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
-            self.params = GaussianHyperPolicy(eta0, a.tau0, tau_floor=a.tau_floor)
+            eta0 = x.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
+            self.params = GaussianHyperPolicy(eta0, x.tau0, tau_floor=x.tau_floor)
             self.loss = PGPELoss(
                 self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
                 self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out, shaping=a.shaping, natural=a.natural,
             )
             tensors = [self.params.eta, self.params.tau]
-            self.store = EpisodeStore(a.window, theta_dim=d)
+            self.store = EpisodeStore(a.window, theta_dim=d, **store)
         else:
-            mu0 = a.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
-            self.params = LinearGaussianPolicyParams(mu0, a.tau0, sigma_floor=a.tau_floor)
+            mu0 = x.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
+            self.params = LinearGaussianPolicyParams(mu0, x.tau0, sigma_floor=x.tau_floor)
             self.loss = _reinforce_update(a, self.params)
             tensors = [self.params.mu, self.params.sigma]
-            self.store = EpisodeStore(a.window)
-        # One optimizer over (location, scale), as the thesis steps ρ jointly; with algo.tau_lr the
-        # scale gets its own plain ascent step (as evotorch's PGPE does for its stdev). RWR and R³
-        # have none: their updater replaces (M, σ) in closed form.
+            self.store = EpisodeStore(a.window, **store)
+        # One optimizer over (location, scale), as the thesis steps ρ jointly; with
+        # algo.optim.tau_lr the scale gets its own plain ascent step (as evotorch's PGPE does for
+        # its stdev). RWR and R³ have none: their updater replaces (M, σ) in closed form.
+        o = a.optim
         self.em = a.update_rule == "em"
-        main, scale = (tensors, None) if a.tau_lr is None else (tensors[:1], tensors[1:])
-        self.opts = [] if self.em else [self._optimizer(a, main, lr, tensors)]
+        main, scale = (tensors, None) if o.tau_lr is None else (tensors[:1], tensors[1:])
+        self.opts = [] if self.em else [self._optimizer(o, main, lr, tensors)]
         if scale is not None and not self.em:
-            self.opts.append(torch.optim.SGD(scale, lr=a.tau_lr))
-        self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(o, gamma=a.lr_decay) for o in self.opts] if a.lr_decay < 1 else []
+            self.opts.append(torch.optim.SGD(scale, lr=o.tau_lr))
+        self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(opt, gamma=o.lr_decay) for opt in self.opts] if o.lr_decay < 1 else []
+        self.bounds = TauBounds(o.tau_max_change)  # τ's floor (and its bound per iteration) after every step
+        self.options = [] if self.em else iteration_options(cfg, self.params)  # beyond the thesis, off by default
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []
-        # algo.restart_patience: per trial, the best sampled return and the iterations since it rose
-        self.best_return = torch.full((self.m,), -math.inf, dtype=DTYPE)
-        self.stale = torch.zeros(self.m, dtype=torch.int64)
-        # algo.restart_keep_best: the best ended search per trial (score, η, τ); score −∞: none yet
-        self.incumbent: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-        if self.family == "pgpe":
-            self.incumbent = (torch.full((self.m,), -math.inf, dtype=DTYPE), self.params.eta.detach().clone(),
-                              self.params.tau.detach().clone())
         # collector.workers > 1 (or shards > 1): the collections go through it, else the envs above
         self.sharded = build_sharded_collector(cfg, self.family)
+
+    def option(self, name: str):
+        """The option of that :attr:`~pgpe_rl.trainers.IterationOption.name`, or None if off."""
+        return next((o for o in self.options if o.name == name), None)
 
     def shard_seeds(self, stream: str, it: int) -> list[int]:
         """One seed per shard of the collections. One shard: the stream's own seed (the envs above
@@ -243,16 +245,17 @@ class _Run:
                 env.close()
 
     @staticmethod
-    def _optimizer(a: DictConfig, tensors: list, lr: float, both: list) -> torch.optim.Optimizer:
+    def _optimizer(o: DictConfig, tensors: list, lr: float, both: list) -> torch.optim.Optimizer:
+        """The optimizer ``algo.optim.kind`` over ``tensors`` (``both``: the location and scale)."""
         from pgpe_rl.optim import ClipUp, FisherNormalizedAscent, NormalizedGradientAscent
 
-        if a.optimizer == "trust_region":  # PGPE only (validate): both = [eta, tau]
+        if o.kind == "trust_region":  # PGPE only (validate): both = [eta, tau]
             return FisherNormalizedAscent(both[0], both[1], lr=lr, trial_dims=1, step_tau=len(tensors) == 2)
-        if a.optimizer == "normalized":
+        if o.kind == "normalized":
             return NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
-        if a.optimizer == "clipup":
-            return ClipUp(tensors, lr=lr, momentum=a.momentum, max_speed=a.max_speed, trial_dims=1)
-        if a.optimizer == "sgd":
+        if o.kind == "clipup":
+            return ClipUp(tensors, lr=lr, momentum=o.momentum, max_speed=o.max_speed, trial_dims=1)
+        if o.kind == "sgd":
             return torch.optim.SGD(tensors, lr=lr)
         return torch.optim.Adam(tensors, lr=lr)
 
@@ -284,82 +287,31 @@ class _Run:
             iteration=it, generator=_gen(c.seed, "action", it),
         )
 
-    def update(self, records) -> dict[str, torch.Tensor]:
-        """Store the new records and step ρ on the window; with ``algo.updates_per_iteration`` = K
-        > 1, K steps on the same window (importance weighting only), each with the weights of the
-        current ρ. Returns the loss diagnostics of the first step and the τ clamps of all."""
-        self.store.add(records)
-        window = self.store.read()
-        if self.em:  # a closed-form EM update (RWR, R³): it writes (M, σ) and clamps σ
-            return dict(self.loss.step(window).items())
-        a = self.cfg.algo
-        # algo.tau_max_change bounds τ's relative change over the whole iteration, however many
-        # steps it takes (with one step: per update, as evotorch's stdev_max_change)
-        start = self.params.tau.detach().clone() if self.family == "pgpe" else None
-        out = self._loss(window)
-        clamped = self._step(start)
-        # Beyond the thesis (algo.updates_per_iteration, off by default): importance weights make
-        # the estimate consistent at any ρ, not only at the ρ′ that drew the records, so the same
-        # window supports further steps, each re-weighted at the ρ it starts from (as PPO's epochs
-        # do for a policy). A trial stops once its ESS falls below algo.min_ess · n (the window
-        # no longer carries information about the new ρ).
-        for _ in range(1, a.updates_per_iteration):
-            inner = self._loss(window)
-            active = torch.ones(self.m, dtype=torch.bool)
-            if a.min_ess is not None:
-                active = inner["ess"].reshape(self.m) >= a.min_ess * float(inner["n_records"])
-            if not bool(active.any()):
-                break
-            clamped = clamped + self._step(start, None if bool(active.all()) else active)
-        if a.explore_growth is not None and self.family == "pgpe":
-            # Beyond the thesis (algo.explore_growth, off by default): on a plateau of equal
-            # returns the gradient is exactly zero; widen p(θ|ρ) instead of resampling it as is.
-            from pgpe_rl.estimators import plateau_tau_growth
-
-            used = records if a.weighting == "none" else window
-            with torch.no_grad():
-                tau, _ = plateau_tau_growth(self.params.tau.detach(), used["return"].reshape(self.m, -1), a.explore_growth,
-                                            a.explore_tau_max)
-                self.params.tau.copy_(tau)
-        restarted = back = None
-        if a.restart_patience is not None and self.family == "pgpe":
-            # Beyond the thesis (algo.restart_patience, off by default): where the best sampled
-            # return has not risen for that many iterations, widen τ back to τ₀ around η.
-            # With algo.restart_eta a fresh η (a new search, judged against its own best); with
-            # algo.restart_keep_best the best ended search is kept, and the run ends on it where
-            # the last search (its score: this iteration's mean return) has not done better.
-            from pgpe_rl.estimators import keep_best_search, stagnation_restart
-
-            fresh_returns = records["return"].reshape(self.m, -1)
-            it = int(records["iteration"].reshape(-1)[0])
-            with torch.no_grad():
-                # ρ as the search ends, before a restart replaces it (only kept with restart_keep_best)
-                ended = ((fresh_returns.mean(-1), self.params.eta.detach().clone(), self.params.tau.detach().clone())
-                         if a.restart_keep_best else None)
-                tau, self.best_return, self.stale, restarted = stagnation_restart(
-                    self.params.tau.detach(), self.best_return, self.stale, fresh_returns, a.restart_patience, a.tau0,
-                    reset_best=a.restart_eta)
-                self.params.tau.copy_(tau)
-                if a.restart_eta and bool(restarted.any()):
-                    fresh = a.eta0_std * torch.randn(self.params.eta.shape, generator=_gen(self.cfg.seed, "restart", it), dtype=DTYPE)
-                    self.params.eta.copy_(torch.where(restarted.unsqueeze(-1), fresh, self.params.eta.detach()))
-                if a.restart_keep_best:
-                    self.incumbent = keep_best_search(self.incumbent, ended, restarted)
-                    if it == self.cfg.iterations - 1:  # the last update: end on the best search
-                        last = torch.where(restarted, torch.full_like(ended[0], -math.inf), ended[0])
-                        back = self.incumbent[0] > last
-                        self.params.eta.copy_(torch.where(back.unsqueeze(-1), self.incumbent[1], self.params.eta.detach()))
-                        self.params.tau.copy_(torch.where(back.unsqueeze(-1), self.incumbent[2], self.params.tau.detach()))
-        for sched in self.schedulers:
+    def iterate(self, it: int):
+        """Iteration ``it`` of the thesis (collect → store → loss → step), then the options that
+        are switched on; returns the episodes and the diagnostics of the update."""
+        batch = self.collect(it)  # θ ~ p(θ|ρ), one fixed-length episode each
+        self.store.add(batch.records)
+        window = self.store.read()  # the records the loss reuses (the last algo.window iterations)
+        out = self.update(window)
+        for option in self.options:
+            out.update(option.after_step(self, batch.records, window, out))
+        for sched in self.schedulers:  # algo.optim.lr_decay
             sched.step()
-        out = {**{k: v for k, v in out.items()}, "clamped": clamped}
-        if restarted is not None:
-            out["restarted"] = restarted
-        if back is not None:
-            out["ended_on_best"] = back  # the last update: trials sent back to their best search
-        return out
+        return batch, out
 
-    def _loss(self, window):
+    def update(self, window) -> dict[str, torch.Tensor]:
+        """loss → step: the estimate on ``window`` and one step of ρ, τ (σ) within its bounds;
+        RWR and R³ replace (M, σ) in closed form instead. Returns the loss's diagnostics and the
+        τ clamps ``"clamped"`` [M]."""
+        if self.em:  # it writes (M, σ) and clamps σ itself
+            return dict(self.loss.step(window).items())
+        self.bounds.begin(self.params)
+        out = self.gradient(window)
+        return {**out, "clamped": self.step()}
+
+    def gradient(self, window) -> dict[str, torch.Tensor]:
+        """The loss of ``window`` at the current ρ, backpropagated into ρ's ``.grad``."""
         for opt in self.opts:
             opt.zero_grad(set_to_none=True)
         out = self.loss(window)
@@ -368,26 +320,20 @@ class _Run:
         grads = [p.grad for o in self.opts for g in o.param_groups for p in g["params"]]
         if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
             raise FloatingPointError("the gradient of the loss is not finite; rho was not updated")
-        return out
+        return {k: v for k, v in out.items()}
 
-    def _step(self, start: torch.Tensor | None, active: torch.Tensor | None = None) -> torch.Tensor:
-        """One step of every optimizer, the bound on τ's change from ``start`` (the τ the iteration
-        began with) and the τ (σ) floor; where ``active`` [M] is False the
-        trial's parameters and per-trial optimizer state are restored (Adam's shared step count
-        advances for all). Returns the clamps per trial."""
+    def step(self, active: torch.Tensor | None = None) -> torch.Tensor:
+        """One step of every optimizer, then :class:`~pgpe_rl.trainers.TauBounds`; where
+        ``active`` [M] is False the trial's parameters and per-trial optimizer state are restored
+        (Adam's shared step count advances for all). Returns the clamps per trial."""
         if active is not None:
             params = [(p, p.detach().clone()) for p in self.params.parameters()]
             # optimizer state by (dict, key): optimizers may replace a state tensor, not write it
             state = [(st, key, v.clone()) for opt in self.opts for st in opt.state.values() for key, v in st.items()
                      if torch.is_tensor(v) and v.ndim >= 1 and v.shape[0] == self.m]
-        if self.family == "pgpe":
-            for opt in self.opts:
-                opt.step()
-            clamped = self.params.clamp_tau_(start, self.cfg.algo.tau_max_change)
-        else:
-            for opt in self.opts:
-                opt.step()
-            clamped = self.params.clamp_sigma_()
+        for opt in self.opts:
+            opt.step()
+        clamped = self.bounds.clamp(self.params)
         if active is not None:
 
             def keep(t: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
@@ -461,7 +407,7 @@ class _Run:
             "diag/frac_truncated": out["frac_truncated"].mean().item(),
             "diag/grad_norm": out["grad_norm"].mean().item(),
             "diag/n_records": float(out["n_records"].item()),
-            # trials restarted this iteration (algo.restart_patience; 0 without restarts)
+            # trials restarted this iteration (algo.restart.patience; 0 without restarts)
             "diag/restarts": float(out["restarted"].sum().item()) if "restarted" in out else 0.0,
         }
 
@@ -474,8 +420,7 @@ class _Run:
             "scheduler": [sc.state_dict() for sc in self.schedulers],
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
-            "restart": {"best_return": self.best_return.clone(), "stale": self.stale.clone(),
-                        **({"incumbent": [t.clone() for t in self.incumbent]} if self.incumbent is not None else {})},
+            "options": {o.name: o.state_dict() for o in self.options},
             "history": [[t, s, v] for t, s, v in history],
             "eval": {
                 "steps": torch.tensor(self.eval_steps, dtype=torch.int64),
@@ -484,7 +429,8 @@ class _Run:
             },
         }
 
-    def load_state(self, state: dict[str, Any]) -> None:
+    def load_state(self, state: dict[str, Any]) -> int:
+        """Continue from a checkpoint's ``state``; returns the iteration it was written after."""
         self.loss.load_state_dict(state["loss"])
         for o, st in zip(self.opts, state["optimizer"], strict=True):
             o.load_state_dict(st)
@@ -492,15 +438,17 @@ class _Run:
             sc.load_state_dict(st)
         torch.set_rng_state(state["rng"]["torch"])
         self.store.load_state_dict(state["store"], where="checkpoint")
-        if "restart" in state:
-            self.best_return = state["restart"]["best_return"].clone()
-            self.stale = state["restart"]["stale"].clone()
-            if "incumbent" in state["restart"]:
-                self.incumbent = tuple(t.clone() for t in state["restart"]["incumbent"])
+        options = state.get("options")
+        if options is None:  # a checkpoint from before the options were pieces: the restarts' state
+            options = {"restart": state["restart"]} if "restart" in state else {}
+        for option in self.options:
+            if option.name in options:
+                option.load_state_dict(options[option.name])
         ev = state["eval"]
         self.eval_steps = [int(s) for s in ev["steps"]]
         self.eval_expected = list(ev["expected"].unbind(0))
         self.eval_mean = list(ev["mean_policy"].unbind(0))
+        return int(state["iteration"])
 
     def result(self) -> TrainResult:
         params = {k: v.detach().clone() for k, v in self.params.named_parameters()}
@@ -523,7 +471,7 @@ def _flat_hparams(cfg: DictConfig) -> dict[str, object]:
                 walk(v, key + ".")
             else:
                 out[key] = "null" if v is None else v
-    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    walk(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True), "")
     return out
 
 
@@ -576,65 +524,85 @@ def check_config(cfg: DictConfig | TrainConfig) -> DictConfig:
     return c
 
 
-def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainResult:
-    """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
-
-    Every check of the config happens before any env, file or writer exists.
-    """
+def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None) -> tuple[DictConfig, dict[str, Any] | None, str]:
+    """The run's config (with ``resume``, the resumed run's own, validated), its checkpoint state
+    (None for a new run) and its directory; nothing is built or written but the directory."""
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg)
     validate(cfg)
     state = None
     if cfg.resume:
         run_dir = cfg.resume
-        state, cfg = _resume_state(run_dir)  # the run's own config, validated; it continues as configured
+        state, cfg = _resume_state(run_dir)  # it continues as configured
         for stale in glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")):
             os.unlink(stale)  # a checkpoint write killed half-way
     run_dir = run_dir or cfg.out_dir
     if not run_dir:
         raise ValueError("no run directory: set out_dir (Hydra sets it to its output directory)")
+    os.makedirs(run_dir, exist_ok=True)
+    return cfg, state, run_dir
+
+
+class _Progress:
+    """The console's progress bar (``logger.progress``), or nothing."""
+
+    def __init__(self, cfg: DictConfig, start: int):
+        self.bar = None
+        if cfg.logger.progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.algo.name} on {cfg.env.name}", unit="it", dynamic_ncols=True)
+
+    def update(self, run: _Run) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(eval=f"{run.eval_expected[-1].mean().item():.3f}", mean_policy=f"{run.eval_mean[-1].mean().item():.3f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainResult:
+    """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
+
+    Each iteration: collect → store → loss → step (:meth:`_Run.iterate`, where the options of
+    :mod:`pgpe_rl.trainers.options` act after the step) → evaluate → log → checkpoint. Every
+    check of the config happens before any env, file or writer exists.
+    """
     from pgpe_rl.monitoring import RunLogger
 
-    os.makedirs(run_dir, exist_ok=True)
+    cfg, state, run_dir = _prepare(cfg, run_dir)
     run = _Run(cfg, run_dir)
-    start = 0
-    if state is not None:
-        run.load_state(state)
-        start = int(state["iteration"])
-    lg = cfg.logger
-    logger = RunLogger(run_dir, tensorboard=lg.tensorboard, csv_file=lg.csv, history=[tuple(h) for h in state["history"]] if state else None)
+    start = 0 if state is None else run.load_state(state)
+    logger = RunLogger(run_dir, tensorboard=cfg.logger.tensorboard, csv_file=cfg.logger.csv,
+                       history=[tuple(h) for h in state["history"]] if state else None)
+    progress = None
     try:
         logger.log_hparams(_flat_hparams(cfg))  # once per (re)written set of event files
-        if state is None:
+        if state is None:  # the run's config, the initial policy's evaluation, checkpoint 0
             with open(os.path.join(run_dir, "config.yaml"), "w") as f:
                 f.write(to_yaml(cfg))
             logger.log(run.record_eval(0), step=0)
             save_checkpoint(run_dir, run.state(logger.history), iteration=0)
-        bar = None
-        if lg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.algo.name} on {cfg.env.name}", unit="it", dynamic_ncols=True)
+        progress = _Progress(cfg, start)
         for it in range(start, cfg.iterations):
-            batch = run.collect(it)
-            out = run.update(batch.records)
-            scalars = run.diagnostics(batch, out, it)
+            batch, out = run.iterate(it)  # collect → store → loss → step (→ options)
             step = it + 1
+            scalars = run.diagnostics(batch, out, it)
             if step % cfg.eval_every == 0 or step == cfg.iterations:
-                scalars.update(run.record_eval(step))
+                scalars.update(run.record_eval(step))  # evaluate on fresh episodes
             logger.log(scalars, step=step)
             if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
                 logger.flush()
                 save_checkpoint(run_dir, run.state(logger.history), iteration=step)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(eval=f"{run.eval_expected[-1].mean().item():.3f}", mean_policy=f"{run.eval_mean[-1].mean().item():.3f}")
-        if bar is not None:
-            bar.close()
+            progress.update(run)
     finally:
+        if progress is not None:
+            progress.close()
         logger.close()
         run.close()
-    if lg.plot:
+    if cfg.logger.plot:
         _plot(run, os.path.join(run_dir, "learning_curve.png"))
     return run.result()
 

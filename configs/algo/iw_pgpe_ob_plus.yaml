@@ -16,16 +16,18 @@ window: 5
 # tuning seeds of reach-2dof c = 0.5 with 8 steps reached the threshold on 75 % of the seeds
 # (median 110 episodes) against 65 % (140), at a cost on mountain car within its noise
 # (median 90 vs 80 episodes, success 97.5 % vs 95 %; benchmarks/ablation.py has both).
-optimizer: trust_region
-lr: 0.5
-# What importance weights allow and no on-policy PGPE can do: 8 steps per iteration on the same
-# window, each re-weighted at the ρ it starts from; τ changes by at most 20 % per iteration.
-updates_per_iteration: 8
-tau_max_change: 0.2
+optim:
+  kind: trust_region
+  lr: 0.5
+  # What importance weights allow and no on-policy PGPE can do: 8 steps per iteration on the
+  # same window, each re-weighted at the ρ it starts from; τ changes by at most 20 % per iteration.
+  updates_per_iteration: 8
+  tau_max_change: 0.2
 # On a plateau (every return used equal, so every gradient is exactly zero: mountain car before
 # any episode reaches the goal) τ ← min(4τ, 8): the search widens instead of resampling as is.
-explore_growth: 4.0
-explore_tau_max: 8.0
+explore:
+  growth: 4.0
+  tau_max: 8.0
 # A trial whose search has not found a better sampled return for 5 iterations restarts from a
 # fresh η ~ N(0, I) with τ ← max(τ, τ₀) (IPOP-CMA-ES's restarts, without the growing
 # population); the best ended search is kept and the run ends on it where the last search has
@@ -33,6 +35,7 @@ explore_tau_max: 8.0
 # (the hand ~8 cm from the target, τ near its floor after ~15 iterations); chosen on 20
 # reach-2dof tuning seeds: P = 5 reached the threshold on 100 % (median 110 episodes) against
 # 75 % without restarts; P = 3, 4, 6 and 8: 100, 100, 100 and 90 % (medians 195, 150, 110, 110).
-restart_patience: 5
-restart_eta: true
-restart_keep_best: true
+restart:
+  patience: 5
+  fresh_eta: true
+  keep_best: true

@@ -1,4 +1,4 @@
-# REINFORCE (Eq. 2.2) with the Gaussian policy; tau0 is the initial σ.
+# REINFORCE (Eq. 2.2) with the Gaussian policy; algo.explore.tau0 is the initial σ.
 name: REINFORCE
 family: reinforce
 baseline: none

@@ -1,4 +1,6 @@
-"""The thesis' update rule ε = c/‖∇ρĴ‖ with the τ floor, and its torch.optim form."""
+"""The thesis' update rule ε = c/‖∇ρĴ‖ with the τ floor, and its torch.optim form; the rules of the
+loop's options (plateau growth, restarts, the best search). The options in training are tested in
+tests/training/test_options.py."""
 
 from __future__ import annotations
 
@@ -200,25 +202,6 @@ def test_plateau_tau_growth_widens_only_where_every_return_is_equal():
         plateau_tau_growth(tau, returns, growth=1.0, tau_max=4.0)
 
 
-def test_training_widens_tau_after_a_plateau_iteration(tmp_path):
-    """Mountain car from a narrow p(θ|ρ): the first iteration's returns are all the floor for
-    some trials; there τ doubles (the gradient is zero), elsewhere the update is the plain one."""
-    from pgpe_rl.train import _Run
-    from tests.training._util import compose_cfg
-
-    args = ("algo=truncated_iw_pgpe_ob", "trials=6", "iterations=1", "eval_episodes=1", "logger=none", "algo.tau0=0.3")
-    grow = _Run(compose_cfg(*args, "algo.explore_growth=2.0"), str(tmp_path / "a"))
-    plain = _Run(compose_cfg(*args), str(tmp_path / "b"))
-    batch = grow.collect(0)
-    grow.update(batch.records)
-    plain.update(plain.collect(0).records)
-    flat = (batch.returns == batch.returns[..., :1]).all(-1)
-    assert flat.any() and not flat.all(), batch.returns  # both cases occur
-    torch.testing.assert_close(grow.params.tau.detach()[flat], torch.full_like(grow.params.tau.detach()[flat], 0.6), rtol=0, atol=1e-15)
-    assert torch.equal(grow.params.tau.detach()[~flat], plain.params.tau.detach()[~flat])
-    assert torch.equal(grow.params.eta.detach(), plain.params.eta.detach())
-
-
 def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_best():
     from pgpe_rl.estimators import stagnation_restart
 
@@ -272,92 +255,3 @@ def test_keep_best_search_takes_a_better_ended_search_only():
     # a search that has not ended never becomes the incumbent, however good
     score2, eta2, _ = keep_best_search(inc, cand, torch.tensor([False, False, False]))
     assert torch.equal(score2, inc[0]) and torch.equal(eta2, inc[1])
-
-
-def test_training_restart_keep_best_ends_each_trial_on_its_best_search(tmp_path):
-    """Patience 1 on the toy: trials restart often; the last update sends each trial back to the
-    best search it ended (by the mean return of the iteration it ended at) unless the last search
-    scores higher, and the checkpoint carries the incumbent (a resumed run ends on the same ρ)."""
-    import glob
-    import os
-
-    from pgpe_rl.checkpoint import latest_checkpoint
-    from pgpe_rl.train import _Run, train
-    from tests.training._util import compose_cfg
-
-    iters = 8
-    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=6", "episodes=4", f"iterations={iters}", "eval_episodes=2",
-            "logger=none", "algo.restart_patience=1", "algo.restart_eta=true", "algo.restart_keep_best=true")
-    run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
-    best = torch.full((6,), -math.inf, dtype=D64)
-    best_rho = [None] * 6
-    for it in range(iters):
-        records = run.collect(it).records
-        score = records["return"].reshape(6, -1).mean(-1)
-        pre = {}
-
-        def spy(*a, **k):
-            pre["eta"], pre["tau"] = run.params.eta.detach().clone(), run.params.tau.detach().clone()
-            return real(*a, **k)
-
-        import pgpe_rl.estimators as E
-        real = E.stagnation_restart
-        E.stagnation_restart = spy
-        try:
-            out = run.update(records)
-        finally:
-            E.stagnation_restart = real
-        for m in range(6):
-            if out["restarted"][m] and score[m] > best[m]:
-                best[m], best_rho[m] = score[m], (pre["eta"][m], pre["tau"][m])
-    back = out["ended_on_best"]
-    last = torch.where(out["restarted"], torch.full_like(score, -math.inf), score)
-    assert torch.equal(back, best > last)
-    assert back.any() and not back.all(), back  # both cases occur in this run
-    for m in range(6):
-        if back[m]:
-            assert torch.equal(run.params.eta.detach()[m], best_rho[m][0]) and torch.equal(run.params.tau.detach()[m], best_rho[m][1])
-    assert torch.equal(run.incumbent[0], best)
-
-    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
-    for k in ref.params:
-        assert torch.equal(ref.params[k], run.params.state_dict()[k]), k  # train() = the loop above
-    for last_ckpt in sorted(glob.glob(str(tmp_path / "ref" / "checkpoints" / "ckpt_*.pt")))[-1:]:
-        os.unlink(last_ckpt)
-    assert latest_checkpoint(str(tmp_path / "ref"))["iteration"] == iters - 1
-    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
-    for k in ref.params:
-        assert torch.equal(ref.params[k], res.params[k]), k
-
-
-def test_training_restart_redraws_eta_and_resumes_bit_identical(tmp_path):
-    """The toy task with patience 1 restarts trials during the run; the restart state is in the
-    checkpoint, so a resumed run ends with the uninterrupted run's ρ."""
-    import glob
-    import os
-
-    from pgpe_rl.checkpoint import latest_checkpoint
-    from pgpe_rl.train import _Run, train
-    from tests.training._util import compose_cfg
-
-    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=4", "episodes=4", "iterations=6", "eval_episodes=2", "logger=none",
-            "algo.restart_patience=1", "algo.restart_eta=true", "algo.restart_keep_best=false")
-    run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
-    seen = False
-    for it in range(6):
-        eta_before = run.params.eta.detach().clone()
-        out = run.update(run.collect(it).records)
-        r = out["restarted"]
-        if bool(r.any()):
-            seen = True
-            assert (run.params.tau.detach()[r] >= 1.0).all()  # τ back to at least τ₀ = 1
-            assert not torch.equal(run.params.eta.detach()[r], eta_before[r])  # a fresh η
-    assert seen, "patience 1 should restart some trial within 6 iterations"
-
-    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
-    for last in sorted(glob.glob(str(tmp_path / "ref" / "checkpoints" / "ckpt_*.pt")))[-1:]:
-        os.unlink(last)
-    assert latest_checkpoint(str(tmp_path / "ref"))["iteration"] == 5
-    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
-    for k in ref.params:
-        assert torch.equal(ref.params[k], res.params[k]), k

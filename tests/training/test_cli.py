@@ -24,19 +24,18 @@ TOY = ["env=toy", "trials=2", "episodes=4", "iterations=2", "eval_episodes=2", "
 
 # (overrides, what stderr must name: the full key and the value)
 BAD = [
-    (["algo.lr=-1"], "algo.lr=-1.0"),
-    (["algo.tau0=inf"], "algo.tau0=inf: must be a finite number"),
-    (["algo.eta0_std=inf"], "algo.eta0_std=inf: must be a finite number"),
-    (["algo.tau0=nan"], "algo.tau0=nan: must be a finite number"),
-    (["algo.tau0=0.01"], "algo.tau0=0.01: below the floor algo.tau_floor=0.05"),
-    (["algo=reinforce_ob", "algo.tau0=0.01"], "algo.tau0=0.01: below the floor algo.tau_floor=0.05"),
+    (["algo.optim.lr=-1"], "algo.optim.lr=-1.0"),
+    (["algo.explore.tau0=inf"], "algo.explore.tau0=inf: must be a finite number"),
+    (["algo.explore.eta0_std=inf"], "algo.explore.eta0_std=inf: must be a finite number"),
+    (["algo.explore.tau0=nan"], "algo.explore.tau0=nan: must be a finite number"),
+    (["algo.explore.tau0=0.01"], "algo.explore.tau0=0.01: below the floor algo.explore.tau_floor=0.05"),
+    (["algo=reinforce_ob", "algo.explore.tau0=0.01"], "algo.explore.tau0=0.01: below the floor algo.explore.tau_floor=0.05"),
     (["algo.truncation=inf"], "algo.truncation=inf"),
     (["+algo.lrr=0.1"], "algo.lrr"),  # a key the schema does not have, added with +
     (["algo=pgpe_ob_sys", "episodes=9"], "episodes=9: symmetric sampling needs an even number"),
     (["episodes=0"], "episodes=0"),
     (["env.gamma=1.5"], "env.gamma=1.5"),
     (["algo.baseline=moving", "algo.weighting=importance"], "algo.baseline='moving'"),
-    (["env.name=nowhere"], "env.name='nowhere'"),
     (["collector.workers=3", "trials=1", "episodes=2"], "collector.workers=3"),
 ]
 
@@ -81,15 +80,15 @@ def test_the_packaged_config_runs_the_callback():
 
 
 def test_every_job_of_a_sweep_is_checked_before_the_first_runs(capsys):
-    """algo.lr=1 is a good job and would run first; the bad second job stops the sweep before it."""
+    """algo.optim.lr=1 is a good job and would run first; the bad second job stops the sweep before it."""
     register_configs()
     with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
         hydra = GlobalHydra.instance().hydra
-        cfg = hydra.compose_config("config", ["algo.lr=1,-1", "seed=0", *TOY], run_mode=RunMode.MULTIRUN)
+        cfg = hydra.compose_config("config", ["algo.optim.lr=1,-1", "seed=0", *TOY], run_mode=RunMode.MULTIRUN)
         with pytest.raises(SystemExit):
             ValidateFirst().on_multirun_start(config=cfg)
         err = capsys.readouterr().err
-        assert "algo.lr=-1.0: must be > 0" in err and "the multirun job algo.lr=-1" in err, err
+        assert "algo.optim.lr=-1.0: must be > 0" in err and "the multirun job algo.optim.lr=-1" in err, err
         good = hydra.compose_config("config", ["seed=0,1", *TOY], run_mode=RunMode.MULTIRUN)
         ValidateFirst().on_multirun_start(config=good)  # both jobs pass
 
@@ -119,8 +118,11 @@ def test_the_command_leaves_nothing_behind_for_a_bad_run_or_sweep(tmp_path):
     """cwd is the output root: without the check Hydra would have made outputs/<date>/<time>_…
     (or, for the sweep, multirun/… with the first job's run) with .hydra/ and train.log."""
     procs = [
-        (cli(["algo.lr=-1", *TOY], cwd=str(tmp_path)), "algo.lr=-1.0: must be > 0"),
-        (cli(["-m", "algo.lr=1,-1", *TOY], cwd=str(tmp_path)), "algo.lr=-1.0"),
+        (cli(["algo.optim.lr=-1", *TOY], cwd=str(tmp_path)), "algo.optim.lr=-1.0: must be > 0"),
+        (cli(["-m", "algo.optim.lr=1,-1", *TOY], cwd=str(tmp_path)), "algo.optim.lr=-1.0"),
+        # a choice its StrEnum does not list: Hydra itself refuses it while composing
+        (cli(["env.name=nowhere", *TOY], cwd=str(tmp_path)), "Invalid value 'nowhere', expected one of [toy, cartpole, mountain_car, reach_2dof, reach_4dof, reach_9dof, gym]\n"
+         "    full_key: env.name"),
     ]
     for p, key in procs:
         out, _ = p.communicate(timeout=900)

@@ -18,25 +18,40 @@ from ._util import cli, compose_cfg
 # Hydra refuses these while composing, before it runs anything: (overrides, the full key)
 NOT_COMPOSED = [
     (["algo.lrr=0.1"], "algo.lrr"),  # misspelt key (overridden)
-    (["algo.lr=fast"], "algo.lr"),  # wrong type
+    (["algo.optim.lr=fast"], "algo.optim.lr"),  # wrong type
     (["episodes=ten"], "episodes"),
     (["algo.symmetric=maybe"], "algo.symmetric"),
     (["algo=nonexistent"], "algo"),  # no such config group option
+]
+
+# A choice the StrEnum of its field does not list: OmegaConf refuses it while Hydra composes,
+# naming the full key and the allowed values (no hand-written check): (override, key, allowed)
+BAD_CHOICES = [
+    ("algo.family=pgpe2", "algo.family", "pgpe, reinforce"),
+    ("algo.baseline=mean", "algo.baseline", "none, moving, optimal, optimal_per_coordinate"),
+    ("algo.weighting=iw", "algo.weighting", "none, naive, importance"),
+    ("algo.optim.kind=rmsprop", "algo.optim.kind", "normalized, sgd, adam, clipup, trust_region"),
+    ("algo.shaping=rank", "algo.shaping", "none, centered_rank"),
+    ("algo.update_rule=newton", "algo.update_rule", "gradient, natural, em"),
+    ("algo.reward_transform=square", "algo.reward_transform", "shift, exp, none"),
+    ("env.name=nowhere", "env.name", "toy, cartpole, mountain_car, reach_2dof, reach_4dof, reach_9dof, gym"),
+    ("env.features=rbf", "env.features", "auto, identity, cartpole_kernels, mountain_car_kernels"),
+    ("env.dtype=float16", "env.dtype", "float32, float64"),
+    ("policy.kind=rnn", "policy.kind", "linear, mlp"),
+    ("collector.backend=dask", "collector.backend", "local, ray"),
 ]
 
 # validate refuses these: (overrides, text the error must contain: the full key and the value)
 BAD = [
     (["+algo.lrr=0.1"], "algo.lrr"),  # misspelt key (added)
     (["+env.force=0.3"], "env.force"),
-    (["algo.lr=-1"], "algo.lr=-1.0"),  # out of range
+    (["algo.optim.lr=-1"], "algo.optim.lr=-1.0"),  # out of range
     (["episodes=0"], "episodes=0"),
     (["algo=pgpe_ob_sys", "episodes=9"], "episodes=9"),  # odd N with symmetric sampling
     (["env.gamma=1.5"], "env.gamma=1.5"),
     (["algo.window=0"], "algo.window=0"),
-    (["algo.tau0=0"], "algo.tau0=0.0"),
-    (["algo.baseline=moving", "algo.weighting=importance"], "algo.baseline='moving'"),
-    (["algo.baseline=mean"], "algo.baseline='mean'"),
-    (["env.name=nowhere"], "env.name='nowhere'"),
+    (["algo.explore.tau0=0"], "algo.explore.tau0=0.0"),
+    (["algo.baseline=moving", "algo.weighting=importance"], "algo.baseline='moving'"),  # a choice reads as its string
     (["trials=0"], "trials=0"),
     (["algo.truncation=0"], "algo.truncation=0.0"),
 ]
@@ -46,6 +61,45 @@ BAD = [
 def test_hydra_refuses_to_compose_naming_the_key(overrides, key):
     with pytest.raises(Exception, match=re.escape(key)):
         compose_cfg(*overrides)
+
+
+@pytest.mark.parametrize("override,key,allowed", BAD_CHOICES, ids=[o for o, _, _ in BAD_CHOICES])
+def test_hydra_refuses_a_choice_not_listed_naming_the_key(override, key, allowed):
+    with pytest.raises(Exception) as err:
+        compose_cfg(override)
+    text = f"{err.value}\n{err.value.__cause__}"  # what pgpe-train prints: Hydra's error and its cause
+    assert re.search(rf"(?s)Invalid value '{override.split('=')[1]}', expected one of \[{allowed}\].*full_key: {re.escape(key)}\n", text), text
+
+
+@pytest.mark.parametrize("override,key,allowed", BAD_CHOICES[:3], ids=[o for o, _, _ in BAD_CHOICES[:3]])
+def test_validate_refuses_a_choice_not_listed_in_a_config_built_without_the_schema(default_cfg, override, key, allowed):
+    """A config composed elsewhere (plain strings, e.g. a recipe's OmegaConf.create) meets the
+    same StrEnums when validate re-merges it into the schema."""
+    plain = OmegaConf.create(OmegaConf.to_container(default_cfg, enum_to_str=True))
+    OmegaConf.update(plain, key, override.split("=")[1])
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: Invalid value"):
+        validate(plain)
+
+
+def test_choices_are_plain_strings_to_the_code_that_reads_them(default_cfg):
+    """Each choice is a StrEnum member: equal to, hashed as and formatted as its string, so the
+    comparisons of train.py and the loss modules' own checks read it as before, and the YAML a
+    checkpoint stores round-trips."""
+    import torch
+
+    from pgpe_rl.config import Baseline, from_yaml, to_yaml
+    from pgpe_rl.distributions import GaussianHyperPolicy
+    from pgpe_rl.objectives import PGPELoss
+
+    b = default_cfg.algo.baseline
+    assert b is Baseline.optimal and b == "optimal" and isinstance(b, str)
+    assert str(b) == f"{b}" == "optimal" and {"optimal": 1}[b] == 1 and b in ("optimal", "optimal_per_coordinate")
+    assert getattr(torch, default_cfg.env.dtype) is torch.float32
+    assert "  baseline: optimal\n" in to_yaml(default_cfg)
+    again = from_yaml(to_yaml(default_cfg))
+    assert again == default_cfg and again.algo.baseline is Baseline.optimal
+    hp = GaussianHyperPolicy(torch.zeros(2, 3, dtype=torch.float64))
+    assert PGPELoss(hp, baseline=b, weighting=default_cfg.algo.weighting).baseline_type == "optimal"
 
 
 @pytest.mark.parametrize("overrides,key", BAD, ids=[" ".join(o) for o, _ in BAD])
@@ -59,10 +113,10 @@ FLOATS = _float_keys()
 
 def test_the_float_keys_are_those_of_the_schema():
     keys = {k for k, _ in FLOATS}
-    assert {"algo.tau0", "algo.eta0_std", "algo.lr", "algo.tau_floor", "algo.truncation", "env.gamma",
+    assert {"algo.explore.tau0", "algo.explore.eta0_std", "algo.optim.lr", "algo.explore.tau_floor", "algo.truncation", "env.gamma",
             "env.force_bound", "policy.action_scale", "collector.ray_cpus_per_worker"} <= keys
     assert "seed" not in keys and "algo.window" not in keys  # ints
-    assert dict(FLOATS)["algo.lr"] and not dict(FLOATS)["algo.tau0"]  # null allowed / not
+    assert dict(FLOATS)["algo.optim.lr"] and not dict(FLOATS)["algo.explore.tau0"]  # null allowed / not
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +128,7 @@ def default_cfg():
 @pytest.mark.parametrize("key", [k for k, _ in FLOATS])
 def test_every_float_of_the_schema_must_be_finite(default_cfg, key, value):
     """inf passes a check like τ₀ > 0; the run would then fail later (η₀ = inf·z, τ = inf) without
-    naming the key. (test_cli.py gives algo.tau0=inf on the command line.)"""
+    naming the key. (test_cli.py gives algo.explore.tau0=inf on the command line.)"""
     cfg = default_cfg.copy()
     OmegaConf.update(cfg, key, float(value))
     with pytest.raises(ConfigError, match=rf"^{re.escape(key)}={value}: must be a finite number"):
@@ -82,26 +136,26 @@ def test_every_float_of_the_schema_must_be_finite(default_cfg, key, value):
 
 
 @pytest.mark.parametrize("overrides", [
-    ["algo.tau0=0.01"],  # below the default floor 0.05
-    ["algo=reinforce_ob", "algo.tau0=0.01"],  # σ₀ of the Gaussian policy
-    ["algo.tau_floor=0.5", "algo.tau0=0.3"],
+    ["algo.explore.tau0=0.01"],  # below the default floor 0.05
+    ["algo=reinforce_ob", "algo.explore.tau0=0.01"],  # σ₀ of the Gaussian policy
+    ["algo.explore.tau_floor=0.5", "algo.explore.tau0=0.3"],
 ])
 def test_tau0_below_its_floor_is_refused(overrides):
     """Training clamps τ to the floor after every update; a τ₀ below it would have the first
     iteration sample below the floor."""
     cfg = compose_cfg(*overrides)
-    with pytest.raises(ConfigError, match=rf"^algo\.tau0={cfg.algo.tau0}: below the floor algo\.tau_floor={cfg.algo.tau_floor}"):
+    with pytest.raises(ConfigError, match=rf"^algo\.explore\.tau0={cfg.algo.explore.tau0}: below the floor algo\.explore\.tau_floor={cfg.algo.explore.tau_floor}"):
         validate(cfg)
 
 
 def test_tau0_at_its_floor_is_accepted():
-    validate(compose_cfg("algo.tau0=0.05"))
-    validate(compose_cfg("algo.tau_floor=0.5", "algo.tau0=0.5"))
+    validate(compose_cfg("algo.explore.tau0=0.05"))
+    validate(compose_cfg("algo.explore.tau_floor=0.5", "algo.explore.tau0=0.5"))
 
 
 def test_the_cap_of_tau_growth_below_the_floor_is_refused():
-    with pytest.raises(ConfigError, match=r"^algo\.explore_tau_max=0\.01: .* below the floor algo\.tau_floor=0\.05"):
-        validate(compose_cfg("algo=iw_pgpe_ob_plus", "algo.explore_tau_max=0.01"))
+    with pytest.raises(ConfigError, match=r"^algo\.explore\.tau_max=0\.01: .* below the floor algo\.explore\.tau_floor=0\.05"):
+        validate(compose_cfg("algo=iw_pgpe_ob_plus", "algo.explore.tau_max=0.01"))
 
 
 def test_a_gym_env_without_gymnasium_names_the_extra(monkeypatch):
@@ -134,25 +188,23 @@ def test_multirun_over_seeds(tmp_path):
 
 
 @pytest.mark.parametrize("overrides,message", [
-    (["algo.update_rule=newton"], r"algo\.update_rule='newton': must be one of gradient, natural, em"),
     (["algo.update_rule=natural"], r"algo\.update_rule='natural': eNAC is a method of the Gaussian policy"),
     (["algo=tiw_enac", "algo.baseline=optimal"], r"algo\.baseline='optimal': eNAC takes no baseline"),
     (["algo=r3", "algo.self_normalize=true"], r"algo\.self_normalize=True: the EM update .* invariant to the scale"),
-    (["algo=r3", "algo.reward_transform=square"], r"algo\.reward_transform='square': must be one of shift, exp, none"),
     (["algo=r3", "algo.iw_flatten=1.5"], r"algo\.iw_flatten=1\.5: must be in \[0, 1\]"),
     (["algo=rwr", "algo.reward_beta=0"], r"algo\.reward_beta=0\.0: must be > 0"),
     (["algo=tiw_enac", "algo.ridge=-1"], r"algo\.ridge=-1\.0: must be ≥ 0"),
     (["algo=rwr", "algo.truncation=2"], r"algo\.weighting='none': algo\.truncation"),
-    (["algo=r3", "algo.updates_per_iteration=2"], r"algo\.updates_per_iteration=2: the EM update .* one update per iteration"),
-    (["algo=iw_reinforce_ob", "algo.explore_growth=2"], r"algo\.explore_growth=2\.0: .* PGPE family"),
-    (["algo=iw_pgpe_ob_plus", "algo.natural=true"], r"algo\.natural=True: optimizer=trust_region"),
-    (["algo=iw_pgpe_ob_plus", "algo.explore_growth=1"], r"algo\.explore_growth=1\.0: must be > 1"),
-    (["algo=iw_pgpe_ob_plus", "algo.min_ess=0"], r"algo\.min_ess=0\.0: must be in \(0, 1\]"),
-    (["algo=iw_pgpe_ob_plus", "algo.restart_patience=0"], r"algo\.restart_patience=0: must be ≥ 1"),
-    (["algo=reinforce_ob", "algo.restart_patience=5"], r"algo\.restart_patience=5: restarts of τ are an option of the PGPE family"),
-    (["algo=iw_pgpe_ob_plus", "algo.restart_patience=null", "algo.restart_keep_best=true"],
-     r"algo\.restart_eta=True: applies to restarts: set algo\.restart_patience too"),
-    (["algo=iw_pgpe_ob", "algo.restart_keep_best=true"], r"algo\.restart_keep_best=True: applies to restarts"),
+    (["algo=r3", "algo.optim.updates_per_iteration=2"], r"algo\.optim\.updates_per_iteration=2: the EM update .* one update per iteration"),
+    (["algo=iw_reinforce_ob", "algo.explore.growth=2"], r"algo\.explore\.growth=2\.0: .* PGPE family"),
+    (["algo=iw_pgpe_ob_plus", "algo.natural=true"], r"algo\.natural=True: algo\.optim\.kind=trust_region"),
+    (["algo=iw_pgpe_ob_plus", "algo.explore.growth=1"], r"algo\.explore\.growth=1\.0: must be > 1"),
+    (["algo=iw_pgpe_ob_plus", "algo.optim.min_ess=0"], r"algo\.optim\.min_ess=0\.0: must be in \(0, 1\]"),
+    (["algo=iw_pgpe_ob_plus", "algo.restart.patience=0"], r"algo\.restart\.patience=0: must be ≥ 1"),
+    (["algo=reinforce_ob", "algo.restart.patience=5"], r"algo\.restart\.patience=5: restarts of τ are an option of the PGPE family"),
+    (["algo=iw_pgpe_ob_plus", "algo.restart.patience=null", "algo.restart.keep_best=true"],
+     r"algo\.restart\.fresh_eta=True: applies to restarts: set algo\.restart\.patience too"),
+    (["algo=iw_pgpe_ob", "algo.restart.keep_best=true"], r"algo\.restart\.keep_best=True: applies to restarts"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):

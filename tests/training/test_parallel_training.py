@@ -140,12 +140,12 @@ def test_ray_actors_give_the_same_rho_trajectory(local_ray, mc_reference, tmp_pa
         (["collector.workers=3", "collector.shards=2"], r"collector\.shards=2: must be ≥ collector\.workers \(3\)"),
         (["collector.workers=13"], r"collector\.workers=13: more shards than episodes .*trials·episodes = 12"),
         (["collector.shards=9", "eval_episodes=4"], r"collector\.shards=9: more shards than episodes .*trials·eval_episodes = 8"),
-        (["collector.backend=slurm"], r"collector\.backend='slurm': must be one of local, ray"),
         (["collector.retries=-1"], r"collector\.retries=-1: must be ≥ 0"),
         (["+collector.threads=2"], r"collector\.threads"),
     ],
 )
 def test_bad_collector_configs_name_the_key(overrides, message):
+    """(collector.backend=slurm is refused by Hydra itself: tests/training/test_config.py, BAD_CHOICES.)"""
     from pgpe_rl.config import ConfigError, validate
 
     with pytest.raises(ConfigError, match=message):

@@ -134,3 +134,25 @@ def test_comparators_resume_bit_identical(tmp_path, algo):
     for k in ref.params:
         assert torch.equal(ref.params[k], res.params[k]), k
     assert torch.equal(ref.expected_return, res.expected_return)
+
+
+@pytest.mark.parametrize("algo", ["iw_pgpe_ob", "iw_reinforce_ob"])
+def test_store_without_trajectories_or_memory_mapped_gives_the_same_rho(tmp_path, algo):
+    """store.keep_trajectories=false drops the PGPE records' trajectory (no loss reads it) and
+    store.memmap_dir keeps the records in files there: neither changes a bit of ρ."""
+    from pgpe_rl.train import _Run
+
+    args = (f"algo={algo}", "env=toy", "trials=2", "episodes=4", "iterations=3", "eval_episodes=2", "logger=none")
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    lean = train(compose_cfg(*args, "store.keep_trajectories=false"), run_dir=str(tmp_path / "lean"))
+    mapped = train(compose_cfg(*args, f"store.memmap_dir={tmp_path / 'mm'}"), run_dir=str(tmp_path / "mapped"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], lean.params[k]) and torch.equal(ref.params[k], mapped.params[k]), k
+    assert os.listdir(tmp_path / "mm")  # the records went to files there
+    run = _Run(compose_cfg(*args, "store.keep_trajectories=false"), str(tmp_path / "probe"))
+    run.iterate(0)
+    assert "trajectory" not in run.store.read().keys()
+    if algo == "iw_pgpe_ob":
+        full = _Run(compose_cfg(*args), str(tmp_path / "probe_full"))
+        full.iterate(0)
+        assert "trajectory" in full.store.read().keys()  # the PGPE records carry it by default
