@@ -138,8 +138,8 @@ OURS = {
     "PGPE-OB": ("pgpe_ob", {}),
     "IW-PGPE-OB": ("iw_pgpe_ob", {}),
     "Truncated IW-PGPE-OB": ("truncated_iw_pgpe_ob", {}),
-    "IW-PGPE-OB+ without restarts": ("iw_pgpe_ob_plus", {"algo.restart_patience": None, "algo.restart_eta": False,
-                                                         "algo.restart_keep_best": False}),
+    "IW-PGPE-OB+ without restarts": ("iw_pgpe_ob_plus", {"algo.restart.patience": None, "algo.restart.fresh_eta": False,
+                                                         "algo.restart.keep_best": False}),
     "IW-PGPE-OB+": ("iw_pgpe_ob_plus", {}),
 }
 OURS_BEST = "IW-PGPE-OB+"
@@ -357,7 +357,7 @@ class _Lockstep:
             raise (real or errors)[0]
 
 
-#: the restart rule of IW-PGPE-OB+ (algo.restart_patience, restart_eta, restart_keep_best), given
+#: the restart rule of IW-PGPE-OB+ (algo.restart.patience, fresh_eta, keep_best), given
 #: to each peer's best grid point too: a check that our lead is not the restarts alone
 PEER_RESTART_PATIENCE = 5
 
@@ -714,7 +714,7 @@ def run_task(task: Task, seeds: int, base_seed: int, peer_tau0s: list[float], it
         r = run_ours(task, ev, label, algo, overrides, seeds, base_seed, iterations)
         if label == OURS[OURS_BEST][0] or label == OURS_BEST:
             r.setting = f"configs/algo/{algo}.yaml"
-        add(r, float(our_config(task, algo, overrides, seeds, base_seed).algo.tau0))
+        add(r, float(our_config(task, algo, overrides, seeds, base_seed).algo.explore.tau0))
         if not torch.equal(r.curve[0], results[0].curve[0]):
             raise AssertionError("ours and the peers did not start from the same mean policy")
     return results, rows

@@ -80,7 +80,7 @@ def _run(cfg: DictConfig, out: str) -> dict[str, Any]:
         tc = _compose([
             f"algo={algo}", "env=cartpole", "logger=none", f"seed={cfg.seed}", f"trials={trials}", f"episodes={n}",
             f"eval_episodes={n_eval}", f"iterations={iters}", f"eval_every={every}", f"checkpoint_every={iters}",
-            f"algo.lr={cfg.lr}",
+            f"algo.optim.lr={cfg.lr}",
         ])
         res = train(tc, os.path.join(out, "runs", algo))
         names[algo] = tc.algo.name

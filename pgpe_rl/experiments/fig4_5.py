@@ -70,7 +70,7 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
         tc = compose_train_config([
             f"algo={ALGOS[name]}", "env=toy", "logger=none", f"seed={cfg.seed}", f"trials={runs}",
             f"iterations={iters}", f"episodes={cfg.episodes}", f"eval_episodes={n_eval}",
-            f"checkpoint_every={max(iters, 1)}", "algo.tau0=1.0", "algo.eta0_std=1.0",
+            f"checkpoint_every={max(iters, 1)}", "algo.explore.tau0=1.0", "algo.explore.eta0_std=1.0",
         ])
         res = train(tc, run_dir=os.path.join(out, "runs", ALGOS[name]))
         curves[name] = res.expected_return.to(torch.float64)  # [iters+1, runs]

@@ -96,7 +96,7 @@ class ReachingConfig:
     frame_height: int = 200
     reach_radius: float = 0.05  # [m]: the hand "reaches" the target below this distance
     keep_checkpoints: bool = False
-    # Extra Hydra overrides of every training run (diagnostics, e.g. ["algo.eta0_std=0"]); the
+    # Extra Hydra overrides of every training run (diagnostics, e.g. ["algo.explore.eta0_std=0"]); the
     # thesis' setup is the empty list.
     train_overrides: list[str] = field(default_factory=list)
     # Only for fig4_9 (Fig 4.10): the iterations whose policies the traces show besides the
