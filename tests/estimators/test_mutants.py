@@ -104,6 +104,10 @@ def test_weights_beyond_the_float_range_are_scaled_per_trial(gen):
         torch.testing.assert_close(both.eta[i:i + 1], alone.eta, rtol=1e-12, atol=0)
         torch.testing.assert_close(both.tau[i:i + 1], alone.tau, rtol=1e-12, atol=0)
     assert bool((both.eta[1] != 0).all()) and bool(torch.isfinite(both.eta).all())
+    # and without trial dims (pgpe.x_pgpe_gradient__mutmut_45, _52: the scale squeezed at dim 2)
+    single = pgpe_gradient(theta[0], r[0], eta[0], tau[0], log_weights=lw[0])
+    torch.testing.assert_close(single.eta, both.eta[0], rtol=1e-12, atol=0)
+    torch.testing.assert_close(single.tau, both.tau[0], rtol=1e-12, atol=0)
 
 
 def test_weight_range_with_equal_means_and_a_wider_sampler():
@@ -189,3 +193,125 @@ def test_every_bound_against_its_formula_at_generic_values():
     cor = iw_pgpe_ob_variance_upper_bounds(a, b, g, t, tau, n, w_lo, w_hi)  # Cor. 4.4
     assert cor.eta.item() == approx(h2 * big_b * (b**2 * w_hi - a**2 * w_lo) / n) and cor.tau.item() == approx(2 * cor.eta.item())
     assert pgpe_variance_upper_bounds(b, 1.0, t, tau, n).eta.item() == approx(b**2 * t**2 * big_b / n)  # γ = 1
+
+
+def test_rho_gradient_norm_over_the_last_dim_for_any_trial_dims(gen):
+    """pgpe.xǁRhoGradientǁnorm__mutmut_4, _7 (sum over dim 1): ‖∇ρĴ‖ per trial for *B = () and
+    *B = (2, 3)."""
+    from pgpe_rl.estimators import RhoGradient
+
+    for batch in ((), (2, 3)):
+        e, t = torch.randn(*batch, 4, generator=gen, dtype=D64), torch.randn(*batch, 4, generator=gen, dtype=D64)
+        want = torch.cat([e, t], -1).norm(dim=-1)
+        torch.testing.assert_close(RhoGradient(e, t).norm(), want, rtol=1e-14, atol=0)
+
+
+def test_per_coordinate_and_blockwise_baselines_check_the_log_weights(gen):
+    """pgpe.x_pgpe_optimal_baseline__mutmut_6, _11, per_coordinate _6, _11 and blockwise _6, _11
+    (the log-weights not validated): a log_weights of the wrong shape is a clear error naming it."""
+    from pgpe_rl.estimators import (
+        pgpe_optimal_baseline,
+        pgpe_optimal_baseline_blockwise,
+        pgpe_optimal_baseline_per_coordinate,
+    )
+
+    theta = torch.randn(2, 5, 3, generator=gen, dtype=D64)
+    r, eta, tau = torch.randn(2, 5, generator=gen, dtype=D64), torch.zeros(2, 3, dtype=D64), torch.ones(2, 3, dtype=D64)
+    for fn in (pgpe_optimal_baseline, pgpe_optimal_baseline_per_coordinate, pgpe_optimal_baseline_blockwise):
+        with pytest.raises(ValueError, match="log_weights"):
+            fn(theta, r, eta, tau, torch.zeros(2, 4, dtype=D64))
+
+
+def test_leave_one_out_with_two_samples_is_the_other_sample():
+    """baselines.x_leave_one_out_weighted_mean_log_space__mutmut_12 (top-3 of 2 logits)."""
+    from pgpe_rl.estimators import leave_one_out_weighted_mean_log_space
+
+    out = leave_one_out_weighted_mean_log_space(torch.tensor([[1.0, 5.0]], dtype=D64), torch.tensor([[0.3, -2.0]], dtype=D64))
+    assert out.tolist() == [[5.0, 1.0]]
+
+
+def test_a_scaled_coefficient_of_exactly_one_is_scaled_back():
+    """baselines.x_unscale__mutmut_9 (an x of exactly 1 left unscaled): one sample, log w = 200
+    (the scaled path), score 1 and return 1 give ∇η Ĵ = e^200 exactly as in linear space."""
+    theta, r = torch.ones(1, 1, 1, dtype=D64), torch.ones(1, 1, dtype=D64)
+    eta, tau = torch.zeros(1, 1, dtype=D64), torch.ones(1, 1, dtype=D64)
+    g = pgpe_gradient(theta, r, eta, tau, log_weights=torch.full((1, 1), 200.0, dtype=D64))
+    assert g.eta.item() == pytest.approx(math.exp(200.0), rel=1e-14)
+
+
+def test_advantage_coefficients_default_and_large_weights(gen):
+    """baselines.x_advantage_coefficients__mutmut_1 (default b = 1), _10, _14 (a block left in
+    the scaled units): c = w (R − b) exactly, also with weights beyond e^177 (the scaled path)."""
+    from pgpe_rl.estimators import advantage_coefficients
+
+    r = torch.randn(2, 4, generator=gen, dtype=D64)
+    c_eta, c_tau = advantage_coefficients(r)
+    assert torch.equal(c_eta[..., 0], r) and torch.equal(c_tau[..., 0], r)
+    lw = torch.full((2, 4), 200.0, dtype=D64) + 0.01 * torch.randn(2, 4, generator=gen, dtype=D64)
+    c_eta, c_tau = advantage_coefficients(r, (0.5, -0.5), lw)
+    torch.testing.assert_close(c_eta[..., 0], lw.exp() * (r - 0.5), rtol=1e-13, atol=0)
+    torch.testing.assert_close(c_tau[..., 0], lw.exp() * (r + 0.5), rtol=1e-13, atol=0)
+
+
+def test_weight_range_with_equal_widths_and_batched_trials():
+    """importance.x_log_importance_weight_range__mutmut_39, _56 (τ = τ′ treated as τ < τ′ or
+    τ > τ′), _65, _68 (summed over the trial dims too): τ = τ′ with η ≠ η′ is unbounded both
+    ways; each trial gets its own range."""
+    eta = torch.tensor([[0.0], [0.0]], dtype=D64)
+    tau = torch.tensor([[1.0], [0.5]], dtype=D64)
+    eta_p, tau_p = torch.tensor([[0.5], [0.0]], dtype=D64), torch.tensor([[1.0], [1.0]], dtype=D64)
+    lo, hi = log_importance_weight_range(eta, tau, eta_p, tau_p)
+    assert lo.shape == hi.shape == (2,)
+    assert lo[0].item() == -math.inf and hi[0].item() == math.inf
+    assert lo[1].item() == -math.inf and hi[1].item() == pytest.approx(math.log(2.0), rel=1e-14)
+
+
+def test_policy_mean_one_feature_one_action_without_trial_dims(gen):
+    """scores.x_policy_mean__mutmut_8 (mu unsqueezed at dim 3): the ℓ = k = 1 fast path with
+    *B = () is Mᵀφ(s)."""
+    from pgpe_rl.estimators import policy_mean
+
+    features = torch.randn(3, 4, 1, generator=gen, dtype=D64)
+    mu = torch.tensor([[0.7]], dtype=D64)
+    assert torch.equal(policy_mean(features, mu), features * 0.7)
+
+
+def test_truncation_mask_is_boolean_and_caps_below_one_are_allowed(gen):
+    """importance.x_truncate_log_weights__mutmut_5, _7 (the no-truncation mask not boolean), _10
+    (c ≤ 1 rejected): c = 0.5 caps every weight at 0.5."""
+    from pgpe_rl.estimators import truncate_log_weights
+
+    lw = torch.randn(2, 6, generator=gen, dtype=D64)
+    same, mask = truncate_log_weights(lw, None)
+    assert same is lw and mask.dtype == torch.bool and not mask.any()
+    capped, mask = truncate_log_weights(lw, 0.5)
+    assert mask.dtype == torch.bool and torch.equal(mask, lw > math.log(0.5))
+    assert torch.equal(capped, lw.clamp(max=math.log(0.5)))
+    # a weight exactly at the cap is not counted as truncated (importance.x_truncate_log_weights__mutmut_15)
+    _, mask = truncate_log_weights(torch.tensor([math.log(2.0), 0.0], dtype=D64), 2.0)
+    assert mask.tolist() == [False, False]
+
+
+def test_products_beyond_the_float_range_cancel_in_the_scaled_path():
+    """baselines.x__may_overflow__mutmut_4 (the scaled path only from log w > 887): with w = e^700
+    each w·R·f overflows (±inf, and their mean NaN), but the two samples' contributions cancel:
+    the estimate is exactly 0."""
+    theta = torch.tensor([[[1.0], [-1.0]]], dtype=D64)
+    r = torch.full((1, 2), 1e10, dtype=D64)
+    g = pgpe_gradient(theta, r, torch.zeros(1, 1, dtype=D64), torch.ones(1, 1, dtype=D64),
+                      log_weights=torch.full((1, 2), 700.0, dtype=D64))
+    assert g.eta.tolist() == [[0.0]] and g.tau.tolist() == [[0.0]]
+
+
+def test_symmetric_split_tolerance_is_relative_to_the_sample_scale():
+    """pgpe.x_symmetric_split__mutmut_19, _20, _24 (the scale of the mirror check changed): a pair
+    off by 80 eps of its scale |θ⁺| + |θ⁻| + |η| + 1 is rejected, one off by 40 eps accepted."""
+    eps = torch.finfo(D64).eps
+    tau, r = torch.ones(1, 1, dtype=D64), torch.zeros(1, 2, dtype=D64)
+    eta = torch.zeros(1, 1, dtype=D64)  # scale 0.5 + 0.5 + 0 + 1 = 2
+    bad = torch.tensor([[[0.5], [-0.5 + 80 * eps * 2]]], dtype=D64)
+    with pytest.raises(ValueError, match="mirror images"):
+        symmetric_pgpe_gradient(bad, r, eta, tau)
+    eta = torch.full((1, 1), 10.0, dtype=D64)  # scale 11 + 9 + 10 + 1 = 31
+    ok = torch.tensor([[[11.0], [9.0 + 40 * eps * 31]]], dtype=D64)
+    symmetric_pgpe_gradient(ok, r, eta, tau)
