@@ -703,8 +703,17 @@ def main() -> None:
     """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``. Every job's
     config is checked (:class:`ValidateFirst`, :func:`check_config`) before Hydra creates its
     directory."""
+    import sys
+
     import hydra
 
+    from pgpe_rl._optional import check_launcher
+
+    try:  # before Hydra, which would only say that hydra/launcher/<name> is not a config
+        check_launcher(sys.argv[1:])
+    except ModuleNotFoundError as err:
+        print(f"ModuleNotFoundError: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
     quiet_libraries()
 
     @hydra.main(config_path="pkg://pgpe_rl.configs", config_name="config", version_base="1.3")

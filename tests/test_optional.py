@@ -58,3 +58,16 @@ def test_a_launcher_without_its_plugin_names_the_extra(launcher, module, monkeyp
     with pytest.raises(ModuleNotFoundError, match=r"pip install -c constraints.txt 'pgpe_rl\[launchers\]'"):
         check_launcher(["-m", f"hydra/launcher={launcher}", "seed=0,1"])
     check_launcher(["-m", "seed=0,1"])  # no launcher asked for
+
+
+def test_pgpe_train_with_a_missing_launcher_plugin_exits_with_the_hint(monkeypatch, capsys, tmp_path):
+    from pgpe_rl.train import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(sys.modules, "hydra_plugins.hydra_joblib_launcher", None)
+    monkeypatch.setattr(sys, "argv", ["pgpe-train", "-m", "hydra/launcher=joblib", "seed=0,1"])
+    with pytest.raises(SystemExit) as exc:
+        main()
+    assert exc.value.code == 1
+    assert "pip install -c constraints.txt 'pgpe_rl[launchers]'" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing written
