@@ -197,6 +197,7 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=rwr", "algo.truncation=2"], r"algo\.weighting='none': algo\.truncation"),
     (["algo=r3", "algo.optim.updates_per_iteration=2"], r"algo\.optim\.updates_per_iteration=2: the EM update .* one update per iteration"),
     (["algo=iw_reinforce_ob", "algo.explore.growth=2"], r"algo\.explore\.growth=2\.0: .* PGPE family"),
+    (["algo=reinforce_ob", "algo.optim.tau_max_change=0.2"], r"algo\.optim\.tau_max_change=0\.2: bounds τ of p\(θ\|ρ\): a PGPE option"),
     (["algo=iw_pgpe_ob_plus", "algo.natural=true"], r"algo\.natural=True: algo\.optim\.kind=trust_region"),
     (["algo=iw_pgpe_ob_plus", "algo.explore.growth=1"], r"algo\.explore\.growth=1\.0: must be > 1"),
     (["algo=iw_pgpe_ob_plus", "algo.optim.min_ess=0"], r"algo\.optim\.min_ess=0\.0: must be in \(0, 1\]"),

@@ -156,3 +156,29 @@ def test_store_without_trajectories_or_memory_mapped_gives_the_same_rho(tmp_path
         full = _Run(compose_cfg(*args), str(tmp_path / "probe_full"))
         full.iterate(0)
         assert "trajectory" in full.store.read().keys()  # the PGPE records carry it by default
+
+
+def test_lr_decay_and_a_separate_tau_step_survive_a_resume(tmp_path):
+    """algo.optim.lr_decay multiplies every optimizer's step size after each iteration and
+    algo.optim.tau_lr steps τ with its own SGD; both are in the checkpoint, so a resumed run ends
+    on the uninterrupted run's ρ."""
+    import glob
+
+    from pgpe_rl.train import _Run
+
+    args = ("algo=pgpe_ob", "env=toy", "trials=2", "episodes=4", "iterations=4", "eval_episodes=2", "logger=none",
+            "algo.optim.kind=sgd", "algo.optim.lr=0.1", "algo.optim.lr_decay=0.5", "algo.optim.tau_lr=0.05")
+    run = _Run(compose_cfg(*args), str(tmp_path / "probe"))
+    tau = run.params.tau.detach().clone()
+    for it in range(3):
+        run.iterate(it)
+    main, scale = run.opts
+    assert main.param_groups[0]["params"] == [run.params.eta] and scale.param_groups[0]["params"] == [run.params.tau]
+    assert main.param_groups[0]["lr"] == 0.1 * 0.5**3 and scale.param_groups[0]["lr"] == 0.05 * 0.5**3
+    assert not torch.equal(run.params.tau.detach(), tau)
+
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    os.unlink(sorted(glob.glob(str(tmp_path / "ref" / "checkpoints" / "ckpt_*.pt")))[-1])
+    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
