@@ -10,10 +10,7 @@ tensors, the bytes per record, the formula's bytes and the growth of the process
 while filling (which also counts the transient records of one iteration). With ``--memmap DIR``
 the store lives in memory-mapped files under DIR instead (``memmap_dir``).
 
-    python -m benchmarks.store_memory [--records 100000] [--per-iteration 1000] [--memmap DIR]
-
-(as a module: run as a script, ``benchmarks/mujoco.py`` would shadow the ``mujoco`` package that
-torchrl probes on import).
+    python benchmarks/store_memory.py [--records 100000] [--per-iteration 1000] [--memmap DIR]
 """
 
 from __future__ import annotations
@@ -21,12 +18,19 @@ from __future__ import annotations
 import argparse
 import gc
 import os
+import sys
 import tempfile
+from pathlib import Path
 
-import torch
-from tensordict import TensorDict
+# Run as a script, this file's folder comes first on sys.path and benchmarks/mujoco.py would
+# shadow the mujoco package that torchrl imports.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
-from pgpe_rl.data import EpisodeStore
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from pgpe_rl.data import EpisodeStore  # noqa: E402
 
 D, T, OBS, ACT = 162, 100, 18, 9
 
