@@ -107,6 +107,7 @@ def episode_policy(
     *,
     dtype: torch.dtype = torch.float64,
     normalize_obs: bool = False,
+    trials: int = 1,
     normalizer: nn.Module | None = None,
     clip_actions: bool = True,
     policy: nn.Module | None = None,
@@ -119,7 +120,8 @@ def episode_policy(
         feature_map: φ (``out_features`` = ℓ); θ has d = ℓ·k (or ``policy.param_dim``).
         num_episodes: E.
         dtype: the policy's dtype (observations are cast to it).
-        normalize_obs: put a new :class:`~pgpe_rl.envs.ObservationNormalizer` before φ.
+        normalize_obs: put a new :class:`~pgpe_rl.envs.ObservationNormalizer` before φ, with
+            statistics per trial (``trials`` B: episode b·N + n is trial b's).
         normalizer: put this one there instead (e.g. the training policy's, in the evaluation
             policy: the same module, so the same map).
         clip_actions: clip a to the action spec's bounds.
@@ -145,7 +147,7 @@ def episode_policy(
         inner,
         num_episodes,
         dtype=dtype,
-        normalizer=normalizer if normalizer is not None else ObservationNormalizer(obs_dim) if normalize_obs else None,
+        normalizer=normalizer if normalizer is not None else ObservationNormalizer(obs_dim, trials=trials) if normalize_obs else None,
         action_low=low,
         action_high=high,
         action_dtype=action_spec.dtype,
@@ -334,14 +336,25 @@ class EpisodeCollector:
             raise ValueError("theta contains NaN or inf")
         _check_sampler(theta, eta, tau)
         normalizer = self.policy.normalizer
-        stats = None if normalizer is None else (normalizer.loc.clone(), normalizer.scale.clone())
+        stats = None
+        if normalizer is not None:
+            trials = math.prod(theta.shape[:-2])
+            if normalizer.trials not in (1, trials):
+                raise ValueError(
+                    f"the normaliser has statistics for {normalizer.trials} trials; theta "
+                    f"{tuple(theta.shape)} has {trials}"
+                )
+            stats = (normalizer.loc.clone(), normalizer.scale.clone())
         data = self.rollout(theta.detach().reshape(self.num_episodes, -1).to(self.policy.dtype))
         batch = episode_batch(
             data, theta, horizon=self.horizon, gamma=gamma, iteration=iteration, eta=eta, tau=tau, obs_stats=stats
         )
         if normalizer is not None and update_normalizer:
             traj = batch.records.get("trajectory")
-            normalizer.update(traj.get("observation"), traj.get("mask"))
+            obs, mask = traj.get("observation"), traj.get("mask")
+            if normalizer.trials > 1:  # [*B, N, T, o] → [B, N·T, o]
+                obs, mask = obs.reshape(normalizer.trials, -1, obs.shape[-1]), mask.reshape(normalizer.trials, -1)
+            normalizer.update(obs, mask)
         return batch
 
     # ------------------------------------------------------------------ lifetime
@@ -390,6 +403,11 @@ def episode_batch(
     length L, its mask, its return Σ_{t<L} γ^t r_t (the zero-padded rewards through
     :func:`~pgpe_rl.collectors.discounted_return`). Frames after the end, whatever the env wrote
     there, are zeroed before the non-finite check, so only the episode itself is checked.
+    ``obs_stats``: the normaliser's (loc, scale) ``[B', o]`` (B' = 1 or prod(B)) the episodes ran
+    under, recorded as ``obs_loc``/``obs_scale``.
+
+    ``trajectories`` of the returned batch: ``observation``, ``action``, ``("next", "reward")``
+    and ``mask``, ``[*B, N, T]`` (not TorchRL's full rollout layout).
     """
     _check_sampler(theta, eta, tau)
     batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
@@ -452,10 +470,11 @@ def episode_batch(
         records.set("sampler_eta", eta.detach().unsqueeze(-2).expand(*full, d))
         records.set("sampler_tau", tau.detach().unsqueeze(-2).expand(*full, d))
         records.set("sample_log_prob", hyper_log_prob(theta.detach(), eta.detach(), tau.detach()))
-    if obs_stats is not None:
-        loc, scale = obs_stats
-        records.set("obs_loc", loc.to(theta.dtype).expand(*full, loc.shape[-1]))
-        records.set("obs_scale", scale.to(theta.dtype).expand(*full, scale.shape[-1]))
+    if obs_stats is not None:  # [B', o] with B' = 1 or prod(B): each record's trial's
+        for key, stat in zip(("obs_loc", "obs_scale"), obs_stats):
+            o = stat.shape[-1]
+            shape = (*([1] * len(batch_shape)), 1, o) if stat.shape[0] == 1 else (*batch_shape, 1, o)
+            records.set(key, stat.to(theta.dtype).reshape(shape).expand(*full, o))
     trajectories = TensorDict(
         {"observation": trajectory.get("observation"), "action": trajectory.get("action"),
          "next": {"reward": reward_b.unsqueeze(-1)}, "mask": trajectory.get("mask")},

@@ -14,7 +14,7 @@ Around the θ-policy (:class:`LinearPolicy` by default, anything with ``param_di
 1. the observation is cast to the policy's ``dtype`` (Gymnasium's MuJoCo tasks observe in
    float64, its classic-control ones in float32);
 2. the optional :class:`pgpe_rl.envs.ObservationNormalizer` is applied (its frozen ``loc`` and
-   ``scale``);
+   ``scale``; with B trials, episode e = b·N + n uses trial b's);
 3. a = Θₑᵀ φ(s) (Eq. 2.3), clipped to the action bounds if given, cast to the action dtype.
 
 The clip makes the action in the tensordict the action applied: an env that charges a cost on
@@ -73,6 +73,10 @@ class EpisodePolicy(TensorDictModuleBase):
         self.num_episodes = num_episodes
         self.dtype = dtype
         self.normalizer = normalizer
+        if normalizer is not None and num_episodes % normalizer.trials:
+            raise ValueError(
+                f"the normaliser's {normalizer.trials} trials must divide the {num_episodes} episodes"
+            )
         self.action_dtype = dtype if action_dtype is None else action_dtype
         self.observation_key, self.action_key, self.index_key = observation_key, action_key, index_key
         self.in_keys = [observation_key]
@@ -114,7 +118,11 @@ class EpisodePolicy(TensorDictModuleBase):
         """Tensor-level forward: observation ``[n, o]`` and the episode of each row → action."""
         obs = observation.to(self.dtype)
         if self.normalizer is not None:
-            obs = self.normalizer(obs)
+            if self.normalizer.trials == 1:
+                obs = self.normalizer(obs)
+            else:  # episode e = b·N + n belongs to trial b
+                episodes = torch.arange(obs.shape[0]) if index is None else index.reshape(-1)
+                obs = self.normalizer(obs, episodes // (self.num_episodes // self.normalizer.trials))
         if index is None:
             if obs.shape[0] != self.num_episodes:
                 raise ValueError(

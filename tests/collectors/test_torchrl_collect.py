@@ -211,14 +211,17 @@ def test_normaliser_is_frozen_per_collection_recorded_and_applied_identically_in
         assert torch.equal(first["obs_scale"], torch.ones(n, 4, dtype=torch.float64))
         assert norm.count.item() == first["length"].sum().item()  # the collected states, masked
         states = first["trajectory", "observation"][first["trajectory", "mask"]]
-        torch.testing.assert_close(norm.mean, states.mean(0), rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(norm.mean[0], states.mean(0), rtol=1e-12, atol=1e-15)
+        # the running statistics moved, the applied map did not: still the identity
+        frozen = ev.collect(theta, gamma=1.0, update_normalizer=False).records
+        assert torch.equal(frozen["obs_loc"], first["obs_loc"]) and torch.equal(frozen["obs_scale"], first["obs_scale"])
+        assert torch.equal(frozen["trajectory", "action"], first["trajectory", "action"])  # same seeds, same map
         norm.refresh()
-        ev.collect(theta, gamma=1.0, update_normalizer=False)  # eval's first episodes (seed 2 + e)
         count = norm.count.clone()
         second = train.collect(theta, gamma=1.0).records
         evaluated = ev.collect(theta, gamma=1.0, update_normalizer=False).records
         assert torch.equal(norm.count, count + second["length"].sum())  # eval added nothing
-        assert torch.equal(second["obs_loc"][0], norm.loc) and torch.equal(second["obs_scale"][0], norm.scale)
+        assert torch.equal(second["obs_loc"][0], norm.loc[0]) and torch.equal(second["obs_scale"][0], norm.scale[0])
         # same θ, same initial states, same frozen map: the same episodes, bit for bit
         for key in ("length", "return", ("trajectory", "action"), ("trajectory", "observation")):
             assert torch.equal(evaluated[key], second[key])
@@ -228,6 +231,58 @@ def test_normaliser_is_frozen_per_collection_recorded_and_applied_identically_in
     s = torch.randn(n, 4, generator=gen, dtype=torch.float64)
     assert torch.equal(restored.act(s)["action"], policy.act(s)["action"])
     assert torch.equal(restored.normalizer.m2, norm.m2)
+
+
+def test_each_trial_normalises_with_its_own_statistics(gen):
+    """Two trials of two episodes: each trial's normaliser sees its own episodes' states only,
+    its records carry its own (loc, scale), and a collection is the same whatever the other
+    trial's statistics are."""
+    trials, n, horizon = 2, 2, 1000
+    env = make_gym_env("InvertedPendulum-v5", trials * n, seed=4)
+    policy = episode_policy(env, IdentityBiasFeatures(4), trials * n, normalize_obs=True, trials=trials)
+    norm = policy.normalizer
+    theta = _theta(gen, (trials, n, 5), 0.3)
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        first = collector.collect(theta, gamma=1.0).records
+        for b in range(trials):
+            states = first[b]["trajectory", "observation"][first[b]["trajectory", "mask"]]
+            assert norm.count[b].item() == states.shape[0]
+            torch.testing.assert_close(norm.mean[b], states.mean(0), rtol=1e-12, atol=1e-15)
+        norm.refresh()
+        env.set_seed(4)
+        second = collector.collect(theta, gamma=1.0, update_normalizer=False).records
+        assert torch.equal(second["obs_loc"], norm.loc.unsqueeze(1).expand(trials, n, 4))
+        with torch.no_grad():  # move trial 1's map: trial 0's episodes do not change
+            norm.loc[1] += 1.0
+        env.set_seed(4)
+        third = collector.collect(theta, gamma=1.0, update_normalizer=False).records
+    assert torch.equal(third[0]["trajectory", "action"], second[0]["trajectory", "action"])
+    assert not torch.equal(third[1]["trajectory", "action"], second[1]["trajectory", "action"])
+    with pytest.raises(ValueError, match="the normaliser's 3 trials must divide the 4 episodes"):
+        episode_policy(env, IdentityBiasFeatures(4), 4, normalize_obs=True, trials=3)
+
+
+def test_a_remapped_record_is_what_its_theta_earns_under_the_new_map(gen):
+    """Collect under map 1, refresh to map 2, remap the records: running the remapped θ′ under
+    map 2 from the same initial states gives the same episodes (so the stored return is θ′'s)."""
+    from pgpe_rl.envs import remap_records
+
+    n, horizon = 4, 1000
+    env = make_gym_env("InvertedPendulum-v5", n, seed=9)
+    policy = episode_policy(env, IdentityBiasFeatures(4), n, normalize_obs=True)
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        collector.collect(_theta(gen, (n, 5), 0.3), gamma=1.0)
+        policy.normalizer.refresh()  # map 1
+        env.set_seed(9)
+        theta = _theta(gen, (n, 5), 1.0)
+        first = collector.collect(theta, gamma=1.0).records
+        assert policy.normalizer.refresh().item() > 0.1  # map 2 differs
+        remapped = remap_records(first, policy.normalizer, action_dim=1)
+        env.set_seed(9)
+        again = collector.collect(remapped["theta"], gamma=1.0, update_normalizer=False).records
+    assert torch.equal(again["length"], first["length"])
+    torch.testing.assert_close(again["return"], first["return"], rtol=0, atol=0)
+    torch.testing.assert_close(again["trajectory", "action"], first["trajectory", "action"], rtol=1e-6, atol=1e-6)
 
 
 def test_no_process_is_started_by_default(gen):
