@@ -315,3 +315,42 @@ def test_symmetric_split_tolerance_is_relative_to_the_sample_scale():
     eta = torch.full((1, 1), 10.0, dtype=D64)  # scale 11 + 9 + 10 + 1 = 31
     ok = torch.tensor([[[11.0], [9.0 + 40 * eps * 31]]], dtype=D64)
     symmetric_pgpe_gradient(ok, r, eta, tau)
+
+
+def test_a_wrong_baseline_shape_names_the_baseline_or_its_block(gen):
+    """baselines.x__expand__mutmut_18–22, x__advantages__mutmut_9, _14, _19, _24 (the message
+    says "block" for the wrong form): one baseline and a (b_η, b_τ) pair are named as such."""
+    from pgpe_rl.estimators import advantage_coefficients
+
+    r, bad = torch.randn(2, 5, generator=gen, dtype=D64), torch.zeros(2, 1, 1, 1, dtype=D64)
+    with pytest.raises(ValueError, match=r"^a baseline must be a float or have shape \[\*B\]"):
+        advantage_coefficients(r, bad)
+    with pytest.raises(ValueError, match=r"^a baseline block must be a float or have shape \[\*B\]"):
+        advantage_coefficients(r, (0.0, bad))
+
+
+def test_weighted_mean_falls_back_per_trial():
+    """baselines.x_weighted_mean_log_space__mutmut_2, _4 ("every logit −inf" decided over all
+    trials): a trial whose weights are all zero gets the plain mean while the others keep theirs."""
+    from pgpe_rl.estimators import weighted_mean_log_space
+
+    v = torch.tensor([[1.0, 3.0], [1.0, 3.0]], dtype=D64)
+    logits = torch.tensor([[-math.inf, -math.inf], [0.0, math.log(3.0)]], dtype=D64)
+    assert weighted_mean_log_space(v, logits).tolist() == [2.0, 2.5]
+
+
+def test_optimal_constant_baseline_defaults_and_its_zero_denominator_fallback():
+    """baselines.x_optimal_constant_baseline__mutmut_1 (leave-one-out by default), _14, _17, _19,
+    _21, _22 (the fallback for Σ w² q = 0 not the w²-weighted mean), and
+    x_scaled_advantage_coefficients__mutmut_1 (default b = 1)."""
+    from pgpe_rl.estimators import optimal_constant_baseline
+    from pgpe_rl.estimators.baselines import scaled_advantage_coefficients
+
+    r = torch.tensor([[1.0, 6.0]], dtype=D64)
+    q = torch.tensor([[2.0, 3.0]], dtype=D64)
+    assert optimal_constant_baseline(r, q).shape == (1,)
+    # every θ at η (q = 0): the documented fallback is Σ w² R / Σ w², here (1·1 + 4·6)/5
+    out = optimal_constant_baseline(r, torch.zeros_like(q), torch.tensor([[0.0, math.log(2.0)]], dtype=D64))
+    assert out.item() == pytest.approx(5.0, rel=1e-14)
+    c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(r)
+    assert torch.equal(c_eta[..., 0], r) and torch.equal(c_tau[..., 0], r) and s_eta is None and s_tau is None
