@@ -33,14 +33,35 @@ to the first read of each key). The fused engine keeps the env's transition and 
 (contiguous copies), returning views.
 
     python benchmarks/collect.py [--repeats 7] [--threads 1] [--horizon 40]
+
+``--gym`` times instead the path of every other env, TorchRL's collectors
+(:class:`pgpe_rl.collectors.EpisodeCollector` over :func:`pgpe_rl.envs.make_gym_env`, in
+process), on a Gymnasium MuJoCo task (Hopper-v5 by default, E = 100 parallel episodes =
+``trials=10 episodes=10``, T = 1000), against a bare ``gymnasium.vector.SyncVectorEnv`` loop of
+the same linear policy a = clip(Θᵀ[s; 1]) that stops when every episode has ended, in the same
+run, interleaved, same seeds (the returns of the two are checked equal). Three regimes of θ:
+``tau0`` (θ ~ N(0, 1), a default run's first iteration: episodes of a few steps), ``zero``
+(θ = 0: ~150 steps) and ``full`` (θ = 0 with ``terminate_when_unhealthy=False``: all T steps).
+Then peak memory (summed RSS and PSS of the process and its children, sampled every 0.1 s, each
+path in a fresh process) and s/iteration at T steps of the ``full`` regime: the old path,
+torchrl's ``GymEnv(id, num_envs=n)`` as ``pgpe_rl/train.py`` built it (an ``AsyncVectorEnv``, one
+spawned process per episode, stepped by ``env.rollout``), at ``--old-processes`` (10) processes
+only, extrapolated to E linearly in the processes (100 processes would take the shared machine's
+memory), and the new in-process path at 10 and at E.
+
+    python benchmarks/collect.py --gym [--gym-env Hopper-v5] [--episodes 100] [--gym-repeats 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import statistics
+import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -144,14 +165,213 @@ def bench(task: str, n: int, horizon: int, repeats: int) -> dict[str, float]:
     return {name: steps / statistics.median(ts) for name, ts in times.items()}
 
 
+# --------------------------------------------------------------------- Gymnasium tasks (--gym)
+def bare_gym_loop(env_id: str, theta, horizon: int, seed: int, gamma: float, **make_kwargs):
+    """The same policy on ``gymnasium.vector.SyncVectorEnv`` (Gymnasium's own in-process vector
+    env, autoreset on), stopped once every episode has ended: (returns [E], episode-steps)."""
+    import gymnasium as gym
+    import numpy as np
+
+    e = theta.shape[0]
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, **make_kwargs)] * e)
+    obs, _ = envs.reset(seed=seed)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    k = low.shape[0]
+    w = theta.reshape(e, -1, k)
+    alive, ret, steps = np.ones(e, dtype=bool), np.zeros(e), 0
+    for t in range(horizon):
+        phi = np.concatenate([obs.astype(np.float64), np.ones((e, 1))], axis=1)
+        a = np.clip(np.einsum("el,elk->ek", phi, w), low, high).astype(envs.single_action_space.dtype)
+        obs, r, terminated, truncated, _ = envs.step(a)
+        ret += np.where(alive, gamma**t * r, 0.0)
+        steps += int(alive.sum())
+        alive &= ~(terminated | truncated)
+        if not alive.any():
+            break
+    envs.close()
+    return ret, steps
+
+
+def _gym_regime(regime: str, e: int, d: int) -> tuple[torch.Tensor, dict]:
+    gen = torch.Generator().manual_seed(0)
+    if regime == "tau0":
+        return torch.randn((e, d), generator=gen, dtype=torch.float64), {}
+    if regime == "zero":
+        return torch.zeros((e, d), dtype=torch.float64), {}
+    return torch.zeros((e, d), dtype=torch.float64), {"terminate_when_unhealthy": False}
+
+
+def gym_throughput(env_id: str, episodes: int, horizon: int, repeats: int, regimes: list[str]) -> None:
+    from pgpe_rl.collectors import EpisodeCollector, episode_policy
+    from pgpe_rl.envs import IdentityBiasFeatures, make_gym_env
+
+    label = " (trials=10 episodes=10)" if episodes == 100 else ""
+    print(f"\n{env_id}, E = {episodes} episodes{label}, T = {horizon}, median of {repeats}; "
+          "ours = EpisodeCollector (torchrl Collector, in process), bare = gymnasium SyncVectorEnv loop")
+    print(f"{'regime':<8}{'steps':>8}{'ours s/it':>11}{'bare s/it':>11}{'ours steps/s':>14}{'bare/ours time':>16}{'max |ΔR|':>10}")
+    for regime in regimes:
+        probe = make_gym_env(env_id, 1)
+        obs_dim = probe.observation_spec["observation"].shape[-1]
+        k = probe.action_spec.shape[-1]
+        probe.close()
+        theta, make_kwargs = _gym_regime(regime, episodes, (obs_dim + 1) * k)
+        env = make_gym_env(env_id, episodes, seed=0, **make_kwargs)
+        policy = episode_policy(env, IdentityBiasFeatures(obs_dim), episodes)
+        ours_t, bare_t, steps, worst = [], [], 0, 0.0
+        with EpisodeCollector(env, policy, horizon=horizon) as collector:
+            for _ in range(repeats):
+                env.set_seed(0)  # the same episodes every time (slot i: seed i), as the bare loop
+                start = time.perf_counter()
+                batch = collector.collect(theta, gamma=1.0)
+                ours_t.append(time.perf_counter() - start)
+                start = time.perf_counter()
+                ret, steps = bare_gym_loop(env_id, theta.numpy(), horizon, 0, 1.0, **make_kwargs)
+                bare_t.append(time.perf_counter() - start)
+                assert int(batch.records["length"].sum()) == steps, "the two loops ran different episodes"
+                worst = max(worst, float((batch.returns - torch.from_numpy(ret)).abs().max()))
+        env.close()
+        o, b = statistics.median(ours_t), statistics.median(bare_t)
+        print(f"{regime:<8}{steps:>8}{o:>11.3f}{b:>11.3f}{steps / o:>14.0f}{b / o:>16.2f}{worst:>10.1e}")
+
+
+def _tree(pid: int) -> list[int]:
+    """pid and its live descendants, from /proc."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                children.setdefault(int(fields[1]), []).append(int(entry))
+    out, todo = [pid], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _memory(pids: list[int]) -> tuple[int, int]:
+    """(Σ RSS, Σ PSS) in bytes; PSS shares each page among the processes mapping it."""
+    rss = pss = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/smaps_rollup") as f:
+                for line in f:
+                    if line.startswith("Rss:"):
+                        rss += int(line.split()[1]) * 1024
+                    elif line.startswith("Pss:"):
+                        pss += int(line.split()[1]) * 1024
+        except OSError:
+            pass
+    return rss, pss
+
+
+class _PeakMemory(threading.Thread):
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.stop, self.peak_rss, self.peak_pss, self.processes = threading.Event(), 0, 0, 1
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            pids = _tree(os.getpid())
+            rss, pss = _memory(pids)
+            self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+            self.processes = max(self.processes, len(pids))
+            time.sleep(0.1)
+
+
+def gym_measure(path: str, env_id: str, n: int, horizon: int) -> None:
+    """One path in this (fresh) process: build, one collection of T steps, peak memory; prints JSON."""
+    sampler = _PeakMemory()
+    sampler.start()
+    start = time.perf_counter()
+    from pgpe_rl.collectors import EpisodeCollector, episode_policy
+    from pgpe_rl.envs import IdentityBiasFeatures, make_gym_env
+
+    kwargs = {"terminate_when_unhealthy": False}
+    probe = make_gym_env(env_id, 1)
+    obs_dim, k = probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
+    probe.close()
+    theta = torch.zeros((n, (obs_dim + 1) * k), dtype=torch.float64)
+    if path == "old":
+        from torchrl.envs import GymEnv
+
+        env = GymEnv(env_id, num_envs=n, **kwargs)  # pgpe_rl/train.py's build_env before issue 13
+        policy = episode_policy(env, IdentityBiasFeatures(obs_dim), n)
+        policy.set_theta(theta)
+        built = time.perf_counter()
+        env.rollout(horizon, policy, break_when_any_done=False)  # collect_linear's engine="rollout"
+        steps = n * horizon
+        env.close()
+    else:
+        env = make_gym_env(env_id, n, seed=0, **kwargs)
+        policy = episode_policy(env, IdentityBiasFeatures(obs_dim), n)
+        collector = EpisodeCollector(env, policy, horizon=horizon)
+        built = time.perf_counter()
+        steps = int(collector.collect(theta, gamma=1.0).records["length"].sum())
+        collector.shutdown()
+        env.close()
+    done = time.perf_counter()
+    time.sleep(0.25)
+    sampler.stop.set()
+    sampler.join()
+    print(json.dumps({"path": path, "n": n, "steps": steps, "build_s": built - start, "collect_s": done - built,
+                      "rss": sampler.peak_rss, "pss": sampler.peak_pss, "processes": sampler.processes}))
+
+
+def gym_memory(env_id: str, episodes: int, old_processes: int, horizon: int) -> None:
+    def child(path: str, n: int) -> dict:
+        out = subprocess.run([sys.executable, os.path.abspath(__file__), "--measure", path, "--gym-env", env_id,
+                              "--episodes", str(n), "--gym-horizon", str(horizon)],
+                             capture_output=True, text=True, check=True, timeout=3600)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    rows = [child("old", old_processes), child("new", old_processes), child("new", episodes)]
+    gib = 2.0**30
+    print(f"\npeak memory and s/iteration, {env_id}, T = {horizon} steps each (terminate_when_unhealthy=False), one process per path")
+    print(f"{'path':<34}{'processes':>10}{'RSS GiB':>9}{'PSS GiB':>9}{'build s':>9}{'s/iter':>8}{'steps/s':>9}")
+    for r in rows:
+        name = f"old GymEnv(num_envs={r['n']})" if r["path"] == "old" else f"new make_gym_env({r['n']})"
+        print(f"{name:<34}{r['processes']:>10}{r['rss'] / gib:>9.2f}{r['pss'] / gib:>9.2f}{r['build_s']:>9.1f}"
+              f"{r['collect_s']:>8.2f}{r['steps'] / r['collect_s']:>9.0f}")
+    old, small = rows[0], rows[1]
+    per_process = (old["pss"] - small["pss"]) / old_processes  # each sub-env process, above one process' cost
+    extrapolated = small["pss"] + per_process * episodes
+    print(f"old path at {episodes} processes, extrapolated (PSS): {small['pss'] / gib:.2f} + {episodes} × "
+          f"{per_process / gib:.3f} = {extrapolated / gib:.1f} GiB; new path at {episodes}: {rows[2]['pss'] / gib:.2f} GiB "
+          f"(ratio {extrapolated / rows[2]['pss']:.0f}x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--horizon", type=int, default=40)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 1000, 100000])
+    parser.add_argument("--gym", action="store_true", help="time the Gymnasium path instead (module docstring)")
+    parser.add_argument("--gym-env", default="Hopper-v5")
+    parser.add_argument("--episodes", type=int, default=100, help="E = trials·episodes (10·10)")
+    parser.add_argument("--gym-horizon", type=int, default=1000)
+    parser.add_argument("--gym-repeats", type=int, default=3)
+    parser.add_argument("--regimes", nargs="+", default=["tau0", "zero", "full"], choices=["tau0", "zero", "full"])
+    parser.add_argument("--old-processes", type=int, default=10, help="processes of the old path (extrapolated to E)")
+    parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--measure", choices=["old", "new"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.measure:
+        gym_measure(args.measure, args.gym_env, args.episodes, args.gym_horizon)
+        return
+    if args.gym:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); the machine is shared: compare ratios")
+        gym_throughput(args.gym_env, args.episodes, args.gym_horizon, args.gym_repeats, args.regimes)
+        if not args.skip_memory:
+            gym_memory(args.gym_env, args.episodes, args.old_processes, args.gym_horizon)
+        return
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), T = {args.horizon}, "
         f"median of {args.repeats}; episode-steps per second"

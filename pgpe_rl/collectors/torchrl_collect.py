@@ -5,12 +5,13 @@ stays where it is measurably faster. Every other TorchRL ``EnvBase`` (a Gymnasiu
 :func:`pgpe_rl.envs.make_gym_env`, a DeepMind Control task, a user's env) is collected here by
 TorchRL's own collectors:
 
-* ``workers=0``: ``torchrl.collectors.Collector`` in this process (the env is vectorised in
-  process: no process per episode);
-* ``workers=K``: ``torchrl.collectors.MultiSyncCollector``, K worker processes with E/K
+* ``workers=1`` (the default, as ``collector.workers`` elsewhere in pgpe_rl):
+  ``torchrl.collectors.Collector`` in this process (the env is vectorised in process: no
+  process per episode);
+* ``workers=K`` ≥ 2: ``torchrl.collectors.MultiSyncCollector``, K worker processes with E/K
   episodes each;
-* ``workers=K, backend="ray"``: ``torchrl.collectors.distributed.RayCollector``, K Ray actors (on
-  this machine or a cluster).
+* ``backend="ray"``: ``torchrl.collectors.distributed.RayCollector``, K ≥ 1 Ray actors (on this
+  machine or a cluster).
 
 **One θ per episode, one episode per θ.** Episode e (flat index b·N + n of θ ``[*B, N, d]``) runs
 in env slot e with θ[e] from its first step to its end: the policy (:class:`EpisodePolicy`) holds
@@ -158,13 +159,13 @@ class EpisodeCollector:
     """E episodes per collection, one θ each, through TorchRL's collectors (module docstring).
 
     Args:
-        create_env: an :data:`EnvFactory` (``create_env(num_envs, first_index=i)``), or, for
-            ``workers=0`` only, an env of batch ``[E]`` itself.
+        create_env: an :data:`EnvFactory` (``create_env(num_envs, first_index=i)``), or, in
+            process only (``workers=1``, ``backend="local"``), an env of batch ``[E]`` itself.
         policy: the :class:`EpisodePolicy` of E episodes (:func:`episode_policy`).
         horizon: T, the longest episode.
-        workers: 0: one ``Collector`` in this process; K ≥ 1: K processes
-            (``MultiSyncCollector``) or K Ray actors (``backend="ray"``), E/K episodes each.
-        backend: ``"local"`` or ``"ray"`` (``workers`` ≥ 1).
+        workers: K. 1 (local): one ``Collector`` in this process; K ≥ 2: K processes
+            (``MultiSyncCollector``); with ``backend="ray"``, K Ray actors; E/K episodes each.
+        backend: ``"local"`` (this machine) or ``"ray"``.
         chunk: steps per collector batch (``None``: min(T, 50)); collection stops after the
             batch in which every episode has ended. Ray always takes the whole horizon.
         ray_options: keyword arguments of ``RayCollector`` (e.g. ``ray_init_config``,
@@ -177,15 +178,15 @@ class EpisodeCollector:
         policy: EpisodePolicy,
         *,
         horizon: int,
-        workers: int = 0,
+        workers: int = 1,
         backend: Backend = "local",
         chunk: int | None = None,
         ray_options: dict[str, Any] | None = None,
     ) -> None:
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon must be a positive int; got {horizon!r}")
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
-            raise ValueError(f"collector.workers must be an int >= 0; got {workers!r}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"collector.workers must be an int >= 1; got {workers!r}")
         if backend not in ("local", "ray"):
             raise ValueError(f"collector.backend must be 'local' or 'ray'; got {backend!r}")
         if not isinstance(policy, EpisodePolicy):
@@ -193,16 +194,18 @@ class EpisodeCollector:
         if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
             raise ValueError(f"chunk must be a positive int or None; got {chunk!r}")
         num = policy.num_episodes
-        if workers and num % workers:
+        remote = 0 if (workers == 1 and backend == "local") else workers  # 0: in this process
+        if remote and num % workers:
             raise ValueError(
                 f"collector.workers={workers} must divide the {num} parallel episodes "
                 "(trials·episodes): each worker runs an equal share"
             )
-        if isinstance(create_env, EnvBase) and workers:
-            raise ValueError("workers >= 1 needs an env factory (each worker builds its own env), not an env")
+        if isinstance(create_env, EnvBase) and remote:
+            raise ValueError("worker processes or Ray actors need an env factory (each builds its own env), not an env")
         self.policy, self.horizon, self.workers, self.backend = policy, horizon, workers, backend
+        self._remote = remote
         self.num_episodes = num
-        self.chunk = horizon if backend == "ray" and workers else min(horizon, chunk or 50)
+        self.chunk = horizon if backend == "ray" else min(horizon, chunk or 50)
         self.env: EnvBase | None = None
         self._owns_env = False
         self._iterator = None
@@ -210,10 +213,10 @@ class EpisodeCollector:
             frames_per_batch=num * self.chunk,
             total_frames=-1,
             # Ray's collector cannot be reset: each batch is a whole collection, started fresh.
-            reset_at_each_iter=self.chunk == horizon and backend == "ray" and bool(workers),
+            reset_at_each_iter=backend == "ray",
             split_trajs=False,
         )
-        if workers == 0:
+        if remote == 0:
             from torchrl.collectors import Collector
 
             if isinstance(create_env, EnvBase):
@@ -279,12 +282,12 @@ class EpisodeCollector:
     def _flat(self, data: TensorDictBase) -> TensorDictBase:
         """A collector batch as ``[E, chunk]``, episodes in index order (a copy)."""
         keys = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done")]
-        if self.workers:
+        if self._remote:
             keys.append("episode_index")
         data = data.select(*keys)
         if data.batch_dims == 3:  # MultiSync's stack / Ray's: [K, E/K, chunk]
             data = data.reshape(-1, data.shape[-1])
-        if self.workers:
+        if self._remote:
             order = data.get("episode_index")[:, 0].argsort()
             data = data[order].exclude("episode_index")
         return data.clone()
@@ -292,9 +295,9 @@ class EpisodeCollector:
     def rollout(self, theta: torch.Tensor) -> TensorDictBase:
         """Run one episode per row of θ ``[E, d]``; the collected frames ``[E, t]`` (t ≤ T)."""
         self.policy.set_theta(theta)
-        if self.workers:
+        if self._remote:
             self._collector.update_policy_weights_()
-        if not (self.backend == "ray" and self.workers):
+        if self.backend != "ray":
             self._collector.reset()  # a fresh episode in every slot, under the new θ
         batches, steps = [], 0
         ended = torch.zeros(self.num_episodes, dtype=torch.bool)
@@ -362,9 +365,9 @@ class EpisodeCollector:
         """Stop the collector (its workers, if any) and close an env built here."""
         collector, self._collector = getattr(self, "_collector", None), None
         if collector is not None:
-            if self.backend == "ray" and self.workers:
+            if self.backend == "ray":
                 collector.shutdown(shutdown_ray=False)
-            elif self.workers:
+            elif self._remote:
                 collector.shutdown()
             else:
                 collector.shutdown(close_env=self._owns_env)

@@ -303,14 +303,14 @@ def test_k_worker_processes_collect_the_one_process_bits(gen):
     thetas = [_theta(gen, (n, 5), 0.3) for _ in range(2)]
     results = {}
     before = descendants()
-    for workers in (0, 2):
+    for workers in (1, 2):
         policy = episode_policy(factory(1), IdentityBiasFeatures(4), n)
         with EpisodeCollector(factory, policy, horizon=horizon, workers=workers) as collector:
             results[workers] = [collector.collect(t, gamma=0.99, iteration=i).records for i, t in enumerate(thetas)]
-            if workers:
+            if workers > 1:
                 assert len(descendants() - before) >= workers
     assert not wait_for_no_descendants(before)
-    for single, multi in zip(results[0], results[2]):
+    for single, multi in zip(results[1], results[2]):
         assert set(single.keys(True, True)) == set(multi.keys(True, True))
         for key in single.keys(True, True):
             assert torch.equal(single[key], multi[key]), key
@@ -332,11 +332,11 @@ def test_ray_actors_collect_the_one_process_bits(local_ray, gen):
     n, horizon = 4, 200
     thetas = [_theta(gen, (n, 5), 0.3) for _ in range(2)]
     results = {}
-    for workers, backend in ((0, "local"), (2, "ray")):
+    for workers, backend in ((1, "local"), (2, "ray")):
         policy = episode_policy(G.inverted_pendulum(1), IdentityBiasFeatures(4), n)
         with EpisodeCollector(G.inverted_pendulum, policy, horizon=horizon, workers=workers, backend=backend) as collector:
             results[workers] = [collector.collect(t, gamma=0.99, iteration=i).records for i, t in enumerate(thetas)]
-    for single, multi in zip(results[0], results[2]):
+    for single, multi in zip(results[1], results[2]):
         for key in single.keys(True, True):
             assert torch.equal(single[key], multi[key]), key
 
@@ -346,8 +346,8 @@ def test_bad_input_names_the_field():
     policy = episode_policy(env, IdentityBiasFeatures(2), 4)
     with pytest.raises(ValueError, match=r"collector\.workers=3 must divide the 4 parallel episodes"):
         EpisodeCollector(G.countdown, policy, horizon=5, workers=3)
-    with pytest.raises(ValueError, match=r"collector\.workers must be an int >= 0"):
-        EpisodeCollector(G.countdown, policy, horizon=5, workers=-1)
+    with pytest.raises(ValueError, match=r"collector\.workers must be an int >= 1"):
+        EpisodeCollector(G.countdown, policy, horizon=5, workers=0)
     with pytest.raises(ValueError, match=r"collector\.backend must be 'local' or 'ray'"):
         EpisodeCollector(G.countdown, policy, horizon=5, workers=2, backend="slurm")
     with pytest.raises(ValueError, match=r"the env must have batch \[E\] = \[4\]"):
