@@ -44,6 +44,7 @@ class CountdownEnv(EnvBase):
         self.length = torch.tensor([countdown_length(int(e)) for e in index])
         self.t = torch.zeros(n, dtype=torch.int64)
         self.episode = torch.zeros(n, dtype=torch.int64)
+        self.steps = 0  # batched steps taken
 
     def _obs(self):
         return torch.stack([self.t.to(torch.float32), self.index], -1)
@@ -62,6 +63,7 @@ class CountdownEnv(EnvBase):
 
     def _step(self, tensordict):
         action = tensordict.get("action").reshape(-1)
+        self.steps += 1
         reward = action + SECOND_EPISODE_BONUS * (self.episode > 0).to(torch.float32)
         self.t += 1
         done = (self.t >= self.length).unsqueeze(-1)

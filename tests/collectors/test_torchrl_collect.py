@@ -152,6 +152,9 @@ def test_a_generic_env_auto_reset_into_a_second_episode_keeps_the_first_only(gen
             records = collector.collect(theta.reshape(2, 3, 3), gamma=gamma, iteration=it).records
             lengths = [G.countdown_length(e) for e in range(n)]
             assert records["length"].reshape(-1).tolist() == lengths
+            # the collection stopped after the batch in which the last episode (L = 7) ended
+            size = min(horizon, chunk or 50)
+            assert env.steps == (it + 1) * (math.ceil(max(lengths) / size) * size if size < horizon else horizon)
             for e in range(n):
                 a = float(torch.tensor(bias[e].clamp(-10, 10).item(), dtype=torch.float32))
                 want = sum(gamma**t * a for t in range(lengths[e]))
