@@ -354,3 +354,49 @@ def test_optimal_constant_baseline_defaults_and_its_zero_denominator_fallback():
     assert out.item() == pytest.approx(5.0, rel=1e-14)
     c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(r)
     assert torch.equal(c_eta[..., 0], r) and torch.equal(c_tau[..., 0], r) and s_eta is None and s_tau is None
+
+
+def test_rwr_return_weights_per_trial_and_their_checks():
+    """rwr.x_rwr_return_log_weights__mutmut_4, _10–_13, _17, _18, _31–_33 (checks and messages),
+    _36, _38, _39, _51 (the exp transform's range not per trial, or spans below 1 not divided by),
+    _60, _64, _67, _69, _70 (transform 'none': zero returns rejected; the reference's dtype and
+    shape)."""
+    from pgpe_rl.estimators import rwr_return_log_weights
+
+    r = torch.tensor([[[0.0, 0.2, 0.5], [1.0, 4.0, 2.0]], [[-3.0, -1.0, -2.0], [0.3, 0.1, 0.2]]], dtype=D64)
+    log_u, ref = rwr_return_log_weights(r, "exp", 2.0)
+    hi, lo = r.amax(-1, keepdim=True), r.amin(-1, keepdim=True)
+    torch.testing.assert_close(log_u, 2.0 * (r - hi) / (hi - lo), rtol=1e-14, atol=0)
+    assert torch.equal(ref, hi[..., 0])
+    rwr_return_log_weights(r, "exp", 0.5)  # any β > 0
+    with pytest.raises(ValueError, match=r"beta must be > 0; got 0\.0"):
+        rwr_return_log_weights(r, "exp", 0.0)
+    pos = r.abs()  # with zeros: allowed without a transform
+    log_u, ref = rwr_return_log_weights(pos, "none")
+    assert torch.equal(log_u, pos.log()) and ref.dtype == D64 and ref.shape == (2, 2) and not ref.any()
+    assert rwr_return_log_weights(torch.tensor([[2.5]], dtype=D64), "shift")[1].tolist() == [2.5]  # N = 1
+    with pytest.raises(ValueError, match=r"N ≥ 1; got \(2, 0\)"):
+        rwr_return_log_weights(torch.zeros(2, 0, dtype=D64))
+    with pytest.raises(ValueError, match=r"^returns contains a non-finite value"):
+        rwr_return_log_weights(torch.tensor([1.0, math.nan], dtype=D64))
+
+
+def test_centered_ranks_of_one_two_and_unbatched_samples():
+    """shaping.x_centered_ranks__mutmut_2 (n from dim 1), _5, _6 (N = 2 treated as N = 1)."""
+    from pgpe_rl.estimators import centered_ranks
+
+    assert centered_ranks(torch.tensor([3.0, 1.0])).tolist() == [0.5, -0.5]
+    assert centered_ranks(torch.tensor([[3.0, 1.0, 2.0]])).tolist() == [[0.5, -0.5, 0.0]]
+    assert centered_ranks(torch.tensor([[7.0]])).tolist() == [[0.0]]
+
+
+def test_rwr_update_with_one_record_and_its_empty_error(gen):
+    """rwr.x_rwr_update__mutmut_17 (N = 1 rejected), _18–_21 (the message)."""
+    from pgpe_rl.estimators import rwr_update
+
+    features = torch.randn(1, 5, 2, generator=gen, dtype=D64)
+    action = torch.randn(1, 5, 1, generator=gen, dtype=D64)
+    mu, sigma = rwr_update(features, action, torch.zeros(1, dtype=D64))
+    assert bool(torch.isfinite(mu).all()) and bool(torch.isfinite(sigma).all())
+    with pytest.raises(ValueError, match=r"^no records \(N = 0\)$"):
+        rwr_update(features[:0], action[:0], torch.zeros(0, dtype=D64))
