@@ -21,6 +21,7 @@ from pgpe_rl.estimators import (
     self_normalize_log_weights,
     symmetric_coefficients,
     symmetric_pgpe_gradient,
+    trajectory_log_weights,
 )
 
 D64 = torch.float64
@@ -400,3 +401,29 @@ def test_rwr_update_with_one_record_and_its_empty_error(gen):
     assert bool(torch.isfinite(mu).all()) and bool(torch.isfinite(sigma).all())
     with pytest.raises(ValueError, match=r"^no records \(N = 0\)$"):
         rwr_update(features[:0], action[:0], torch.zeros(0, dtype=D64))
+
+
+def test_reinforce_defaults_norm_and_checks(gen):
+    """reinforce.xǁPolicyGradientǁnorm__mutmut_9 (σ summed over dim 1), x_reinforce_gradient__mutmut_1
+    (default b = 1), _7, _12 (returns not validated), _14, _22, _23, _28, _29 and
+    x_trajectory_log_weights__mutmut_10, _18, _19, _22, _26, _27 (messages that lose the field)."""
+    from pgpe_rl.estimators import PolicyGradient, reinforce_gradient
+
+    g = PolicyGradient(torch.tensor([[3.0]], dtype=D64), torch.tensor([4.0], dtype=D64))  # *B = ()
+    assert g.norm().item() == 5.0
+    action = torch.randn(2, 5, 3, 1, generator=gen, dtype=D64)
+    features = torch.randn(2, 5, 3, 1, generator=gen, dtype=D64)
+    mu, sigma = torch.zeros(2, 1, 1, dtype=D64), torch.ones(2, 1, dtype=D64)
+    r = torch.randn(2, 5, generator=gen, dtype=D64)
+    default, zero = reinforce_gradient(action, features, mu, sigma, r), reinforce_gradient(action, features, mu, sigma, r, 0.0)
+    assert torch.equal(default.mu, zero.mu) and torch.equal(default.sigma, zero.sigma)
+    with pytest.raises(ValueError, match="returns"):
+        reinforce_gradient(action, features, mu, sigma, r[:, :4])
+    with pytest.raises(ValueError, match=r"^log_weights"):
+        reinforce_gradient(action, features, mu, sigma, r, log_weights=torch.zeros(2, 4, dtype=D64))
+    with pytest.raises(ValueError, match=r"a REINFORCE baseline must be a float, \[\*B\] or \[\*B, N\]; got \(2, 5, 1\)"):
+        reinforce_gradient(action, features, mu, sigma, r, torch.zeros(2, 5, 1, dtype=D64))
+    with pytest.raises(ValueError, match=r"^sample_log_prob"):
+        trajectory_log_weights(action, features, mu, sigma, torch.zeros(2, 4, dtype=D64))
+    with pytest.raises(ValueError, match=r"^sample_log_prob"):
+        trajectory_log_weights(action, features, mu, sigma, torch.full((2, 5), math.nan, dtype=D64))
