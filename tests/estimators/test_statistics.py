@@ -522,7 +522,8 @@ def test_iw_reinforce_ob_unbiased_with_behaviour_policy(gen):
     s = reinforce_stats(gen, behaviour=True)
     assert s["z_plain"] < K_SE and s["z_ob"] < K_SE, s
     assert s["ratio"] < VARIANCE_RATIO_MAX["IW-REINFORCE-OB (leave-one-out)"], s
-    assert s["z_naive"] > 10 * K_SE, s
+    # without the weights: 40.2 ± 0.65 SE off over 20 seeds (min 38.9), so > 37 (mean − 4 SD)
+    assert s["z_naive"] > 37, s
 
 
 def reinforce_excess_z(gen) -> dict[float, float]:
