@@ -401,6 +401,23 @@ def linear_batch(
         },
         batch_size=full,
     )
+    records = pgpe_records(theta, returns, trajectory, iteration=iteration, eta=eta, tau=tau)
+    return EpisodeBatch(trajectories=trajectories, returns=returns, records=records)
+
+
+def pgpe_records(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    trajectory: TensorDictBase,
+    *,
+    iteration: int,
+    eta: torch.Tensor | None,
+    tau: torch.Tensor | None,
+) -> TensorDict:
+    """The PGPE records ``[*B, N]`` of one collection (``docs/DESIGN.md``): θ, the return, the
+    iteration, the trajectory and, with the sampler ρ′ = (η, τ), ``sampler_eta``/``sampler_tau``
+    and log p(θ|ρ′). Every collection path builds its records here."""
+    full, d = tuple(theta.shape[:-1]), theta.shape[-1]
     records = TensorDict(
         {
             "theta": theta.detach(),
@@ -414,7 +431,7 @@ def linear_batch(
         records.set("sampler_eta", eta.detach().unsqueeze(-2).expand(*full, d))
         records.set("sampler_tau", tau.detach().unsqueeze(-2).expand(*full, d))
         records.set("sample_log_prob", hyper_log_prob(theta.detach(), eta.detach(), tau.detach()))
-    return EpisodeBatch(trajectories=trajectories, returns=returns, records=records)
+    return records
 
 
 def collect_gaussian(

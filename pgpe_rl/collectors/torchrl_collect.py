@@ -51,8 +51,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from pgpe_rl.collectors.episodes import EpisodeBatch, check_finite_rollout, discounted_return
-from pgpe_rl.estimators.scores import hyper_log_prob
+from pgpe_rl.collectors.episodes import EpisodeBatch, check_finite_rollout, discounted_return, pgpe_records
 from pgpe_rl.policies.episode import EpisodePolicy
 
 __all__ = [
@@ -459,20 +458,8 @@ def episode_batch(
         },
         batch_size=(*full, horizon),
     )
-    records = TensorDict(
-        {
-            "theta": theta.detach(),
-            "return": returns,
-            "length": length.reshape(full),
-            "iteration": torch.full(full, iteration, dtype=torch.int64, device=theta.device),
-            "trajectory": trajectory,
-        },
-        batch_size=full,
-    )
-    if eta is not None:
-        records.set("sampler_eta", eta.detach().unsqueeze(-2).expand(*full, d))
-        records.set("sampler_tau", tau.detach().unsqueeze(-2).expand(*full, d))
-        records.set("sample_log_prob", hyper_log_prob(theta.detach(), eta.detach(), tau.detach()))
+    records = pgpe_records(theta, returns, trajectory, iteration=iteration, eta=eta, tau=tau)
+    records.set("length", length.reshape(full))
     if obs_stats is not None:  # [B', o] with B' = 1 or prod(B): each record's trial's
         for key, stat in zip(("obs_loc", "obs_scale"), obs_stats):
             o = stat.shape[-1]
