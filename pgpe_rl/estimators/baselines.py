@@ -185,10 +185,20 @@ def _may_overflow(log_weights: torch.Tensor) -> bool:
 
 def unscale(x: torch.Tensor, log_scale: torch.Tensor | None) -> torch.Tensor:
     """exp(log_scale) · x, with 0 where x is 0 (so that an infinite scale gives ±inf, never
-    0 · inf = NaN); ``log_scale=None`` means a scale of 1."""
+    0 · inf = NaN); ``log_scale=None`` means a scale of 1.
+
+    Where exp(log_scale) alone overflows or underflows (log_scale beyond ±709 in float64, ±88 in
+    float32) the product is formed in log space, sign(x) · exp(log|x| + log_scale), so that a
+    finite result (a tiny x on a huge scale) stays finite; elsewhere it is the plain product."""
     if log_scale is None:
         return x
-    return torch.where(x == 0, x, x * log_scale.exp())
+    scale = log_scale.exp()
+    plain = x * scale
+    out_of_range = (scale == 0) | torch.isinf(scale)
+    if bool(out_of_range.any()):
+        logged = torch.sign(x) * (x.abs().log() + log_scale).exp()
+        plain = torch.where(out_of_range, logged, plain)
+    return torch.where(x == 0, x, plain)
 
 
 def _advantages(returns: torch.Tensor, baseline: BaselineLike) -> tuple[torch.Tensor, torch.Tensor]:

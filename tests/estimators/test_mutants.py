@@ -240,6 +240,35 @@ def test_a_scaled_coefficient_of_exactly_one_is_scaled_back():
     assert g.eta.item() == pytest.approx(math.exp(200.0), rel=1e-14)
 
 
+def test_a_tiny_coefficient_on_a_scale_beyond_the_float_range_stays_finite():
+    """unscale formed exp(log_scale) first, which overflows for log w > 709 (float64) even where
+    exp(log w) · x is finite: one sample, log w = 720 and return 10⁻³⁰⁰ give ∇η Ĵ = e⁷²⁰ · 10⁻³⁰⁰
+    ≈ 10¹³ (it was inf), in the function and in the loss module."""
+    from tensordict import TensorDict
+
+    from pgpe_rl.distributions import GaussianHyperPolicy
+    from pgpe_rl.estimators.baselines import unscale
+    from pgpe_rl.objectives import PGPELoss
+
+    expected = math.exp(720.0 + math.log(1e-300))
+    x = torch.tensor([1e-300, -1e-300, 0.0, 2.0], dtype=D64)
+    out = unscale(x, torch.tensor(720.0, dtype=D64))
+    assert out[:2].tolist() == pytest.approx([expected, -expected], rel=1e-12)
+    assert out[2].item() == 0.0 and out[3].item() == math.inf
+    assert unscale(torch.tensor([1e300], dtype=D64), torch.tensor(-720.0, dtype=D64)).item() == pytest.approx(
+        math.exp(math.log(1e300) - 720.0), rel=1e-12
+    )
+    theta, r = torch.ones(1, 1, 1, dtype=D64), torch.full((1, 1), 1e-300, dtype=D64)
+    eta, tau = torch.zeros(1, 1, dtype=D64), torch.ones(1, 1, dtype=D64)
+    g = pgpe_gradient(theta, r, eta, tau, log_weights=torch.full((1, 1), 720.0, dtype=D64))
+    assert g.eta.item() == pytest.approx(expected, rel=1e-12)
+    hp = GaussianHyperPolicy(eta.clone(), tau.clone())
+    loss = PGPELoss(hp, baseline="none", weighting="importance")
+    log_q = torch.full((1, 1), -720.0, dtype=D64) + hyper_log_prob(theta, eta, tau)
+    loss(TensorDict({"theta": theta, "return": r, "sample_log_prob": log_q}, batch_size=[1, 1]))["loss_pgpe"].backward()
+    assert (-hp.eta.grad).item() == pytest.approx(expected, rel=1e-10)
+
+
 def test_advantage_coefficients_default_and_large_weights(gen):
     """baselines.x_advantage_coefficients__mutmut_1 (default b = 1), _10, _14 (a block left in
     the scaled units): c = w (R − b) exactly, also with weights beyond e^177 (the scaled path)."""
