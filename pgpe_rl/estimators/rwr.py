@@ -136,6 +136,10 @@ def rwr_update(
     sf = s[..., None, None] * features  # [*B, N, T, ℓ]
     gram = torch.einsum("...ntl,...ntm->...lm", sf, features)  # [*B, ℓ, ℓ]
     cross = torch.einsum("...ntl,...ntk->...lk", sf, action)  # [*B, ℓ, k]
+    if not (bool(torch.isfinite(gram).all()) and bool(torch.isfinite(cross).all())):
+        # name the input before a solver fails on it (eigh of an inf system does not converge)
+        check_finite("features", features)
+        check_finite("action", action)
     scale = torch.diagonal(gram, dim1=-2, dim2=-1).sum(-1) / ell
     live = scale > 0
     lam = ridge * torch.where(live, scale, torch.ones_like(scale))

@@ -142,3 +142,10 @@ def test_non_finite_records_are_named(gen):
     bad[0, 4, 1, 1] = float("inf")
     with pytest.raises(ValueError, match=r"action contains a non-finite value inf at index \(0, 4, 1, 1\)"):
         rwr_update(bad, f, u.log())
+    # an inf feature made the solver fail first (torch's "linalg.eigh: failed to converge"),
+    # with the default ridge and without one
+    bad = f.clone()
+    bad[1, 0, 2, 1] = float("inf")
+    for ridge in (1e-6, 0.0):
+        with pytest.raises(ValueError, match=r"features contains a non-finite value inf at index \(1, 0, 2, 1\)"):
+            rwr_update(a, bad, u.log(), ridge=ridge)
