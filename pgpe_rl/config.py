@@ -120,6 +120,7 @@ class EnvName(enum.StrEnum):
 class Features(enum.StrEnum):
     auto = "auto"
     identity = "identity"
+    identity_bias = "identity_bias"  # φ(s) = [s, 1]: a linear policy with a bias term
     cartpole_kernels = "cartpole_kernels"
     mountain_car_kernels = "mountain_car_kernels"
 
@@ -248,7 +249,16 @@ class EnvConfig:
     # toy and the humanoid (§4.3). It states none for cart-pole (§3.4.2); 0.1 is our choice.
     default_lr: float = 1.0
     force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
-    gym_id: Optional[str] = None  # for name=gym: a Gymnasium id with a continuous action space
+    # env.name=gym: any Gymnasium task with a continuous (Box) action space; its episodes may end
+    # early (docs/gym.md). features=auto is identity_bias there, a = Θᵀ[s; 1].
+    id: Optional[str] = None  # the Gymnasium id, e.g. InvertedPendulum-v5 (was gym_id)
+    max_episode_steps: Optional[int] = None  # gymnasium.make's time limit; null: the registered one
+    clip_actions: bool = True  # clip a to the action space's bounds before the env sees it
+    normalize_obs: bool = False  # a running observation normaliser before φ, per trial
+    # with normalize_obs: empty the store when a trial's map moved more than this after a
+    # refresh (max over coordinates of |Δloc|/scale + |Δ log scale|): the older records' θ
+    # meant another policy (docs/gym.md measured what reuse across a moving map costs)
+    normalizer_clear_shift: float = 0.5
 
 
 @dataclass
@@ -512,8 +522,25 @@ def _validate_run(c: DictConfig) -> None:
         _fail("env.force_bound", e.force_bound, "must be > 0")
     if e.name == "gym":
         _need_package("env.name", e.name, "gymnasium", "Gymnasium", "gym")
-        if not e.gym_id:
-            _fail("env.gym_id", e.gym_id, "env.name=gym needs a Gymnasium id")
+        if not e.id:
+            _fail("env.id", e.id, "env.name=gym needs a Gymnasium id")
+        if a.family != "pgpe":
+            _fail("algo.family", a.family, "env.name=gym (episodes that end early) is wired for the PGPE family only")
+        if c.collector.workers != 1 or c.collector.shards not in (None, 1):
+            _fail("collector.workers", c.collector.workers, "env.name=gym collects in this process (collector.workers=1); "
+                  "use pgpe_rl.collectors.EpisodeCollector(workers=K) from Python for several processes")
+        if e.features not in ("auto", "identity", "identity_bias"):
+            _fail("env.features", e.features, "env.name=gym takes auto | identity | identity_bias")
+        if e.max_episode_steps is not None and e.max_episode_steps < 1:
+            _fail("env.max_episode_steps", e.max_episode_steps, "must be ≥ 1 or null")
+        if not e.normalizer_clear_shift > 0:
+            _fail("env.normalizer_clear_shift", e.normalizer_clear_shift, "must be > 0")
+        from pgpe_rl.envs.gym import GymSpaceError, check_gym_id
+
+        try:  # an unknown id or a discrete action space, before anything is built
+            check_gym_id(e.id, field="env.id", **({} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}))
+        except (GymSpaceError, ModuleNotFoundError) as err:
+            raise ConfigError(str(err)) from None
     if p.kind == "mlp" and (not p.hidden or any(h < 1 for h in p.hidden)):
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:
@@ -573,12 +600,15 @@ def migrate_layout(plain: dict) -> dict:
     """A config as plain containers with the keys of the earlier flat ``algo`` layout moved to
     their sections (``algo.restart_patience`` → ``algo.restart.patience``, see ``_MOVED``); a
     config of the current layout is returned as it is. Sections added since (``store``) take
-    their defaults when merged into the schema."""
+    their defaults when merged into the schema; ``env.gym_id`` became ``env.id``."""
     algo = plain.get("algo")
     if isinstance(algo, dict):
         for old, (section, new) in _MOVED.items():
             if old in algo:
                 algo.setdefault(section, {})[new] = algo.pop(old)
+    env = plain.get("env")
+    if isinstance(env, dict) and "gym_id" in env:  # renamed env.id with the Gymnasium path
+        env["id"] = env.pop("gym_id")
     return plain
 
 

@@ -22,6 +22,7 @@ TAGS = (
     "train/return_mean",
     "train/return_max",
     "train/episodes",
+    "train/episode_length",  # env.name=gym: mean steps before the episodes ended
     "eval/expected_return",
     "eval/mean_policy_return",
     "diag/eta_mean",
@@ -37,6 +38,7 @@ TAGS = (
     "diag/grad_norm",
     "diag/n_records",
     "diag/restarts",
+    "diag/normalizer_shift",  # env.normalize_obs: the largest move of a trial's observation map
 )
 
 

@@ -68,26 +68,28 @@ def build_env(cfg_env: DictConfig, num_envs: int):
 
         return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, dtype=dtype)
     if name == "gym":
-        from torchrl.envs import GymEnv
+        from pgpe_rl.envs import make_gym_env
 
-        # a Gymnasium vector env: batch [num_envs], one fixed-length episode per entry
-        return GymEnv(cfg_env.gym_id, num_envs=num_envs)
+        # in this process, one episode per slot, retired when it ends (seeded per collection)
+        return make_gym_env(cfg_env.id, num_envs, dtype=dtype, seed=0, max_episode_steps=cfg_env.max_episode_steps,
+                            field="env.id")
     raise ValueError(f"env.name={name!r} is not a known task")
 
 
 def build_features(cfg_env: DictConfig, env) -> torch.nn.Module:
     """φ: the thesis' features of the task for ``features=auto``, else the one named."""
-    from pgpe_rl.envs import CartPoleKernels, IdentityFeatures, MountainCarKernels
+    from pgpe_rl.envs import CartPoleKernels, IdentityBiasFeatures, IdentityFeatures, MountainCarKernels
 
     kind = cfg_env.features
     if kind == "auto":
-        kind = {"cartpole": "cartpole_kernels", "mountain_car": "mountain_car_kernels"}.get(cfg_env.name, "identity")
+        auto = {"cartpole": "cartpole_kernels", "mountain_car": "mountain_car_kernels", "gym": "identity_bias"}
+        kind = auto.get(cfg_env.name, "identity")
     if kind == "cartpole_kernels":
         return CartPoleKernels()
     if kind == "mountain_car_kernels":
         return MountainCarKernels()
-    obs_dim = env.full_observation_spec["observation"].shape[-1]
-    return IdentityFeatures(obs_dim)
+    obs_dim = int(env.full_observation_spec["observation"].shape[-1])
+    return IdentityBiasFeatures(obs_dim) if kind == "identity_bias" else IdentityFeatures(obs_dim)
 
 
 def _action_dim(env) -> int:
@@ -181,6 +183,8 @@ class _Run:
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)
         self.ell = int(self.features.out_features)
+        # env.name=gym: episodes that end early, through TorchRL's collector (PGPE family only)
+        self.episode_task = None
         lr = a.optim.lr if a.optim.lr is not None else e.default_lr
         init = _gen(cfg.seed, "init", 0)
         store = {"keep_trajectories": cfg.store.keep_trajectories, "memmap_dir": cfg.store.memmap_dir}
@@ -189,6 +193,13 @@ class _Run:
                 self.policy = MLPPolicy(self.features, list(cfg.policy.hidden), action_dim=self.k, action_scale=cfg.policy.action_scale)
             else:
                 self.policy = LinearPolicy(self.features, action_dim=self.k)
+            if e.name == "gym":
+                from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
+
+                self.episode_task = EpisodeTaskCollection(
+                    cfg, self.train_env, self.eval_env, self.features,
+                    lambda k: _worker_policy(cfg.policy, self.features, k),
+                )
             d = self.policy.param_dim
             eta0 = x.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
             self.params = GaussianHyperPolicy(eta0, x.tau0, tau_floor=x.tau_floor)
@@ -240,6 +251,8 @@ class _Run:
         one process per episode until it is closed)."""
         if self.sharded is not None:
             self.sharded.close()
+        if self.episode_task is not None:
+            self.episode_task.close()
         for env in (self.train_env, self.eval_env, self.eval_env_mean):
             if env is not None and not env.is_closed:
                 env.close()
@@ -271,6 +284,8 @@ class _Run:
             g = _gen(c.seed, "theta", it)
             hp = self.params
             theta = hp.sample_symmetric(self.n // 2, g) if c.algo.symmetric else hp.sample(self.n, g)
+            if self.episode_task is not None:
+                return self.episode_task.collect(theta, it, eta=hp.eta.detach(), tau=hp.tau.detach())
             if sharded is not None:
                 return sharded.linear("train", theta, env_seeds=self.shard_seeds("env", it), gamma=c.env.gamma,
                                       iteration=it, eta=hp.eta.detach(), tau=hp.tau.detach())
@@ -290,12 +305,14 @@ class _Run:
     def iterate(self, it: int):
         """Iteration ``it`` of the thesis (collect → store → loss → step), then the options that
         are switched on; returns the episodes and the diagnostics of the update."""
-        batch = self.collect(it)  # θ ~ p(θ|ρ), one fixed-length episode each
+        batch = self.collect(it)  # θ ~ p(θ|ρ), one episode each
         self.store.add(batch.records)
         window = self.store.read()  # the records the loss reuses (the last algo.window iterations)
         out = self.update(window)
         for option in self.options:
             out.update(option.after_step(self, batch.records, window, out))
+        if self.episode_task is not None:
+            out.update(self.refresh_normalizer())
         for sched in self.schedulers:  # algo.optim.lr_decay
             sched.step()
         return batch, out
@@ -309,6 +326,18 @@ class _Run:
         self.bounds.begin(self.params)
         out = self.gradient(window)
         return {**out, "clamped": self.step()}
+
+    def refresh_normalizer(self) -> dict[str, torch.Tensor]:
+        """``env.normalize_obs``: apply the states seen so far to the observation map; when a
+        trial's map moved more than ``env.normalizer_clear_shift``, the stored records (θ that
+        meant another policy) are dropped. Returns ``normalizer_shift`` [M] (zeros without a
+        normaliser)."""
+        moved = self.episode_task.refresh()
+        if moved is None:
+            return {"normalizer_shift": torch.zeros(self.m, dtype=DTYPE)}
+        if float(moved.max()) > self.cfg.env.normalizer_clear_shift:
+            self.store.empty()
+        return {"normalizer_shift": moved}
 
     def gradient(self, window) -> dict[str, torch.Tensor]:
         """The loss of ``window`` at the current ρ, backpropagated into ρ's ``.grad``."""
@@ -361,6 +390,9 @@ class _Run:
             hp = self.params
             theta = hp.sample(self.e, _gen(c.seed, "eval_theta", it))
             both = torch.cat([theta, hp.eta.detach().unsqueeze(-2).expand_as(theta)], -2)
+            if self.episode_task is not None:
+                r = self.episode_task.evaluate(both, it)
+                return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
             if sharded is not None:
                 r = sharded.linear("eval", both, env_seeds=self.shard_seeds("eval_env", it), gamma=c.env.gamma, iteration=it).returns
             else:
@@ -409,6 +441,17 @@ class _Run:
             "diag/n_records": float(out["n_records"].item()),
             # trials restarted this iteration (algo.restart.patience; 0 without restarts)
             "diag/restarts": float(out["restarted"].sum().item()) if "restarted" in out else 0.0,
+            **self.episode_diagnostics(batch, out),
+        }
+
+    def episode_diagnostics(self, batch, out: dict[str, torch.Tensor]) -> dict[str, float]:
+        """The mean episode length (env.horizon where episodes have a fixed length) and the
+        normaliser's largest move (0 without one)."""
+        if self.episode_task is None:
+            return {"train/episode_length": float(self.cfg.env.horizon), "diag/normalizer_shift": 0.0}
+        return {
+            "train/episode_length": batch.records["length"].to(DTYPE).mean().item(),
+            "diag/normalizer_shift": out["normalizer_shift"].max().item(),
         }
 
     # -- state -----------------------------------------------------------------------------
@@ -421,6 +464,7 @@ class _Run:
             "rng": {"torch": torch.get_rng_state()},
             "store": self.store.state_dict(),
             "options": {o.name: o.state_dict() for o in self.options},
+            "episode_task": {} if self.episode_task is None else self.episode_task.state_dict(),
             "history": [[t, s, v] for t, s, v in history],
             "eval": {
                 "steps": torch.tensor(self.eval_steps, dtype=torch.int64),
@@ -444,6 +488,8 @@ class _Run:
         for option in self.options:
             if option.name in options:
                 option.load_state_dict(options[option.name])
+        if self.episode_task is not None:
+            self.episode_task.load_state_dict(state.get("episode_task", {}))
         ev = state["eval"]
         self.eval_steps = [int(s) for s in ev["steps"]]
         self.eval_expected = list(ev["expected"].unbind(0))

@@ -1,7 +1,7 @@
-# Any Gymnasium env with a continuous action space, through torchrl's GymEnv (a linear policy
-# on the raw observation by default).
+# Gymnasium's Pendulum-v1 (fixed 200-step episodes), a linear policy on the raw observation;
+# configs/env/gym.yaml is the generic Gymnasium task (episodes that end early, a bias term).
 name: gym
-gym_id: Pendulum-v1
+id: Pendulum-v1
 horizon: 200
 gamma: 0.99
 features: identity

@@ -1,0 +1,105 @@
+"""``pgpe-train env=gym``: a Gymnasium task whose episodes end early, from the CLI's config.
+
+Before: ``env=gym_pendulum env.gym_id=InvertedPendulum-v5`` stopped with a dtype error, then with
+"episode 0 signalled done at step 7 of 1000: pgpe_rl collects fixed-length episodes"; no linear
+policy with a bias could be set, and actions were not clipped (MountainCarContinuous charged its
+cost on the unclipped action).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+pytest.importorskip("gymnasium")
+
+from pgpe_rl.checkpoint import latest_checkpoint  # noqa: E402
+from pgpe_rl.config import ConfigError, validate  # noqa: E402
+from pgpe_rl.train import check_config, train  # noqa: E402
+
+from ._util import compose_cfg  # noqa: E402
+
+PENDULUM = ("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=200", "trials=2", "episodes=6", "eval_episodes=2",
+            "logger.progress=false", "logger.plot=false", "logger.tensorboard=false")
+
+
+def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
+    res = train(compose_cfg(*PENDULUM, "iterations=4", "algo=iw_pgpe_ob_plus"), run_dir=str(tmp_path))
+    # φ(s) = [s, 1] (features=auto is identity_bias for env=gym): d = (4 + 1) · 1
+    assert res.params["eta"].shape == (2, 5)
+    # a reward of 1 per step survived: the returns count the steps before the pole fell
+    assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (5, 2)
+    assert float(res.expected_return.min()) >= 1.0 and float(res.expected_return.max()) < 200
+    ckpt = latest_checkpoint(str(tmp_path))
+    lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
+    assert len(lengths) == 4 and all(1 <= v < 200 for v in lengths)  # every episode ended before T
+    # the records reused by IW-PGPE-OB carry their length and a mask of the steps taken
+    store = ckpt["store"]["data"]
+    length = store["length"]
+    mask = store["trajectory"]["mask"]
+    assert torch.equal(mask.sum(-1), length)
+
+
+def test_a_resumed_gym_run_with_a_normaliser_is_bit_identical(tmp_path):
+    """Counter-based seeds per collection and the normaliser's statistics in the checkpoint."""
+    args = (*PENDULUM, "iterations=4", "checkpoint_every=2", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    cut = tmp_path / "cut"
+    train(compose_cfg(*args), run_dir=str(cut))
+    os.remove(cut / "checkpoints" / "ckpt_00000004.pt")  # as if killed after iteration 2's checkpoint
+    res = train(compose_cfg(*args, f"resume={cut}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
+    assert torch.equal(ref.expected_return, res.expected_return)
+    a, b = latest_checkpoint(str(tmp_path / "ref")), latest_checkpoint(str(cut))
+    assert a["history"] == b["history"]
+    norm_a, norm_b = a["episode_task"]["normalizer"], b["episode_task"]["normalizer"]
+    assert set(norm_a) == {"count", "mean", "m2", "loc", "scale"}
+    assert all(torch.equal(norm_a[k], norm_b[k]) for k in norm_a)
+    assert float(norm_a["count"].min()) > 0  # it saw the states
+
+
+def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
+    """MountainCarContinuous charges 0.1·a² per step: θ of scale 100 gives |a| ≫ 1; clipped to
+    [−1, 1] the cost of a 999-step episode is at most 99.9 (a return ≥ −99.9, plus 100 at the goal)."""
+    args = ("env=gym", "env.id=MountainCarContinuous-v0", "env.horizon=999", "trials=1", "episodes=2", "eval_episodes=1",
+            "iterations=1", "algo.explore.eta0_std=100", "logger=none")
+    res = train(compose_cfg(*args), run_dir=str(tmp_path / "clip"))
+    assert float(res.expected_return.min()) >= -99.9 - 1e-9
+    res = train(compose_cfg(*args, "env.clip_actions=false"), run_dir=str(tmp_path / "raw"))
+    assert float(res.expected_return.min()) < -1000.0  # what a user saw before (−163984 in one evaluation)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "why"),
+    [
+        (("env.id=NoSuchTask-v0",), "env.id='NoSuchTask-v0'", "is not a Gymnasium id"),
+        (("env.id=CartPole-v1",), "env.id='CartPole-v1'", "Discrete"),
+        (("algo=reinforce",), "algo.family='reinforce'", "PGPE family only"),
+        (("collector.workers=2",), "collector.workers=2", "collector.workers=1"),
+        (("env.features=mountain_car_kernels",), "env.features='mountain_car_kernels'", "auto | identity | identity_bias"),
+        (("env.max_episode_steps=0",), "env.max_episode_steps=0", "≥ 1"),
+        (("env.normalizer_clear_shift=0",), "env.normalizer_clear_shift=0.0", "> 0"),
+    ],
+)
+def test_a_bad_gym_config_names_its_key_before_anything_is_built(tmp_path, overrides, key, why):
+    cfg = compose_cfg("env=gym", *overrides, f"out_dir={tmp_path / 'run'}")
+    with pytest.raises(ConfigError) as err:
+        check_config(cfg)
+    assert str(err.value).startswith(key) and why in str(err.value), str(err.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_generic_gym_config_validates():
+    validate(compose_cfg("env=gym"))
+    validate(compose_cfg("env=gym", "env.id=HalfCheetah-v5", "env.normalize_obs=true", "policy.kind=mlp"))
+
+
+def test_a_saved_config_with_the_old_key_gym_id_is_read_as_env_id():
+    from pgpe_rl.config import from_yaml, to_yaml
+
+    text = to_yaml(compose_cfg("env=gym_pendulum")).replace("  id: Pendulum-v1", "  gym_id: Pendulum-v1")
+    assert "gym_id: Pendulum-v1" in text
+    assert from_yaml(text).env.id == "Pendulum-v1"
