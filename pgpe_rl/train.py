@@ -178,7 +178,12 @@ class _Run:
         self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
         self.family = a.family
         self.train_env = build_env(e, self.m * self.n)
-        self.eval_env = build_env(e, self.m * (2 * self.e if self.family == "pgpe" else self.e))
+        eval_slots = 2 * self.e if self.family == "pgpe" else self.e  # per trial
+        if e.name == "gym":  # MuJoCo envs cost memory: the evaluation runs in rounds of ≤ N episodes
+            from pgpe_rl.trainers.episode_task import eval_round
+
+            eval_slots = eval_round(2 * self.e, self.n)
+        self.eval_env = build_env(e, self.m * eval_slots)
         self.eval_env_mean = build_env(e, self.m * self.e) if self.family == "reinforce" else None
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)

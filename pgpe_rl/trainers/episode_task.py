@@ -21,7 +21,14 @@ from omegaconf import DictConfig
 
 from pgpe_rl._seeding import derive_seed
 
-__all__ = ["EpisodeTaskCollection"]
+__all__ = ["EpisodeTaskCollection", "eval_round"]
+
+
+def eval_round(per_trial: int, cap: int) -> int:
+    """Episodes per trial in one evaluation round: the largest divisor of ``per_trial`` that is at
+    most ``cap`` (the training batch's N), so that the evaluation env has no more slots than the
+    training env (2E = 200 MuJoCo envs per trial took 2 GB at E = 100; now 20 rounds of 10)."""
+    return max(c for c in range(1, min(per_trial, cap) + 1) if per_trial % c == 0)
 
 
 class EpisodeTaskCollection:
@@ -29,7 +36,9 @@ class EpisodeTaskCollection:
 
     Args:
         cfg: the run's config (``env``, ``trials``, ``episodes``, ``eval_episodes``, ``seed``).
-        train_env, eval_env: the envs of M·N and M·2E slots (:func:`pgpe_rl.train.build_env`).
+        train_env: the env of M·N slots (:func:`pgpe_rl.train.build_env`).
+        eval_env: the env of M·c slots, c = :func:`eval_round` (2E, N): the evaluation's 2E
+            episodes per trial run in 2E/c rounds.
         features: φ.
         inner_policy: a function ``k → θ-policy`` (``LinearPolicy`` / ``MLPPolicy`` over φ).
     """
@@ -46,8 +55,11 @@ class EpisodeTaskCollection:
             clip_actions=e.clip_actions, policy=inner_policy(k),
         )
         # the evaluation applies the training map (the same normaliser module) and never updates it
+        self.round = eval_round(2 * self.e, self.n)
+        if tuple(eval_env.batch_size) != (self.m * self.round,):
+            raise ValueError(f"the evaluation env must have M·c = {self.m * self.round} slots; got {tuple(eval_env.batch_size)}")
         self.eval_policy = episode_policy(
-            eval_env, features, self.m * 2 * self.e, normalizer=self.policy.normalizer,
+            eval_env, features, self.m * self.round, normalizer=self.policy.normalizer,
             clip_actions=e.clip_actions, policy=inner_policy(k),
         )
         self.train_env, self.eval_env = train_env, eval_env
@@ -70,10 +82,15 @@ class EpisodeTaskCollection:
         return self.train.collect(theta, gamma=c.env.gamma, iteration=it, eta=eta, tau=tau)
 
     def evaluate(self, both: torch.Tensor, it: int) -> torch.Tensor:
-        """The returns ``[M, 2E]`` of θ ``[M, 2E, d]`` on fresh episodes, under the current map."""
+        """The returns ``[M, 2E]`` of θ ``[M, 2E, d]`` on fresh episodes, under the current map, in
+        rounds of c episodes per trial (round r's envs seeded from stream ``eval_env/r``)."""
         c = self.cfg
-        self.eval_env.set_seed(derive_seed(c.seed, "eval_env", it))
-        return self.eval.collect(both, gamma=c.env.gamma, iteration=it, update_normalizer=False).returns
+        out = []
+        for r, start in enumerate(range(0, both.shape[-2], self.round)):
+            self.eval_env.set_seed(derive_seed(c.seed, f"eval_env/{r}", it))
+            part = both[..., start : start + self.round, :]
+            out.append(self.eval.collect(part, gamma=c.env.gamma, iteration=it, update_normalizer=False).returns)
+        return torch.cat(out, -1)
 
     def refresh(self) -> torch.Tensor | None:
         """After the step: apply the normaliser's running statistics; returns how far each trial's

@@ -103,3 +103,23 @@ def test_a_saved_config_with_the_old_key_gym_id_is_read_as_env_id():
     text = to_yaml(compose_cfg("env=gym_pendulum")).replace("  id: Pendulum-v1", "  gym_id: Pendulum-v1")
     assert "gym_id: Pendulum-v1" in text
     assert from_yaml(text).env.id == "Pendulum-v1"
+
+
+def test_the_evaluation_runs_in_rounds_no_larger_than_the_training_batch():
+    """At trials=10 episodes=10 eval_episodes=100 the evaluation env had 2000 MuJoCo slots (2 GB)."""
+    from pgpe_rl.trainers.episode_task import eval_round
+
+    assert eval_round(200, 10) == 10 and eval_round(4, 6) == 4 and eval_round(14, 6) == 2 and eval_round(6, 1) == 1
+    from pgpe_rl.train import _Run
+
+    run = _Run(compose_cfg(*PENDULUM, "episodes=4", "eval_episodes=5", "iterations=1"), run_dir="unused")
+    try:
+        assert tuple(run.eval_env.batch_size) == (2 * 2,)  # c = 2 divides 2E = 10, c ≤ N = 4
+        g = torch.Generator().manual_seed(0)
+        theta = run.params.sample(10, g)
+        r = run.episode_task.evaluate(theta, 0)
+        assert r.shape == (2, 10) and bool((r >= 1).all())
+        again = run.episode_task.evaluate(theta, 0)
+        assert torch.equal(r, again)  # each round seeded from (seed, round, iteration)
+    finally:
+        run.close()

@@ -1,0 +1,58 @@
+"""Peak memory and seconds per iteration of ``pgpe-train env=gym`` at the default population.
+
+Runs the CLI a user runs, ``pgpe-train env=gym env.id=<id> trials=10 episodes=10`` (the
+defaults of ``configs/config.yaml``: eval_episodes = 100, so 2000 evaluation episodes per
+evaluation), as a child process, twice: with ``iterations=1`` and ``iterations=1+K``, evaluating
+only at the start and the end (``eval_every`` large). The difference of the wall times over K is
+the time of a training iteration (collect → store → loss → step → refresh), the first run's
+time the start-up plus two evaluations; the peak resident memory is the child's
+(``getrusage(RUSAGE_CHILDREN).ru_maxrss``, the largest of the runs).
+
+    python benchmarks/gym_cli.py [--id Hopper-v5] [--k 3] [--trials 10] [--episodes 10]
+
+Before issue 13 the same command stopped at once (a dtype error, then "episode 0 signalled done
+at step 7"); with a wrapper and torchrl's GymEnv the issue measured 21 GB for 100 training
+processes and ~98 s per iteration on 2 cores. Numbers of this script are in ``docs/gym.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def run(args: list[str]) -> float:
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pgpe_rl.train", *args], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--id", default="Hopper-v5")
+    p.add_argument("--k", type=int, default=3, help="training iterations timed (beyond the first)")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10)
+    a = p.parse_args()
+    tmp = tempfile.mkdtemp(prefix="gym_cli_")
+    common = ["env=gym", f"env.id={a.id}", f"trials={a.trials}", f"episodes={a.episodes}", "env.normalize_obs=true",
+              "algo=iw_pgpe_ob_plus", "eval_every=100000", "logger.progress=false", "logger.plot=false"]
+    try:
+        t1 = run([*common, "iterations=1", f"hydra.run.dir={tmp}/a"])
+        tk = run([*common, f"iterations={1 + a.k}", f"hydra.run.dir={tmp}/b"])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+    per_it = (tk - t1) / a.k
+    print(f"pgpe-train env=gym env.id={a.id} trials={a.trials} episodes={a.episodes} (eval_episodes=100, IW-PGPE-OB+, normalised)")
+    print(f"peak resident memory: {peak_gib:.2f} GiB")
+    print(f"one training iteration: {per_it:.2f} s   (start-up + 2 evaluations of {2 * 100 * a.trials} episodes + 1 iteration: {t1:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
