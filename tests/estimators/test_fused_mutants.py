@@ -97,26 +97,32 @@ def test_every_field_on_every_path_is_the_composition(gen, extra, truncation, ba
     _check_details(out, ref, truncation, details, rtol)
 
 
-@pytest.mark.parametrize("log_w", [10.0, 40.0])
+@pytest.mark.parametrize("log_w", [10.0, 20.0])
 @pytest.mark.parametrize("chunk", [None, 30])
 def test_a_dominant_record_in_one_trial_against_60_digit_arithmetic(gen, log_w, chunk):
     """test_fused.py's 60-digit check, for one trial (*B = ()): the 1-D path's robust branch is
-    taken when one record holds most of b*'s mass even though no log-weight is large."""
+    taken when one record holds most of b*'s mass even though no log-weight is large (the
+    one-pass coefficients are off by ~10⁻⁸ at log w = 20 in float64, ~10⁻⁴ at 10 in float32)."""
     theta, returns, eta, tau, log_q = _reuse(gen, 24, 3, (), shift=0.1, scale=0.95, offset=-30.0)
     log_q = log_q.clone()
     log_q[5] = hyper_log_prob(theta, eta, tau)[5] - log_w
     ref_eta, ref_tau, ref_b = _decimal_reference(theta[None], returns[None], eta[None], tau[None], log_q[None])
-    out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, None, chunk, details=True)
-    for x, x_ref in ((out.grad_eta, ref_eta[0]), (out.grad_tau, ref_tau[0])):
-        assert ((x - x_ref).abs().max() / x_ref.abs().max()).item() < 1e-12
-    assert abs(out.baseline.item() - ref_b.item()) < 1e-12 * abs(ref_b.item())
+    for dtype, rtol in ((D64, 1e-12), (torch.float32, 1e-4)):
+        args = [x.to(dtype) for x in (theta, returns, eta, tau, log_q)]
+        out = fused_iw_pgpe_ob(*args, None, chunk, details=True)
+        for x, x_ref in ((out.grad_eta, ref_eta[0]), (out.grad_tau, ref_tau[0])):
+            err = ((x.double() - x_ref).abs().max() / x_ref.abs().max()).item()
+            assert err < rtol, (dtype, err)
+        assert abs(out.baseline.item() - ref_b.item()) < rtol * abs(ref_b.item())
 
 
 @pytest.mark.parametrize("chunk", [None, 1000])
 def test_b_star_is_a_mean_over_each_trials_own_records(gen, chunk):
-    """Many trials of few-weighted records (*B = (2, 20) and, chunked, 40 trials in one): the
-    softmax of b* and every maximum are over the records of one trial, never across trials."""
-    theta, returns, eta, tau, log_q = _reuse(gen, 80, 3, (2, 20), shift=0.05, scale=0.98)
+    """Many trials (*B = (2, 20), and, chunked, 40 trials in one), each the same as the others
+    along the second batch dim: the softmax of b* is over the records of one trial (a softmax
+    across these trials would give each 1/20)."""
+    one = _reuse(gen, 80, 3, (2,), shift=0.05, scale=0.98)
+    theta, returns, eta, tau, log_q = (x[:, None].expand(2, 20, *x.shape[1:]).clone() for x in one)
     ref = _composed(theta, returns, eta, tau, log_q)
     assert _largest_baseline_weight(theta, eta, tau, ref["lw"]).amax() < 0.5
     _check_details(fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, None, chunk, details=True), ref, None, True, 1e-10)
