@@ -139,8 +139,12 @@ def robust_ob_coefficients(
 
 
 def _unscale(x: torch.Tensor, log_scale: torch.Tensor) -> torch.Tensor:
-    """exp(log_scale) x with 0 kept 0 (no 0 · inf)."""
-    return torch.where(x == 0, x, x * log_scale.exp())
+    """exp(log_scale) x with 0 kept 0 (no 0 · inf), in log space where exp(log_scale) alone over-
+    or underflows (:func:`pgpe_rl.estimators.baselines.unscale`: a small x on a scale beyond
+    e⁷⁰⁹ is finite)."""
+    from pgpe_rl.estimators.baselines import unscale
+
+    return unscale(x, log_scale)
 
 
 def _all_finite(*xs: torch.Tensor) -> bool:

@@ -49,7 +49,8 @@ def read_per_record(
     dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
     """``td[key]`` checked to be ``[*B, n, *event_shape]`` (a trailing singleton is accepted for
-    per-record scalars, as TorchRL writes rewards ``[..., 1]``)."""
+    per-record scalars, as TorchRL writes rewards ``[..., 1]``), cast to ``dtype`` if given
+    (floating and integer entries alike)."""
     n = check_record_batch(td, batch)
     x = td.get(key, None)
     if x is None:
@@ -59,8 +60,8 @@ def read_per_record(
         x = x.squeeze(-1)
     if tuple(x.shape) != expected:
         raise ValueError(f"records entry {key!r} ({name}) must have shape {list(expected)}; got {list(x.shape)}")
-    if dtype is not None and x.is_floating_point():
-        x = x.to(dtype)
+    if dtype is not None and x.dtype != dtype and not x.is_complex() and x.dtype != torch.bool:
+        x = x.to(dtype)  # integer returns too: an int64 baseline would be truncated (b* −7.63 → −7)
     return x
 
 

@@ -297,3 +297,18 @@ def test_fused_arguments_truncation_below_one_and_one_element_chunks(gen):
             _check_details(out, ref, truncation, True, 1e-10)
     with pytest.raises(ValueError, match="chunk_elements must be ≥ 1; got 0"):
         fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, None, 0)
+
+
+def test_the_robust_path_on_a_scale_beyond_exp_709_with_tightly_spread_returns_is_finite(gen):
+    """Found while reading the survivors: the robust path's unscale formed exp(scale) alone, which
+    overflowed (log w ≈ 720) where the estimate itself is finite (returns ~1e-20): it returned
+    ±inf with finite=False, the composition gives ∇η ~ 1e292."""
+    theta, returns, eta, tau, log_q = _reuse(gen, 40, 5, (), shift=0.1, scale=0.95)
+    log_q = log_q - 720.0
+    returns = returns * 1e-20
+    out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, details=True)
+    ref = _composed(theta, returns, eta, tau, log_q)
+    assert out is not None and out.finite
+    assert bool(torch.isfinite(ref["g_eta"]).all()) and float(ref["g_eta"].abs().max()) > 1e250
+    torch.testing.assert_close(out.grad_eta, ref["g_eta"], rtol=1e-8, atol=0)
+    torch.testing.assert_close(out.grad_tau, ref["g_tau"], rtol=1e-8, atol=0)

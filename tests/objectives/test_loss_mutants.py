@@ -636,3 +636,25 @@ def test_a_truncation_below_one_is_accepted_and_used(gen):
     torch.testing.assert_close(out["frac_truncated"], mask.to(D64).mean(-1), rtol=0, atol=0)
     torch.testing.assert_close(-hp.eta.grad, g.eta, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(-hp.tau.grad, g.tau, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("weighting", ["none", "importance"])
+def test_integer_returns_are_read_as_the_parameters_dtype(weighting):
+    """read_per_record cast only floating entries: int64 returns reached the estimators, whose
+    baseline was then cast to int64 (b* = −7.63 became −7 and the loss 11.09 instead of 25.65,
+    silently), or torch failed inside the loss ('mean(): could not infer output dtype')."""
+    g = torch.Generator().manual_seed(3)
+    theta = torch.randn(2, 8, 3, generator=g, dtype=torch.float64)
+    returns = torch.randint(-20, 5, (2, 8), generator=g)
+    eta, tau = torch.zeros(2, 3, dtype=torch.float64), torch.ones(2, 3, dtype=torch.float64)
+    log_q = hyper_log_prob(theta, eta + 0.2, tau)
+    out = {}
+    for r in (returns, returns.to(torch.float64)):
+        hp = GaussianHyperPolicy(eta.clone(), tau.clone())
+        loss = PGPELoss(hp, baseline="optimal", weighting=weighting)
+        td = TensorDict({"theta": theta, "return": r, "sample_log_prob": log_q}, batch_size=[2, 8])
+        o = loss(td)
+        o["loss_pgpe"].backward()
+        out[r.dtype] = (o["loss_pgpe"].detach(), o["baseline"], hp.eta.grad.clone())
+    for a, b in zip(out[torch.int64], out[torch.float64]):
+        assert torch.equal(a, b)
