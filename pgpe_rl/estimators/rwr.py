@@ -137,7 +137,8 @@ def rwr_update(
     gram = torch.einsum("...ntl,...ntm->...lm", sf, features)  # [*B, ℓ, ℓ]
     cross = torch.einsum("...ntl,...ntk->...lk", sf, action)  # [*B, ℓ, k]
     if not (bool(torch.isfinite(gram).all()) and bool(torch.isfinite(cross).all())):
-        # name the input before a solver fails on it (eigh of an inf system does not converge)
+        # a NaN or inf in the inputs reaches these sums: name the input before a solver fails on it
+        # (eigh of an inf system does not converge); only then are the inputs read a second time
         check_finite("features", features)
         check_finite("action", action)
     scale = torch.diagonal(gram, dim1=-2, dim2=-1).sum(-1) / ell
@@ -152,11 +153,6 @@ def rwr_update(
         mu = torch.cholesky_solve(cross, factor)
     resid = action - features @ mu.unsqueeze(-3)  # [*B, N, T, k]
     var = (s[..., None] * resid.square().sum(-2)).sum(-2)  # Σₙ sₙ Σₜ (a − M̂ᵀφ)², [*B, k]
-    if not (bool(torch.isfinite(mu).all()) and bool(torch.isfinite(var).all())):
-        # a NaN or inf in the inputs reaches the result; name where it came from (checking the
-        # inputs up front would cost two passes over [*B, N, T, ·] on every update)
-        check_finite("features", features)
-        check_finite("action", action)
     if sigma_per_step:
         var = var / t_len
     return mu, var.sqrt()
