@@ -48,6 +48,8 @@ from typing import NamedTuple
 
 import torch
 
+from pgpe_rl.estimators.baselines import unscale as _unscale
+
 __all__ = ["fused_iw_pgpe_ob", "fused_applicable", "robust_ob_coefficients", "FusedResult", "DEFAULT_CHUNK_BYTES"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -136,15 +138,6 @@ def robust_ob_coefficients(
     c_hat = (log_w - scale).clamp(max=0.0).exp() * rc - (log_w + gamma - scale).exp() * b_hat
     baseline = r_k[..., 0] + gamma[..., 0].exp() * b_hat[..., 0]
     return c_hat, scale, baseline
-
-
-def _unscale(x: torch.Tensor, log_scale: torch.Tensor) -> torch.Tensor:
-    """exp(log_scale) x with 0 kept 0 (no 0 · inf), in log space where exp(log_scale) alone over-
-    or underflows (:func:`pgpe_rl.estimators.baselines.unscale`: a small x on a scale beyond
-    e⁷⁰⁹ is finite)."""
-    from pgpe_rl.estimators.baselines import unscale
-
-    return unscale(x, log_scale)
 
 
 def _all_finite(*xs: torch.Tensor) -> bool:

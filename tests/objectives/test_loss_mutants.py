@@ -173,6 +173,18 @@ def test_a_trial_whose_weights_overflow_leaves_the_other_trials_estimate_exact(g
     assert out["max_weight"][1].item() == math.inf
 
 
+def _assert_frozen_surrogate(est, td, c_eta, c_tau, eta, tau, eta0, tau0, rtol):
+    """EstimatorSurrogate at ρ′ = (eta, tau) has the value and gradient of the surrogate with the
+    coefficients frozen at ρ₀ = (eta0, tau0), computed by autograd through :func:`_surrogate`."""
+    value = EstimatorSurrogate.apply(eta, tau, eta0, tau0, est)
+    d_eta, d_tau = torch.autograd.grad(value, (eta, tau))
+    ref_eta, ref_tau = eta.detach().clone().requires_grad_(), tau.detach().clone().requires_grad_()
+    ref = -_surrogate(td["theta"], c_eta, c_tau, ref_eta, ref_tau, eta0, tau0).sum()
+    r_eta, r_tau = torch.autograd.grad(ref, (ref_eta, ref_tau))
+    torch.testing.assert_close(value, ref, rtol=rtol, atol=0)
+    assert _rel(d_eta, r_eta) < rtol and _rel(d_tau, r_tau) < rtol
+
+
 @pytest.mark.parametrize("batch", BATCHES)
 @pytest.mark.parametrize("scaled", [False, True])
 def test_the_surrogate_away_from_rho_is_the_frozen_surrogate(gen, batch, scaled):
@@ -195,13 +207,7 @@ def test_the_surrogate_away_from_rho_is_the_frozen_surrogate(gen, batch, scaled)
     eta = (eta0 + delta).requires_grad_()
     assert bool((eta.detach() - eta0)[..., coord].eq(1.0).all())
     tau = torch.where(coord, tau0, tau0 * (0.8 + 0.4 * torch.rand(*batch, D, generator=gen, dtype=D64))).requires_grad_()
-    value = EstimatorSurrogate.apply(eta, tau, eta0, tau0, est)
-    d_eta, d_tau = torch.autograd.grad(value, (eta, tau))
-    ref_eta, ref_tau = eta.detach().clone().requires_grad_(), tau.detach().clone().requires_grad_()
-    ref = -_surrogate(td["theta"], c_eta, c_tau, ref_eta, ref_tau, eta0, tau0).sum()
-    r_eta, r_tau = torch.autograd.grad(ref, (ref_eta, ref_tau))
-    torch.testing.assert_close(value, ref, rtol=1e-10, atol=0)
-    assert _rel(d_eta, r_eta) < 1e-10 and _rel(d_tau, r_tau) < 1e-10
+    _assert_frozen_surrogate(est, td, c_eta, c_tau, eta, tau, eta0, tau0, rtol=1e-10)
 
 
 @pytest.mark.parametrize("moved", ["eta", "tau"])
@@ -223,13 +229,7 @@ def test_one_block_at_rho_and_the_other_moved_takes_the_formulas(gen, moved):
         eta_in, tau_in = (eta0 + 0.2).requires_grad_(), tau
     else:
         eta_in, tau_in = eta, (tau0 * 1.3).requires_grad_()
-    value = EstimatorSurrogate.apply(eta_in, tau_in, eta0, tau0, est)
-    d_eta, d_tau = torch.autograd.grad(value, (eta_in, tau_in))
-    ref_eta, ref_tau = eta_in.detach().clone().requires_grad_(), tau_in.detach().clone().requires_grad_()
-    ref = -_surrogate(td["theta"], c_eta, c_tau, ref_eta, ref_tau, eta0, tau0).sum()
-    r_eta, r_tau = torch.autograd.grad(ref, (ref_eta, ref_tau))
-    torch.testing.assert_close(value, ref, rtol=1e-12, atol=0)
-    assert _rel(d_eta, r_eta) < 1e-12 and _rel(d_tau, r_tau) < 1e-12
+    _assert_frozen_surrogate(est, td, c_eta, c_tau, eta_in, tau_in, eta0, tau0, rtol=1e-12)
 
 
 # -- the fused path (n·d ≥ 4096) ---------------------------------------------------------------------
@@ -269,21 +269,6 @@ def test_fused_estimate_value_per_trial_and_its_ess(gen, batch, natural):
     assert fused.truncated is None  # no mask without truncation: none truncated, in the parameters' dtype
     assert out["frac_truncated"].dtype == D64 and torch.equal(out["frac_truncated"], torch.zeros(batch, dtype=D64))
     torch.testing.assert_close(out["ess"], effective_sample_size(lw), rtol=1e-12, atol=0)
-
-
-@pytest.fixture
-def fused_calls(monkeypatch):
-    import pgpe_rl.objectives.pgpe as module
-
-    calls = []
-    real = module.fused_iw_pgpe_ob
-
-    def spy(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(module, "fused_iw_pgpe_ob", spy)
-    return calls
 
 
 def test_the_fused_path_starts_at_exactly_4096_records_times_dims(gen, fused_calls):

@@ -361,21 +361,6 @@ def _big_reuse(gen, n=400, dtype=D64, batch=(3,), d=12):
     return GaussianHyperPolicy(eta, tau), td
 
 
-@pytest.fixture
-def fused_calls(monkeypatch):
-    import pgpe_rl.objectives.pgpe as module
-
-    calls = []
-    real = module.fused_iw_pgpe_ob
-
-    def spy(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(module, "fused_iw_pgpe_ob", spy)
-    return calls
-
-
 @pytest.mark.parametrize("truncation", [None, 2.0])
 @pytest.mark.parametrize("natural,shaping", [(False, "none"), (True, "none"), (False, "centered_rank")])
 def test_the_fused_path_is_the_composed_estimate_within_rounding(gen, fused_calls, truncation, natural, shaping):

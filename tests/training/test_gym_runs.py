@@ -13,7 +13,7 @@ import os
 import pytest
 import torch
 
-pytest.importorskip("gymnasium")
+pytest.importorskip("gymnasium", reason="the gym extra (part of the test extra) is not installed")
 
 from pgpe_rl.checkpoint import latest_checkpoint  # noqa: E402
 from pgpe_rl.config import ConfigError, validate  # noqa: E402
