@@ -46,6 +46,7 @@ __all__ = [
     "RewardTransform",
     "EnvName",
     "Features",
+    "ReachModel",
     "DType",
     "PolicyKind",
     "Backend",
@@ -123,6 +124,11 @@ class Features(enum.StrEnum):
     identity_bias = "identity_bias"  # φ(s) = [s, 1]: a linear policy with a bias term
     cartpole_kernels = "cartpole_kernels"
     mountain_car_kernels = "mountain_car_kernels"
+
+
+class ReachModel(enum.StrEnum):
+    balanced = "balanced"  # state in fractions of the joint ranges, k₂ by §4.3.3's rule (docs/reaching.md)
+    original = "original"  # state in radians, k₂ = 0.0005: the model of the first reproduction
 
 
 class DType(enum.StrEnum):
@@ -249,6 +255,9 @@ class EnvConfig:
     # toy and the humanoid (§4.3). It states none for cart-pole (§3.4.2); 0.1 is our choice.
     default_lr: float = 1.0
     force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
+    # the reach tasks' model (pgpe_rl.envs.humanoid): balanced (the default; §4.3.3's rule) or
+    # original (the first reproduction's, under which the cost swamps the distance: docs/reaching.md)
+    reach_model: ReachModel = ReachModel.balanced
     # env.name=gym: any Gymnasium task with a continuous (Box) action space; its episodes may end
     # early (docs/gym.md). features=auto is identity_bias there, a = Θᵀ[s; 1].
     id: Optional[str] = None  # the Gymnasium id, e.g. InvertedPendulum-v5 (was gym_id)

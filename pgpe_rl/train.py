@@ -66,7 +66,8 @@ def build_env(cfg_env: DictConfig, num_envs: int):
     if name.startswith("reach_"):
         from pgpe_rl.envs import HumanoidReachEnv
 
-        return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, dtype=dtype)
+        return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, dtype=dtype,
+                                model=str(cfg_env.reach_model))
     if name == "gym":
         from pgpe_rl.envs import make_gym_env
 

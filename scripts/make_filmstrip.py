@@ -41,7 +41,7 @@ def reaching_theta(env: HumanoidReachEnv, corrections: int = 3) -> torch.Tensor:
     for _ in range(corrections):
         theta = env.posture_theta(command)
         td = env.rollout(100, lambda td: td.set("action", td["observation"] @ theta))
-        reached = td["next", "observation"][0, -1, : len(goal)].double().numpy()
+        reached = td["next", "observation"][0, -1, : len(goal)].double().numpy() / env.observation_scale[: len(goal)]
         command = command + (goal - reached)
     return env.posture_theta(command)
 

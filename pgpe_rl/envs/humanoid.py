@@ -15,13 +15,17 @@ Choices the thesis leaves open, made here (see also the model file):
   in about 0.2 s, so a reach takes the "about 10 steps" of Fig 4.11 and T = 100 steps is 5 s.
   The 5 ms timestep is accurate to millimetres for smooth motions (see the model file).
 * **State** (thesis: "the current angle and the current angular velocity of each joint"): the
-  active joints' angles (rad, 0 = the initial pose), then their angular velocities in rad per
-  control step (rad/s × 0.05 s), under ``"observation"``, ``[N, 2k]``. The unit of velocity is a
-  choice the thesis leaves open and it matters: the policy starts from Θ ~ N(0, I), and with
-  velocities in rad/s its velocity feedback makes the servos chatter between the joint limits —
-  with Θ ~ N(0, I), 87% (4-DoF) and 100% (9-DoF) of the steps had their control cost at the cap,
-  every return near the floor −50, and nothing to learn from. In rad per step, 13% and 42%, and
-  the returns spread (measured over 512 draws of Θ, T = 100, γ = 0.9).
+  active joints' angles (0 = the initial pose), then their angular velocities per control step
+  (rad/s × 0.05 s), under ``"observation"``, ``[N, 2k]``, each **in fractions of its joint's
+  range** (÷ (high − low) in rad; ``observation_scale``) in the default ``"balanced"`` model, in
+  radians in the ``"original"`` one. The units are a choice the thesis leaves open and they
+  decide what its start Θ ~ N(0, I) does. Rule: one unit for every joint, its range, so that a
+  unit gain moves a target by a joint's whole range at most. Measured over 512 draws of Θ ~
+  N(0, I) (T = 100; 2 / 4 / 9 DoF), the share of commanded targets beyond the joint limits falls
+  from 0.41 / 0.60 / 0.75 (radians) to 0.07 / 0.18 / 0.41, of joints ending at a limit from
+  0.35 / 0.52 / 0.57 to 0.07 / 0.19 / 0.39, of steps at the cost cap from 0 / 0.15 / 0.42 to
+  0 / 0.02 / 0.24. (Velocities in rad/s rather than per step were worse still: 87 % (4-DoF)
+  and 100 % (9-DoF) of the steps at the cap.)
 * **Action** (thesis: "the target angle of each joint"): the active joints' target angles
   *measured from the centre of each joint's range*, ``[N, k]``, under ``"action"``, bounded by the
   joint limits (± half the range); the env clips out-of-range targets to the limits (the policy
@@ -29,9 +33,9 @@ Choices the thesis leaves open, made here (see also the model file):
   state starts at s₀ = 0 (the initial pose, at rest), so with targets measured from the initial
   pose the linear policy a = Θᵀφ(s), φ(s) = s, would command the initial pose at every step, for
   every Θ: no episode would ever move. With centred targets the closed loop is
-  q ← centre + Θᵀ(q, q̇). Θ = 0 moves to the middle of the ranges; a posture q* is a fixed point
-  when Θᵀ(q*, 0) = q* − centre, stable (roughly; the servos lag) when the eigenvalues of Θ's
-  angle block lie in about (−1.8, 1). Reaching postures lie beyond the middle of the ranges as
+  q ← centre + Θᵀ s(q, q̇), s in the state's units. Θ = 0 moves to the middle of the ranges; a
+  posture q* is a fixed point when Θᵀs(q*, 0) = q* − centre, stable (roughly; the servos lag)
+  when the eigenvalues of the loop's angle gain lie in about (−1.8, 1). Reaching postures lie beyond the middle of the ranges as
   seen from the arms-down pose, where such fixed points need gains of order 1 (measuring the
   *state* from the centre instead would need gains above 1 there, i.e. unstable fixed points).
   The price: the first action, Θᵀs₀ = 0, is the same for every Θ (as it is for any linear policy
@@ -39,13 +43,20 @@ Choices the thesis leaves open, made here (see also the model file):
 * **Control cost** cₜ = Σⱼ mean over the 10 substeps of τⱼ², the squared actuator torque [N m]²
   summed over the active joints (the thesis: "the sum of control costs for each joint"; torques,
   not angles, so that holding the arm out against gravity costs, and the shoulder, which carries
-  the arm, costs more than the elbow, as in Fig 4.10). Holding the arm out costs about 100
-  (−0.05 per step); a joint at its torque limit 2500–6400 (−1.25 to −3.2), against
-  exp(−10d) ∈ (0, 1]: the two terms are of the same order, as the thesis asks, and a fast reach
-  pays for itself only when it is not wasteful. The first step (the move towards the middle of
-  the ranges, identical for every Θ) costs about 7700 with 2 DoF and beyond the cap with 4 and 9.
-* **Reward** rₜ = exp(−10 dₜ) − 0.0005 min{cₜ, 10000}, dₜ the distance [m] between the right-hand
-  site and the target after the step's physics, cₜ the cost of the step's torques.
+  the arm, costs more than the elbow, as in Fig 4.10). Holding the arm out costs about 100; a
+  joint at its torque limit 2500–6400. The first step (the move towards the middle of the ranges,
+  identical for every Θ) costs about 7700 with 2 DoF and beyond the cap with 4 and 9.
+* **Reward** rₜ = exp(−10 dₜ) − k₂ min{cₜ, 10000}, dₜ the distance [m] between the right-hand
+  site and the target after the step's physics, cₜ the cost of the step's torques. **k₂ by
+  §4.3.3's rule** ("to keep the value of exp(−10 dₜ) and cₜ in the reward function to the same
+  order of magnitude, we need to choose k₁ and k₂ reasonably"): k₁ = 1 and k₂ the ratio of the
+  two terms' discounted sums, mean over Θ ~ N(0, I) (:func:`balanced_cost_weight`, 512 draws,
+  two significant figures): 1.6·10⁻⁴ (2 DoF), 1.8·10⁻⁶ (4), 1.2·10⁻⁶ (9), shipped in ``TASKS``.
+  With the thesis' k₂ = 0.0005 in our unit (the ``"original"`` model) the cost term was 15
+  (2 DoF) to 800 (9 DoF) times the distance term, and the learned policies only saved torque:
+  they parked the arm where gravity needs none (``docs/reaching.md``). Under the balanced model
+  a hand-designed reach returns 5.8 on 2-DoF, Θ = 0 (parked 15 cm away) 0.59, the mean of
+  Θ ~ N(0, I) about 0; under the original, 2.0, −3.2 and −10.
 * **Inactive joints** ("the other joints held"): removed from the task's model, which welds their
   bodies at the initial pose (0); they are neither observed nor actuated, and cost nothing.
 * **Targets** (``TASKS``): 2-DoF in front of the right shoulder at chest height, within reach of
@@ -89,7 +100,10 @@ __all__ = [
     "JOINT_NAMES",
     "TASKS",
     "HumanoidReachEnv",
+    "MODELS",
     "ReachTask",
+    "THESIS_COST_WEIGHT",
+    "balanced_cost_weight",
     "SimulationUnstableError",
     "closest_configuration",
     "hand_positions",
@@ -116,10 +130,17 @@ CONTROL_SUBSTEPS = 10
 #: The control period [s]: ``CONTROL_SUBSTEPS`` × the model's 5 ms timestep. Observed velocities
 #: are in rad per control period.
 CONTROL_PERIOD = 0.05
-#: rₜ = exp(−DISTANCE_SCALE·dₜ) − COST_WEIGHT·min{cₜ, COST_CAP} (thesis: k₁ = 1, 10, k₂, 10000).
+#: rₜ = exp(−DISTANCE_SCALE·dₜ) − k₂·min{cₜ, COST_CAP} (thesis: k₁ = 1, 10, k₂, 10000).
 DISTANCE_SCALE = 10.0
-COST_WEIGHT = 0.0005
+#: The thesis' k₂ = 0.0005, of the ``"original"`` model. With our cost unit it makes the cost
+#: term 15 to 800 times the distance term for Θ ~ N(0, I) (see ``MODELS``).
+THESIS_COST_WEIGHT = 0.0005
+COST_WEIGHT = THESIS_COST_WEIGHT  # the name of earlier releases
 COST_CAP = 10000.0
+#: ``"balanced"`` (the default): the state in fractions of each joint's range and k₂ of the task
+#: (``ReachTask.cost_weight``), both by rules stated in the module docstring; ``"original"``: the
+#: state in radians and k₂ = 0.0005, the model of the first reproduction (docs/reaching.md).
+MODELS = ("balanced", "original")
 
 _HAND_SITE = "right_hand"
 _TARGET_SITE = "target"
@@ -127,11 +148,13 @@ _TARGET_SITE = "target"
 
 @dataclass(frozen=True)
 class ReachTask:
-    """A reaching task: its active joints (in ``JOINT_NAMES`` order) and its target [m, world]."""
+    """A reaching task: its active joints (in ``JOINT_NAMES`` order), its target [m, world] and
+    the k₂ of its ``"balanced"`` reward (see :func:`balanced_cost_weight`)."""
 
     name: str
     joints: tuple[str, ...]
     target: tuple[float, float, float]
+    cost_weight: float = THESIS_COST_WEIGHT
 
 
 _FAR_TARGET = (0.68, 0.02, 1.25)
@@ -139,7 +162,7 @@ TASKS: dict[str, ReachTask] = {
     # In the sagittal plane of the right shoulder (0, -0.19, 1.40), 0.56 m from it: reached with
     # the shoulder pitched forward about 60° and the elbow bent about 40°.
     "reach-2dof": ReachTask(
-        "reach-2dof", ("right_shoulder_pitch", "right_elbow_pitch"), (0.55, -0.19, 1.30)
+        "reach-2dof", ("right_shoulder_pitch", "right_elbow_pitch"), (0.55, -0.19, 1.30), 1.6e-4
     ),
     # 0.727 m from the right shoulder, beyond the straight arm's 0.63 m (so no configuration of
     # the arm alone comes within 9 cm); turning the waist left brings the shoulder forward.
@@ -147,9 +170,42 @@ TASKS: dict[str, ReachTask] = {
         "reach-4dof",
         ("right_shoulder_pitch", "right_shoulder_roll", "right_elbow_pitch", "waist_yaw"),
         _FAR_TARGET,
+        1.8e-6,
     ),
-    "reach-9dof": ReachTask("reach-9dof", JOINT_NAMES, _FAR_TARGET),
+    "reach-9dof": ReachTask("reach-9dof", JOINT_NAMES, _FAR_TARGET, 1.2e-6),
 }
+
+
+def balanced_cost_weight(
+    task: str | ReachTask,
+    draws: int = 512,
+    horizon: int = 100,
+    gamma: float = 0.9,
+    seed: int = 0,
+    digits: int | None = 2,
+    model: str = "balanced",
+) -> float:
+    """§4.3.3's rule for k₂, measured: the k₂ that makes the two terms of the reward equal in mean.
+
+    "In order to keep the value of exp(−10 dₜ) and cₜ in the reward function to the same order of
+    magnitude, we need to choose k₁ and k₂ reasonably." With k₁ = 1, k₂ is the ratio of the means
+    over ``draws`` linear policies Θ ~ N(0, I) (the thesis' start, η₀ ~ N(0, 1), drawn from
+    ``torch.Generator().manual_seed(seed)``) of the discounted sums Σₜ γᵗ exp(−10 dₜ) and
+    Σₜ γᵗ min{cₜ, 10000}, over episodes of ``horizon`` steps from the initial pose; rounded to
+    ``digits`` significant figures (``None``: not rounded). ``TASKS`` ships the values this gives
+    with the defaults; ``tests/envs/test_humanoid_reward.py`` recomputes them.
+    """
+    task = _task(task)
+    env = HumanoidReachEnv(task, num_envs=draws, dtype=torch.float64, model=model)
+    k = len(task.joints)
+    gen = torch.Generator().manual_seed(seed)
+    theta = torch.randn(draws, 2 * k, k, generator=gen, dtype=torch.float64)
+    td = env.rollout(horizon, lambda td: td.set("action", torch.einsum("ni,nij->nj", td["observation"], theta)))
+    discount = gamma ** torch.arange(horizon, dtype=torch.float64)
+    distance_term = (torch.exp(-DISTANCE_SCALE * td["next", "distance"][..., 0]) * discount).sum(-1).mean()
+    cost_term = (td["next", "control_cost"][..., 0].clamp(max=COST_CAP) * discount).sum(-1).mean()
+    ratio = float(distance_term / cost_term)
+    return ratio if digits is None else float(f"{ratio:.{digits}g}")
 
 
 def model_path() -> Path:
@@ -279,9 +335,12 @@ class HumanoidReachEnv(EnvBase):
         *,
         num_threads: int | None = None,
         init_noise: float = 0.0,
+        model: str = "balanced",
         dtype: torch.dtype = torch.float32,
         device: torch.device | str = "cpu",
     ) -> None:
+        if model not in MODELS:
+            raise ValueError(f"model: expected one of {list(MODELS)}, got {model!r}")
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
         if not init_noise >= 0.0:
@@ -293,6 +352,9 @@ class HumanoidReachEnv(EnvBase):
         self.model = load_model(self.task)
         self.num_envs = num_envs
         self.init_noise = float(init_noise)
+        self.model_variant = model
+        #: k₂ of the reward rₜ = exp(−10 dₜ) − k₂ min{cₜ, 10000}
+        self.cost_weight = self.task.cost_weight if model == "balanced" else THESIS_COST_WEIGHT
         self._dtype = dtype
         if num_threads is None:
             num_threads = min(os.cpu_count() or 1, max(1, num_envs // 32))
@@ -313,6 +375,11 @@ class HumanoidReachEnv(EnvBase):
         self.joint_high = np.array([j.range[1] for j in joints])
         #: where target angles (actions) are measured from: the centre of each joint's range
         self.action_origin = (self.joint_low + self.joint_high) / 2
+        #: observation = (angles, velocities per control step) × this, ``[2k]``: 1 / each joint's
+        #: range ("balanced": fractions of the range) or 1 ("original": radians)
+        joint_range = self.joint_high - self.joint_low
+        unit = 1.0 / joint_range if model == "balanced" else np.ones_like(joint_range)
+        self.observation_scale = np.concatenate([unit, unit])
         self._hand = m.site(_HAND_SITE).id
         self.target = np.array(m.site(_TARGET_SITE).pos, dtype=np.float64)
 
@@ -424,7 +491,7 @@ class HumanoidReachEnv(EnvBase):
         torque = self._record["actuator_force"][:, :, self._act]
         cost = np.einsum("nsj,nsj->n", torque, torque) / CONTROL_SUBSTEPS
         distance = self._distance()
-        reward = np.exp(-DISTANCE_SCALE * distance) - COST_WEIGHT * np.minimum(cost, COST_CAP)
+        reward = np.exp(-DISTANCE_SCALE * distance) - self.cost_weight * np.minimum(cost, COST_CAP)
         self._steps += 1
         return self._output(obs, distance, cost, reward)
 
@@ -432,7 +499,7 @@ class HumanoidReachEnv(EnvBase):
 
     def _observation(self) -> np.ndarray:
         velocity = self._qvel[:, self._dadr] * CONTROL_PERIOD  # rad per control step
-        return np.concatenate([self._qpos[:, self._qadr], velocity], axis=1)
+        return np.concatenate([self._qpos[:, self._qadr], velocity], axis=1) * self.observation_scale
 
     def _distance(self) -> np.ndarray:
         return np.linalg.norm(self._site_xpos[:, self._hand] - self.target, axis=1)
@@ -500,16 +567,16 @@ class HumanoidReachEnv(EnvBase):
         obs = observation.detach().cpu().numpy() if torch.is_tensor(observation) else observation
         obs = np.asarray(obs, dtype=np.float64)
         qpos = np.zeros((*obs.shape[:-1], self.model.nq))
-        qpos[..., self._qadr] = obs[..., : len(self._qadr)]
+        k = len(self._qadr)
+        qpos[..., self._qadr] = obs[..., :k] / self.observation_scale[:k]
         return qpos
 
     def posture_theta(self, posture: Sequence[float] | np.ndarray) -> torch.Tensor:
         """A hand-designed Θ (``[2k, k]``) whose closed loop holds the joints at ``posture``.
 
         ``posture`` holds the active joints' angles (rad, ``task.joints`` order). The angle block
-        is the rank-one Θ_qᵀ = (q* − centre) q*ᵀ / ‖q*‖², so that centre + Θᵀ(q*, 0) = q*; its one
-        non-zero eigenvalue is 1 − q*·centre/‖q*‖², which must lie in about (−1.8, 1) for the
-        posture to be a stable fixed point. The velocity block is 0. Gravity makes the servos sag
+        is the rank-one Θ_qᵀ = (q* − centre) s*ᵀ / ‖s*‖², s* = q* × ``observation_scale`` the
+        observed angles there, so that centre + Θᵀ(s*, 0) = q*. The velocity block is 0. Gravity makes the servos sag
         below their targets, so the reached posture is off by a few degrees unless ``posture``
         is corrected for it. Used for pictures and tests: a linear policy that reaches.
         """
@@ -520,5 +587,6 @@ class HumanoidReachEnv(EnvBase):
         if not q @ q > 0:
             raise ValueError("posture: a linear policy cannot hold the initial pose (all 0)")
         theta = np.zeros((2 * k, k))
-        theta[:k] = np.outer(q, q - self.action_origin) / (q @ q)
+        s = q * self.observation_scale[:k]  # the observed angles at the posture
+        theta[:k] = np.outer(s, q - self.action_origin) / (s @ s)
         return torch.as_tensor(theta, dtype=self._dtype)

@@ -180,9 +180,10 @@ def test_check_env_specs(task):
     assert {2: 4, 4: 8, 9: 18}[k] == 2 * k
 
 
+@pytest.mark.parametrize("model", ["balanced", "original"])
 @pytest.mark.parametrize("task", sorted(TASKS))
-def test_observation_lists_the_named_joints_angles_then_velocities(task):
-    env = HumanoidReachEnv(task, 2, dtype=torch.float64)
+def test_observation_lists_the_named_joints_angles_then_velocities(task, model):
+    env = HumanoidReachEnv(task, 2, dtype=torch.float64, model=model)
     env.reset()
     joints = TASKS[task].joints
     k = len(joints)
@@ -190,22 +191,31 @@ def test_observation_lists_the_named_joints_angles_then_velocities(task):
         env.sims.joint(name).qpos[:] = 0.1 + 0.01 * j
         env.sims.joint(name).qvel[:] = -1.0 - j
     obs = env.observation()
-    for j in range(k):
-        assert torch.all(obs[:, j] == 0.1 + 0.01 * j)
-        assert torch.all(obs[:, k + j] == (-1.0 - j) * CONTROL_PERIOD)  # rad per step
+    for j, name in enumerate(joints):
+        # "balanced": in fractions of the joint's range; "original": radians
+        lo, hi = env.model.joint(name).range
+        unit = 1.0 / (hi - lo) if model == "balanced" else 1.0
+        assert torch.allclose(obs[:, j], torch.tensor((0.1 + 0.01 * j) * unit, dtype=torch.float64), rtol=1e-15, atol=0)
+        # per control step
+        assert torch.allclose(obs[:, k + j], torch.tensor((-1.0 - j) * CONTROL_PERIOD * unit, dtype=torch.float64),
+                              rtol=1e-15, atol=0)
     # and a step's observation is the simulation's state after the step, by joint name
     td = env.reset()
     td["action"] = _random_actions(env, 1)[0]
     nxt = env.step(td)["next", "observation"]
     for j, name in enumerate(joints):
-        np.testing.assert_array_equal(nxt[:, j].numpy(), env.sims.joint(name).qpos[:, 0])
-        velocity = env.sims.joint(name).qvel[:, 0] * CONTROL_PERIOD
-        np.testing.assert_array_equal(nxt[:, k + j].numpy(), velocity)
+        lo, hi = env.model.joint(name).range
+        unit = 1.0 / (hi - lo) if model == "balanced" else 1.0
+        np.testing.assert_allclose(nxt[:, j].numpy(), env.sims.joint(name).qpos[:, 0] * unit, rtol=1e-15, atol=0)
+        velocity = env.sims.joint(name).qvel[:, 0] * CONTROL_PERIOD * unit
+        np.testing.assert_allclose(nxt[:, k + j].numpy(), velocity, rtol=1e-15, atol=0)
 
 
-def test_reward_matches_an_independent_simulation_of_the_formula():
+@pytest.mark.parametrize(("model", "k2"), [("balanced", 1.8e-6), ("original", 0.0005)])
+def test_reward_matches_an_independent_simulation_of_the_formula(model, k2):
     """A plain MjData loop, torques from the servo law, hand and target from the model's sites."""
-    env = HumanoidReachEnv("reach-4dof", 2, dtype=torch.float64)
+    env = HumanoidReachEnv("reach-4dof", 2, dtype=torch.float64, model=model)
+    assert env.cost_weight == k2
     actions = _random_actions(env, 12, seed=1)
     out = _run(env, actions)
     m = load_model("reach-4dof")
@@ -237,7 +247,7 @@ def test_reward_matches_an_independent_simulation_of_the_formula():
                 cost += float(torque @ torque) / CONTROL_SUBSTEPS
             mujoco.mj_kinematics(m, d)
             distance = float(np.linalg.norm(d.site("right_hand").xpos - target))
-            reward = math.exp(-DISTANCE_SCALE * distance) - COST_WEIGHT * min(cost, COST_CAP)
+            reward = math.exp(-DISTANCE_SCALE * distance) - k2 * min(cost, COST_CAP)
             capped += cost > COST_CAP
             got = out[t, episode]
             assert got["distance"].item() == pytest.approx(distance, rel=1e-9, abs=1e-12)
@@ -278,9 +288,10 @@ def test_a_linear_policy_reaches_the_2dof_target_within_ten_steps():
 
 def test_initial_policies_spread_above_the_cost_floor_in_9dof():
     """θ ~ N(0, I), the thesis' initial η with τ = 1, must give returns to learn from: not every
-    step at the control-cost cap (the floor return is −0.0005·10000/(1 − 0.9) = −50)."""
+    step at the control-cost cap (the floor return is −0.0005·10000/(1 − 0.9) = −50). The
+    original model (state in radians), whose velocity unit this test chose."""
     torch.manual_seed(0)
-    env = HumanoidReachEnv("reach-9dof", 64)
+    env = HumanoidReachEnv("reach-9dof", 64, model="original")
     theta = torch.randn(64, 18, 9)
 
     def policy(td):

@@ -31,7 +31,8 @@ def test_episode_qpos_starts_at_the_initial_pose_and_follows_the_observations(ep
     qpos = episode_qpos(env, td, episode=1)
     assert qpos.shape == (7, env.model.nq)
     np.testing.assert_array_equal(qpos[0], 0.0)
-    np.testing.assert_array_equal(qpos[-1], env.qpos()[1])
+    # the observation is in fractions of the joint ranges: back to radians within rounding
+    np.testing.assert_allclose(qpos[-1], env.qpos()[1], rtol=1e-14, atol=1e-15)
 
 
 def test_frames_show_the_pose(episode, tmp_path):
