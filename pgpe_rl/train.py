@@ -179,13 +179,16 @@ class _Run:
         self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
         self.family = a.family
         self.train_env = build_env(e, self.m * self.n)
-        eval_slots = 2 * self.e if self.family == "pgpe" else self.e  # per trial
+        # On a deterministic task (no random start, no noise: mountain car, the reach tasks) every
+        # episode of the mean policy is the same episode: it is run once per trial, not e times.
+        self.mean_episodes = 1 if getattr(self.train_env, "deterministic", False) else self.e
+        eval_slots = self.e + self.mean_episodes if self.family == "pgpe" else self.e  # per trial
         if e.name == "gym":  # MuJoCo envs cost memory: the evaluation runs in rounds of ≤ N episodes
             from pgpe_rl.trainers.episode_task import eval_round
 
             eval_slots = eval_round(2 * self.e, self.n)
         self.eval_env = build_env(e, self.m * eval_slots)
-        self.eval_env_mean = build_env(e, self.m * self.e) if self.family == "reinforce" else None
+        self.eval_env_mean = build_env(e, self.m * self.mean_episodes) if self.family == "reinforce" else None
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)
         self.ell = int(self.features.out_features)
@@ -399,9 +402,10 @@ class _Run:
             if self.episode_task is not None:
                 r = self.episode_task.evaluate(both, it)
                 return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
-            if sharded is not None:
+            if sharded is not None:  # the shards hold 2e episodes per trial whatever the task
                 r = sharded.linear("eval", both, env_seeds=self.shard_seeds("eval_env", it), gamma=c.env.gamma, iteration=it).returns
             else:
+                both = both[..., : self.e + self.mean_episodes, :]
                 r = collect_linear(self.eval_env, self.features, both, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it, policy=self.policy).returns
             return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
         pol = self.params
@@ -412,6 +416,7 @@ class _Run:
             rm = sharded.linear("eval_mean", theta, env_seeds=self.shard_seeds("eval_env_mean", it), gamma=c.env.gamma, iteration=it).returns
             return r.mean(-1), rm.mean(-1)
         self.eval_env_mean.set_seed(_seed(c.seed, "eval_env_mean", it))
+        theta = theta[..., : self.mean_episodes, :]
         r = collect_gaussian(self.eval_env, self.features, pol.mu, pol.sigma, horizon=c.env.horizon, gamma=c.env.gamma,
                              iteration=it, generator=_gen(c.seed, "eval_action", it)).returns
         rm = collect_linear(self.eval_env_mean, self.features, theta, horizon=c.env.horizon, gamma=c.env.gamma, iteration=it).returns

@@ -550,6 +550,12 @@ class HumanoidReachEnv(EnvBase):
         return self._sims
 
     @property
+    def deterministic(self) -> bool:
+        """True without initial noise: an episode is then a function of the actions alone (the
+        train loop runs the mean policy's test episode once, not once per test episode)."""
+        return self.init_noise == 0.0
+
+    @property
     def steps(self) -> np.ndarray:
         """Steps taken by each episode since its reset, ``[N]`` (the step an error names)."""
         return self._steps.copy()

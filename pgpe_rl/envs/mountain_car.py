@@ -50,6 +50,10 @@ class MountainCarEnv(BatchedTaskEnv):
     position_bounds = (-1.2, 0.5)
     velocity_bounds = (-1.5, 1.5)
 
+    #: no random start, no noise: an episode is a function of the actions alone (the train loop
+    #: runs the mean policy's test episode once per trial)
+    deterministic = True
+
     def __init__(
         self,
         num_envs: int,
