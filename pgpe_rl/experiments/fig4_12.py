@@ -24,6 +24,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
+from pgpe_rl.experiments.reach_report import reach_report
 from pgpe_rl.experiments.reaching import (
     ReachingConfig,
     learned_policy_film,
@@ -53,6 +54,8 @@ def half_displacement_step(angles: np.ndarray, min_displacement: float) -> Optio
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     size, runs, headline = train_and_report(cfg, out, "fig4_12", "Fig 4.12: reaching with 4 DoF")
+    # does the learned policy reach? every method at iterations 20, 50 and the end
+    headline["reach"] = reach_report(cfg, out, size, runs, "fig4_12", "Fig 4.12")
 
     film = learned_policy_film(cfg, size, runs[cfg.film_method], f"{out}/fig4_12_filmstrip.png", "Fig 4.13")
     headline["filmstrip"] = film["summary"]

@@ -14,6 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from pgpe_rl.experiments.reach_report import reach_report
 from pgpe_rl.experiments.reaching import ReachingConfig, learned_policy_film, train_and_report
 
 __all__ = ["Fig414Config", "run"]
@@ -26,6 +27,8 @@ class Fig414Config(ReachingConfig):
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     size, runs, headline = train_and_report(cfg, out, "fig4_14", "Fig 4.14: reaching with all 9 DoF")
+    # does the learned policy reach? every method at iterations 20, 50 and the end
+    headline["reach"] = reach_report(cfg, out, size, runs, "fig4_14", "Fig 4.14")
     film = learned_policy_film(cfg, size, runs[cfg.film_method], f"{out}/fig4_14_filmstrip.png", "Fig 4.15")
     headline["filmstrip"] = film["summary"]
     return headline

@@ -21,6 +21,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pgpe_rl.experiments.common import write_csv
+from pgpe_rl.experiments.reach_report import reach_report
 from pgpe_rl.experiments.reaching import (
     ReachingConfig,
     learned_policy_film,
@@ -59,6 +60,8 @@ def _trace_figure(traces: dict[str, tuple[np.ndarray, ...]], path: str, title: s
 
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     size, runs, headline = train_and_report(cfg, out, "fig4_9", "Fig 4.9: reaching with 2 DoF")
+    # does the learned policy reach? every method at iterations 20, 50 and the end
+    headline["reach"] = reach_report(cfg, out, size, runs, "fig4_9", "Fig 4.9")
     its, m = size["iterations"], size["trials"]
 
     # Fig 4.10: the film method's (IW-PGPE-OB's) policies at 0, the trace iterations, and the end

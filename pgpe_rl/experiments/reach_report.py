@@ -1,0 +1,93 @@
+"""Does the learned policy reach? Per method of a reaching recipe (Figs 4.9–4.15), the mean
+policies θ = η of every trial at iterations 20 and 50 (issue 15: "the fraction of trials within
+5 cm at iterations 20 and 50, per method") and at the end, rolled out once (the task is
+deterministic), with:
+
+* ``reach_step``: the first step from which the hand stays within ``reach_radius`` of the target
+  to the end of the episode (:func:`pgpe_rl.experiments.reaching.reach_step`), or none;
+* the fraction of trials that reach **within 10 steps** (Fig 4.11's "within only 10 time steps")
+  and the fraction that reach at all;
+* the hand–target distance at every step, mean ± se over the trials (the distance curves).
+
+The parameters at an intermediate iteration come from the same config stopped there
+(:func:`pgpe_rl.experiments.reaching.train_snapshot`; with counter-based seeding that is the
+first part of the full run, bit for bit). Outputs: ``<id>_reach.csv`` (a row per method,
+iteration and trial), ``<id>_distance.csv`` (the curves) and ``<id>_distance.png``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig
+
+from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
+from pgpe_rl.experiments.reaching import MethodRun, mean_policy_rollout, mean_policy_theta, reach_step, train_snapshot
+
+__all__ = ["REACH_ITERATIONS", "REACH_WITHIN_STEPS", "reach_report"]
+
+#: the iterations whose policies are checked besides the final one (Figs 4.10, 4.11: 20 and 50)
+REACH_ITERATIONS = (20, 50)
+#: "the policy ... leads the right hand to the target object within only 10 time steps" (Fig 4.11)
+REACH_WITHIN_STEPS = 10
+
+
+def _distances(run: MethodRun, params) -> tuple[np.ndarray, np.ndarray]:
+    _, td, returns = mean_policy_rollout(run.cfg, mean_policy_theta(params))
+    return td.get(("next", "distance"))[..., 0].double().numpy(), returns.double().numpy()
+
+
+def reach_report(cfg: DictConfig, out: str, size: dict[str, Any], runs: dict[str, MethodRun], rid: str,
+                 title: str) -> dict[str, Any]:
+    """Reach statistics of every method's mean policies (see the module docstring); returns the
+    JSON part ``{label: {iteration: {...}}}`` and writes the CSVs and the figure."""
+    final = size["iterations"]
+    iterations = sorted({i for i in REACH_ITERATIONS if 0 < i < final} | {final})
+    rows, curves, summary = [], [], {}
+    per_iteration: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {i: {} for i in iterations}
+    for algo, run in runs.items():
+        summary[run.label] = {}
+        for it in iterations:
+            if it == final:
+                params, same = run.result.params, True
+            else:
+                snap, same = train_snapshot(cfg, out, size, algo, it, run)
+                params = snap.result.params
+            d, returns = _distances(run, params)
+            steps = [reach_step(d[i], cfg.reach_radius) for i in range(len(d))]
+            m = len(d)
+            for i, s in enumerate(steps):
+                rows.append({"method": run.label, "iteration": it, "trial": i, "reach_step": "" if s is None else s,
+                             "final_distance": float(d[i, -1]), "min_distance": float(d[i].min()),
+                             "mean_policy_return": float(returns[i])})
+            mean = d.mean(0)
+            se = d.std(0, ddof=1) / np.sqrt(m) if m > 1 else np.zeros_like(mean)
+            per_iteration[it][run.label] = (mean, se)
+            curves += [{"method": run.label, "iteration": it, "step": t + 1, "distance_mean": float(mean[t]),
+                        "distance_se": float(se[t])} for t in range(len(mean))]
+            within = sum(s is not None and s <= REACH_WITHIN_STEPS for s in steps)
+            summary[run.label][str(it)] = {
+                "trials": m,
+                f"reach_within_{REACH_WITHIN_STEPS}_steps": within,
+                "reach_at_all": sum(s is not None for s in steps),
+                "fraction_within_10_steps": within / m,
+                "final_distance_median": float(np.median(d[:, -1])),
+                "reach_step_per_trial": steps,
+                "snapshot_equals_full_run": same,
+            }
+    write_csv(f"{out}/{rid}_reach.csv", rows)
+    write_csv(f"{out}/{rid}_distance.csv", curves)
+    fig, axes = experiment_figure(ncols=len(iterations), size=(4.2, 3.4))
+    for ax, it in zip(axes[0], iterations):
+        for label, (mean, se) in per_iteration[it].items():
+            t = np.arange(1, len(mean) + 1)
+            within = summary[label][str(it)][f"reach_within_{REACH_WITHIN_STEPS}_steps"]
+            line, = ax.plot(t, mean, label=f"{label} ({within}/{summary[label][str(it)]['trials']})")
+            ax.fill_between(t, np.maximum(mean - se, 0), mean + se, color=line.get_color(), alpha=0.15)
+        ax.axhline(cfg.reach_radius, color="k", lw=0.8, ls=":")
+        ax.set(xscale="log", xlabel="time step", ylabel="hand–target distance [m]", title=f"iteration {it}")
+        ax.legend(fontsize=7, title=f"reach ≤ {REACH_WITHIN_STEPS} steps", title_fontsize=7)
+    fig.suptitle(f"{title}: mean policies, mean ± se over trials", fontsize=10)
+    save_figure(fig, f"{out}/{rid}_distance.png")
+    return summary
