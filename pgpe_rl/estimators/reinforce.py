@@ -3,6 +3,37 @@
 
 The policy is π(a|s; M, σ) = N(a; Mᵀφ(s), diag σ²). Shapes (``docs/DESIGN.md``): actions
 ``[*B, N, T, k]``, features ``[*B, N, T, ℓ]``, returns ``[*B, N]``, M ``[*B, ℓ, k]``, σ ``[*B, k]``.
+
+Two forms of the same quantities. The *trajectory* form (:func:`trajectory_scores`,
+:func:`trajectory_log_weights`, :func:`reinforce_optimal_baseline`) reads the T steps of every
+trajectory, O(T·ℓ·k) per trajectory and call. The *statistics* form (``statistics_*``) reads
+three sums per trajectory that do not depend on θ = (M, σ) (:func:`trajectory_statistics`),
+G = Σₜ φₜφₜᵀ ``[ℓ, ℓ]``, B = Σₜ φₜaₜᵀ ``[ℓ, k]``, A = Σₜ aₜ⊙aₜ ``[k]``, and T: with the
+residual sums Qⱼ = Σₜ (aₜⱼ − Mⱼᵀφₜ)² = Aⱼ − 2MⱼᵀBⱼ + MⱼᵀGMⱼ (Mⱼ the j-th column of M),
+
+    Σₜ log π(aₜ|sₜ) = Σⱼ [−Qⱼ/(2σⱼ²) − T log σⱼ] − T·k·log(2π)/2,
+    Σₜ ∇M log π = (B − GM)/σ²,     Σₜ ∇σ log π = (Q − Tσ²)/σ³,
+
+O(ℓ²·k) per trajectory and call, once the sums are stored with the trajectory. With all data
+reused (IW-REINFORCE-OB, §4.3.2) θ changes every iteration and the trajectories do not, so the
+sums are computed once per trajectory (``pgpe_rl.collectors.gaussian_batch``).
+
+Accuracy of the statistics form: Qⱼ is a difference of terms of size Aⱼ ~ T|a|², small against
+them when the residuals are (Qⱼ ~ Tσⱼ² on-policy), so its rounding error is ~ε·Aⱼ, not ~ε·Qⱼ.
+Keep the sums and the arithmetic in float64. Measured against the trajectory form in float64
+on humanoid-like data (ℓ = 18, k = 9, T = 100, |a| ~ 1, |φ| from 0.3 to 3, σ from 0.05, the
+floor, to 0.5; on-policy and from behaviour policies off by up to 30 %; 200 trajectories per
+case, 27 cases), the worst errors are: Σₜ log π 7e-14 relative, hence the log-weights 6e-11
+absolute, i.e. w relative (|log w| up to 1.6·10⁴ off-policy); score_mu 3e-14 and score_sigma
+3e-12 relative (norm per trajectory); b* 9e-14 and ∇θĴ 3e-11 relative (self-normalised
+weights; in 2 cases one weight holds all the mass and ∇θĴ = 0 in both forms). At σ = 0.05
+on-policy Aⱼ/Qⱼ reaches 420; the error grows with it (|a| ~ 3: A/Q ~ 4·10³, log-weights 6e-10,
+∇θĴ 6e-10).
+``tests/estimators/test_reinforce_statistics.py`` holds these bounds with a margin. (Sums centred
+on the behaviour policy's mean, Σₜ φₜ(aₜ − M′ᵀφₜ)ᵀ and Σₜ (aₜ − M′ᵀφₜ)², would cancel ~10²–10³×
+less, at the price of tying each record's sums to its M′; not needed at these errors, which are
+far below the rounding of the behaviour log π recorded at collection under the default
+``env.dtype = float32``, ~10⁻⁷·|Σₜ log π|.)
 """
 
 from __future__ import annotations
@@ -13,10 +44,18 @@ import torch
 
 from pgpe_rl.estimators._checks import check_finite, check_per_sample, check_returns
 from pgpe_rl.estimators.baselines import advantage_coefficients, optimal_constant_baseline
-from pgpe_rl.estimators.scores import policy_log_prob, policy_mean
+from pgpe_rl.estimators.scores import _LOG_SQRT_2PI, policy_log_prob, policy_mean
 
 __all__ = [
     "PolicyGradient",
+    "StatisticsTerms",
+    "TrajectoryStatistics",
+    "statistics_log_prob",
+    "statistics_log_weights",
+    "statistics_optimal_baseline",
+    "statistics_scores",
+    "statistics_terms",
+    "trajectory_statistics",
     "trajectory_scores",
     "reinforce_gradient",
     "reinforce_optimal_baseline",
@@ -165,3 +204,177 @@ def trajectory_log_weights(
     check_per_sample("sample_log_prob", sample_log_prob, mu.shape[:-2], n)
     check_finite("sample_log_prob", sample_log_prob)
     return policy_log_prob(action, features, mu, sigma).sum(-1) - sample_log_prob
+
+
+# ---------------------------------------------------------------- the statistics form
+
+
+class TrajectoryStatistics(NamedTuple):
+    """The per-trajectory sums that fix every term of Eq. 2.2 for any θ = (M, σ):
+    ``gram`` G = Σₜ φₜφₜᵀ ``[*B, N, ℓ, ℓ]``, ``features_action`` B = Σₜ φₜaₜᵀ ``[*B, N, ℓ, k]``,
+    ``action_sq`` A = Σₜ aₜ⊙aₜ ``[*B, N, k]``."""
+
+    gram: torch.Tensor
+    features_action: torch.Tensor
+    action_sq: torch.Tensor
+
+
+class StatisticsTerms(NamedTuple):
+    """What the REINFORCE family needs per trajectory, from :func:`statistics_terms`:
+    ``log_prob`` Σₜ log π(aₜ|sₜ) ``[*B, N]``, ``score_mu`` ``[*B, N, ℓ, k]``, ``score_sigma``
+    ``[*B, N, k]`` (as :func:`trajectory_scores`), and ``log_weights`` ``[*B, N]`` (§4.3.2, as
+    :func:`trajectory_log_weights`) or ``None`` when no behaviour log-likelihood was given."""
+
+    log_prob: torch.Tensor
+    score_mu: torch.Tensor
+    score_sigma: torch.Tensor
+    log_weights: torch.Tensor | None = None
+
+
+def trajectory_statistics(action: torch.Tensor, features: torch.Tensor) -> TrajectoryStatistics:
+    """The sufficient statistics of a trajectory for the Gaussian policy (§2.3.1, Eq. 2.2).
+
+    Args:
+        action: ``[*B, N, T, k]``.
+        features: ``[*B, N, T, ℓ]``.
+
+    Returns:
+        :class:`TrajectoryStatistics` (G, B, A) = (Σₜ φₜφₜᵀ, Σₜ φₜaₜᵀ, Σₜ aₜ⊙aₜ), in the inputs'
+        dtype: pass float64 (the module docstring says why).
+
+    G is made exactly symmetric ((G + Gᵀ)/2), so that autograd's derivative of MᵀGM, (G + Gᵀ)M,
+    is 2GM to the bit. The sums are matmuls over contiguous copies, so equal inputs give equal
+    bits whatever their memory layout.
+    """
+    if features.ndim < 3 or action.ndim != features.ndim or action.shape[:-1] != features.shape[:-1]:
+        raise ValueError(
+            f"action [*B, N, T, k] and features [*B, N, T, ℓ] must agree on [*B, N, T]; got action "
+            f"{tuple(action.shape)}, features {tuple(features.shape)}"
+        )
+    check_finite("action", action)
+    check_finite("features", features)
+    features, action = features.contiguous(), action.contiguous()
+    ft = features.transpose(-1, -2)
+    gram = ft @ features
+    gram = 0.5 * (gram + gram.transpose(-1, -2))
+    return TrajectoryStatistics(gram, ft @ action, action.square().sum(-2))
+
+
+def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
+    if mu.ndim < 2 or sigma.shape != (*mu.shape[:-2], mu.shape[-1]):
+        raise ValueError(
+            f"mu must have shape [*B, ℓ, k] and sigma [*B, k]; got mu {tuple(mu.shape)}, "
+            f"sigma {tuple(sigma.shape)}"
+        )
+    if len(stats) != 3:
+        raise ValueError(f"stats must be (gram, features_action, action_sq); got {len(stats)} entries")
+    gram, fa, asq = stats
+    batch, (ell, k) = mu.shape[:-2], mu.shape[-2:]
+    lead = ", ".join(map(str, batch)) + (", " if batch else "")
+    if gram.ndim != mu.ndim + 1 or gram.shape[:-3] != batch or gram.shape[-2:] != (ell, ell):
+        raise ValueError(f"gram must have shape [*B, N, ℓ, ℓ] = [{lead}N, {ell}, {ell}]; got {tuple(gram.shape)}")
+    n = gram.shape[-3]
+    if fa.shape != (*batch, n, ell, k):
+        raise ValueError(f"features_action must have shape [*B, N, ℓ, k] = {[*batch, n, ell, k]}; got {tuple(fa.shape)}")
+    if asq.shape != (*batch, n, k):
+        raise ValueError(f"action_sq must have shape [*B, N, k] = {[*batch, n, k]}; got {tuple(asq.shape)}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps (T) must be an int >= 1; got {steps!r}")
+    if not bool((sigma > 0).all()):
+        raise ValueError(f"sigma must be > 0 everywhere; got min {sigma.min().item()!r}")
+    for name, x in (("gram", gram), ("features_action", fa), ("action_sq", asq), ("mu", mu), ("sigma", sigma)):
+        check_finite(name, x)
+    if returns is not None:
+        check_returns(returns, batch, n)
+    return n
+
+
+def _terms(stats, steps: int, mu: torch.Tensor, sigma: torch.Tensor) -> StatisticsTerms:
+    gram, fa, asq = stats
+    mu_n = mu.unsqueeze(-3)  # [*B, 1, ℓ, k]
+    resid_cross = fa - gram @ mu_n  # Σₜ φₜ (aₜ − Mᵀφₜ)ᵀ, [*B, N, ℓ, k]
+    # Q = A − 2 MᵀB + MᵀGM = A − Mᵀ(B + (B − GM)), per column: [*B, N, k]
+    q = asq - (mu_n * (fa + resid_cross)).sum(-2)
+    sigma_n = sigma.unsqueeze(-2)  # [*B, 1, k]
+    sigma2 = sigma_n.square()
+    log_prob = (-0.5 * q / sigma2 - steps * sigma_n.log()).sum(-1) - steps * mu.shape[-1] * _LOG_SQRT_2PI
+    return StatisticsTerms(log_prob, resid_cross / sigma2.unsqueeze(-2), (q - steps * sigma2) / (sigma2 * sigma_n))
+
+
+def statistics_terms(
+    stats: TrajectoryStatistics | tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    steps: int,
+    mu: torch.Tensor,
+    sigma: torch.Tensor,
+    sample_log_prob: torch.Tensor | None = None,
+) -> StatisticsTerms:
+    """Σₜ log π(aₜ|sₜ; M, σ), the eligibility Σₜ ∇θ log π of Eq. 2.2 and the trajectory
+    log-weights of §4.3.2 per trajectory, from its statistics (§2.3.1; the module docstring gives
+    the formulas), in one pass of O(ℓ²·k).
+
+    Args:
+        stats: (G, B, A) of :func:`trajectory_statistics`.
+        steps: T, the steps every trajectory has.
+        mu, sigma: see the module docstring.
+        sample_log_prob: Σₜ log π(aₜ|sₜ; θ′) ``[*B, N]`` for the log-weights, or ``None``.
+
+    Returns:
+        :class:`StatisticsTerms`, equal to ``policy_log_prob(...).sum(-1)``,
+        :func:`trajectory_scores` and :func:`trajectory_log_weights` up to rounding,
+        differentiable in (M, σ) with ∇M log_prob = score_mu and ∇σ log_prob = score_sigma.
+    """
+    n = _validate_statistics(stats, steps, mu, sigma)
+    if sample_log_prob is not None:
+        check_per_sample("sample_log_prob", sample_log_prob, mu.shape[:-2], n)
+        check_finite("sample_log_prob", sample_log_prob)
+    t = _terms(stats, steps, mu, sigma)
+    return t if sample_log_prob is None else t._replace(log_weights=t.log_prob - sample_log_prob)
+
+
+def statistics_log_prob(stats, steps: int, mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Σₜ log π(aₜ|sₜ; M, σ) = Σⱼ [−Qⱼ/(2σⱼ²) − T log σⱼ] − T·k·log(2π)/2 (§2.3.1), ``[*B, N]``,
+    from the statistics (:func:`statistics_terms`)."""
+    return statistics_terms(stats, steps, mu, sigma).log_prob
+
+
+def statistics_scores(stats, steps: int, mu: torch.Tensor, sigma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Σₜ ∇θ log π (the eligibility of Eq. 2.2) from the statistics: ``(score_mu [*B, N, ℓ, k],
+    score_sigma [*B, N, k])`` = ((B − GM)/σ², (Q − Tσ²)/σ³), as :func:`trajectory_scores`."""
+    t = statistics_terms(stats, steps, mu, sigma)
+    return t.score_mu, t.score_sigma
+
+
+def statistics_log_weights(
+    stats, steps: int, mu: torch.Tensor, sigma: torch.Tensor, sample_log_prob: torch.Tensor
+) -> torch.Tensor:
+    """Trajectory importance log-weights (§4.3.2) from the statistics, as
+    :func:`trajectory_log_weights`: log w(h) = Σₜ log π(aₜ|sₜ; θ) − ``sample_log_prob``, ``[*B, N]``.
+
+    θ′ = θ gives 0 up to the rounding of the statistics form (the module docstring), not exactly:
+    ``sample_log_prob`` is recorded by the trajectory form.
+    """
+    return statistics_terms(stats, steps, mu, sigma, sample_log_prob).log_weights
+
+
+def statistics_optimal_baseline(
+    stats,
+    steps: int,
+    mu: torch.Tensor,
+    sigma: torch.Tensor,
+    returns: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    leave_one_out: bool = False,
+) -> torch.Tensor:
+    """The optimal constant baseline for REINFORCE (§3.3.1, Peters & Schaal 2006) from the
+    statistics, as :func:`reinforce_optimal_baseline`: b* = Σₙ wₙ² Rₙ ‖Σₜ ∇θ log π‖² /
+    Σₙ wₙ² ‖Σₜ ∇θ log π‖².
+
+    Returns:
+        ``[*B]``, or ``[*B, N]`` with ``leave_one_out=True``.
+    """
+    n = _validate_statistics(stats, steps, mu, sigma, returns)
+    if log_weights is not None:
+        check_per_sample("log_weights", log_weights, mu.shape[:-2], n)
+    t = _terms(stats, steps, mu, sigma)
+    q = t.score_mu.square().sum((-1, -2)) + t.score_sigma.square().sum(-1)
+    return optimal_constant_baseline(returns, q, log_weights, leave_one_out)
