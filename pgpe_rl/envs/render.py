@@ -9,6 +9,7 @@ Typical use, from a rollout ``td = env.rollout(100, policy)`` of a :class:`Human
     frames = render_frames(env.model, qpos)                  # [T + 1, H, W, 3] uint8
     save_frames(frames, "frames/")                           # frame_000.png, ...
     save_filmstrip("strip.png", frames, steps=[0, 2, 4, 6, 10, 20])
+    save_animation(frames, "reach.gif", fps=20)                # real time: one frame per 50 ms step
     fig = plot_traces({"learned": trajectory_traces(td, episode=0)})
     fig.savefig("traces.png")
 
@@ -17,6 +18,8 @@ The committed ``docs/figures/reach2dof_filmstrip.png`` is made by ``scripts/make
 
 from __future__ import annotations
 
+import io
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -28,14 +31,21 @@ from tensordict import TensorDictBase
 from pgpe_rl.envs.humanoid import HumanoidReachEnv
 
 __all__ = [
+    "RenderError",
+    "animation_bytes",
     "episode_qpos",
     "plot_traces",
     "render_frames",
+    "save_animation",
     "save_filmstrip",
     "save_frames",
     "filmstrip",
     "trajectory_traces",
 ]
+
+
+class RenderError(RuntimeError):
+    """Offscreen rendering is not available (no OpenGL backend): what to set is in the message."""
 
 
 def episode_qpos(env: HumanoidReachEnv, rollout: TensorDictBase, episode: int = 0) -> np.ndarray:
@@ -64,7 +74,7 @@ def render_frames(
     try:
         renderer = mujoco.Renderer(model, height=height, width=width)
     except Exception as err:  # the message of a missing GL backend does not say what to do
-        raise RuntimeError(
+        raise RenderError(
             "offscreen rendering failed; set MUJOCO_GL=egl in the environment before mujoco is "
             f"imported (e.g. `MUJOCO_GL=egl python ...`): {err}"
         ) from err
@@ -137,6 +147,104 @@ def save_filmstrip(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
+    return path
+
+
+#: The fastest frame rate a GIF animation is written at: GIF delays are whole centiseconds, and
+#: viewers (browsers, TensorBoard's) show delays below 2 cs as 10 cs.
+MAX_GIF_FPS = 50
+
+
+def _check_frames(frames: np.ndarray) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8:
+        raise TypeError(f"frames: expected dtype uint8 (as render_frames returns), got {frames.dtype}")
+    if frames.ndim != 4 or frames.shape[-1] != 3 or 0 in frames.shape:
+        raise ValueError(f"frames: expected shape [T, H, W, 3] with T, H, W >= 1, got {list(frames.shape)}")
+    return frames
+
+
+def _check_int(name: str, value: object, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low or (high is not None and value > high):
+        span = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name}: expected an integer {span}, got {value!r}")
+    return int(value)
+
+
+def _gif_delays_ms(n: int, fps: float) -> list[int]:
+    """Frame i starts at round(100 i / fps) centiseconds: each delay is within 1 cs of 100/fps and
+    their sum (the animation's length) within 1 cs of n / fps. In ms, whole centiseconds."""
+    starts = [round(100 * i / fps) for i in range(n + 1)]
+    return [10 * (b - a) for a, b in zip(starts, starts[1:])]
+
+
+def animation_bytes(
+    frames: np.ndarray,
+    fps: float = 20,
+    *,
+    every: int = 1,
+    size: tuple[int, int] | None = None,
+    colors: int = 128,
+) -> bytes:
+    """An animated, looping GIF of ``frames``, as bytes (a file's content; TensorBoard's image).
+
+    Args:
+        frames: RGB frames ``[T, H, W, 3]`` uint8, as :func:`render_frames` returns.
+        fps: frames per second as played, of the frames kept; in (0, :data:`MAX_GIF_FPS`]. The
+            reach tasks' control period is 50 ms: ``fps = 20 / every`` plays an episode in real
+            time.
+        every: keep every ``every``-th frame, ``frames[::every]`` (the first is always kept).
+        size: ``(width, height)`` to resize the frames to (Lanczos), or None to keep theirs.
+        colors: the palette's size, in [2, 256]: one palette for all frames, chosen by Pillow's
+            maximum-coverage quantiser over up to 16 of them (median cut drops a small, bright
+            object such as the red target), no dithering (flat colours compress).
+
+    Returns:
+        The GIF's bytes. Frame delays are whole centiseconds (:func:`_gif_delays_ms`). Pillow
+        writes a run of identical consecutive frames (after quantisation; a pose that is held)
+        as one frame with their summed delay: the animation is the same, with fewer frames.
+    """
+    from PIL import Image
+
+    frames = _check_frames(frames)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.number)) or not (0 < fps <= MAX_GIF_FPS):
+        raise ValueError(f"fps: expected a number in (0, {MAX_GIF_FPS}], got {fps!r}")
+    every = _check_int("every", every, 1)
+    colors = _check_int("colors", colors, 2, 256)
+    if size is not None:
+        if len(size) != 2:
+            raise ValueError(f"size: expected (width, height), got {size!r}")
+        size = (_check_int("size[0] (width)", size[0], 1), _check_int("size[1] (height)", size[1], 1))
+    images = [Image.fromarray(f) for f in frames[::every]]
+    if size is not None and size != images[0].size:
+        images = [im.resize(size, Image.Resampling.LANCZOS) for im in images]
+    sample = images[:: max(1, math.ceil(len(images) / 16))]
+    stacked = Image.new("RGB", (images[0].width, images[0].height * len(sample)))
+    for i, im in enumerate(sample):
+        stacked.paste(im, (0, i * im.height))
+    palette = stacked.quantize(colors, method=Image.Quantize.MAXCOVERAGE, dither=Image.Dither.NONE)
+    indexed = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
+    buf = io.BytesIO()
+    indexed[0].save(buf, format="GIF", save_all=True, append_images=indexed[1:], loop=0,
+                    duration=_gif_delays_ms(len(indexed), float(fps)), optimize=True)
+    return buf.getvalue()
+
+
+def save_animation(
+    frames: np.ndarray,
+    path: str | Path,
+    fps: float = 20,
+    *,
+    every: int = 1,
+    size: tuple[int, int] | None = None,
+    colors: int = 128,
+) -> Path:
+    """Save ``frames`` (``[T, H, W, 3]`` uint8) as an animated, looping GIF at ``path``; the
+    arguments are :func:`animation_bytes`'. Returns the path."""
+    data = animation_bytes(frames, fps, every=every, size=size, colors=colors)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
     return path
 
 

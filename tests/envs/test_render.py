@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import io
+
 import matplotlib.image
 import numpy as np
 import pytest
 import torch
+from PIL import Image, ImageSequence
 
 from pgpe_rl.envs.humanoid import HumanoidReachEnv
 from pgpe_rl.envs.render import (
+    animation_bytes,
     episode_qpos,
     filmstrip,
     plot_traces,
     render_frames,
+    save_animation,
     save_filmstrip,
     save_frames,
     trajectory_traces,
@@ -72,3 +77,112 @@ def test_traces_plot_distance_and_control_cost_per_step(episode):
     np.testing.assert_array_equal(ax_d.lines[0].get_ydata(), distance)
     np.testing.assert_array_equal(ax_c.lines[0].get_ydata(), cost)
     np.testing.assert_array_equal(ax_d.lines[0].get_xdata(), np.arange(1, 7))
+
+
+# -- animations -----------------------------------------------------------------------------------
+def _decode(gif: bytes) -> tuple[list[np.ndarray], list[int]]:
+    """The GIF's frames as RGB arrays (composited, as a viewer shows them) and their delays [ms]."""
+    im = Image.open(io.BytesIO(gif))
+    frames, delays = [], []
+    for frame in ImageSequence.Iterator(im):
+        frames.append(np.asarray(frame.convert("RGB")))
+        delays.append(frame.info["duration"])
+    return frames, delays
+
+
+def _moving_square(t: int = 7, h: int = 24, w: int = 32) -> np.ndarray:
+    """``t`` distinct frames in 3 colours: a red square moving right over a blue-grey background."""
+    frames = np.empty((t, h, w, 3), dtype=np.uint8)
+    frames[:] = (40, 60, 90)
+    frames[:, h - 4 :] = (200, 200, 200)
+    for i in range(t):
+        frames[i, 6:14, 2 + 3 * i : 10 + 3 * i] = (255, 30, 20)
+    return frames
+
+
+def test_animation_plays_every_frame_at_fps(tmp_path):
+    frames = _moving_square()
+    path = save_animation(frames, tmp_path / "a" / "anim.gif", fps=20)
+    with Image.open(path) as im:
+        assert im.format == "GIF" and im.size == (32, 24) and im.info.get("loop") == 0  # loops forever
+    back, delays = _decode(path.read_bytes())
+    assert len(back) == 7 and delays == [50] * 7
+    for got, want in zip(back, frames):  # 3 colours: the palette holds them exactly
+        np.testing.assert_array_equal(got, want)
+
+
+def test_animation_stride_and_size():
+    frames = _moving_square()
+    back, delays = _decode(animation_bytes(frames, 10, every=2))
+    assert len(back) == 4 and delays == [100] * 4  # frames 0, 2, 4, 6
+    for got, want in zip(back, frames[::2]):
+        np.testing.assert_array_equal(got, want)
+    back, _ = _decode(animation_bytes(frames, 10, size=(16, 12)))
+    assert len(back) == 7 and back[0].shape == (12, 16, 3)
+
+
+def test_animation_delays_are_whole_centiseconds_and_add_up_to_the_length():
+    back, delays = _decode(animation_bytes(_moving_square(), 30))
+    assert len(back) == 7 and set(delays) <= {30, 40}  # 33.3 ms as 3 or 4 cs
+    starts = np.cumsum([0, *delays])
+    np.testing.assert_allclose(starts, 1000 * np.arange(8) / 30, atol=5)  # each frame on time, ± 0.5 cs
+
+
+def test_a_held_pose_is_one_frame_for_its_time():
+    frames = _moving_square(3)[[0, 0, 0, 1, 2, 2]]
+    back, delays = _decode(animation_bytes(frames, 20))
+    assert delays == [150, 50, 100]  # Pillow merges identical consecutive frames
+    shown = [f for f, d in zip(back, delays) for _ in range(d // 50)]  # one per 50 ms
+    assert len(shown) == len(frames)
+    for got, want in zip(shown, frames):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_the_palette_holds_a_colour_that_appears_late():
+    frames = _moving_square()
+    red = np.all(frames == (255, 30, 20), axis=-1)
+    frames[red] = (200, 200, 200)  # a grey square moves ...
+    frames[5][red[5]] = (255, 30, 20)  # ... red in frame 5 only
+    back, _ = _decode(animation_bytes(frames, 20))
+    assert len(back) == 7
+    np.testing.assert_array_equal(back[5], frames[5])
+
+
+def test_animation_starts_at_the_rendered_initial_pose(episode):
+    """Rendered frames have shading (thousands of colours): within quantisation of the render, the
+    small red target included (a median-cut palette turns it grey: errors of ~160 levels)."""
+    env, td = episode
+    qpos = episode_qpos(env, td, episode=0)
+    frames = render_frames(env.model, qpos, width=160, height=120)
+    back, delays = _decode(animation_bytes(frames, 10, every=2))
+    assert back[0].shape == (120, 160, 3) and sum(delays) == 100 * len(frames[::2])
+    first = render_frames(env.model, qpos[:1], width=160, height=120)[0].astype(int)
+    err = np.abs(back[0].astype(int) - first)
+    assert err.mean() < 3 and err.max() <= 24, (err.mean(), err.max())
+    assert np.abs(back[0].astype(int) - frames[-1]).max() > 24 or len(back) == 1  # not any frame
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"frames": np.zeros((2, 4, 4, 3))}, TypeError, r"frames: expected dtype uint8.*float64"),
+        ({"frames": np.zeros((2, 4, 4), np.uint8)}, ValueError, r"frames: expected shape \[T, H, W, 3\].*\[2, 4, 4\]"),
+        ({"frames": np.zeros((2, 4, 4, 4), np.uint8)}, ValueError, r"frames: .*\[2, 4, 4, 4\]"),
+        ({"frames": np.zeros((0, 4, 4, 3), np.uint8)}, ValueError, r"frames: .*\[0, 4, 4, 3\]"),
+        ({"fps": 0}, ValueError, r"fps: expected a number in \(0, 50\], got 0"),
+        ({"fps": -5.0}, ValueError, r"fps: .*got -5.0"),
+        ({"fps": float("nan")}, ValueError, r"fps: .*got nan"),
+        ({"fps": 60}, ValueError, r"fps: .*got 60"),
+        ({"every": 0}, ValueError, r"every: expected an integer >= 1, got 0"),
+        ({"every": 1.5}, ValueError, r"every: .*got 1.5"),
+        ({"colors": 1}, ValueError, r"colors: expected an integer in \[2, 256\], got 1"),
+        ({"colors": 257}, ValueError, r"colors: .*got 257"),
+        ({"size": (0, 4)}, ValueError, r"size\[0\] \(width\): .*got 0"),
+        ({"size": (4,)}, ValueError, r"size: expected \(width, height\)"),
+    ],
+)
+def test_bad_animation_input_is_refused_naming_the_argument(tmp_path, kwargs, error, message):
+    args = {"frames": _moving_square(2), "fps": 20, **kwargs}
+    with pytest.raises(error, match=message):
+        save_animation(args.pop("frames"), tmp_path / "bad.gif", **args)
+    assert not (tmp_path / "bad.gif").exists()
