@@ -42,6 +42,7 @@ from torch import nn
 from torchrl.envs import EnvBase
 
 from pgpe_rl.envs.base import BatchedTaskEnv
+from pgpe_rl.estimators.reinforce import trajectory_statistics
 from pgpe_rl.estimators.scores import hyper_log_prob
 from pgpe_rl.policies import GaussianPolicy, LinearPolicy
 
@@ -495,7 +496,15 @@ def gaussian_batch(
 ) -> EpisodeBatch:
     """The :class:`EpisodeBatch` of a rollout ``data`` ``[prod(B)·N, T]`` of the Gaussian policy
     (M ``[*B, ℓ, k]``, σ ``[*B, k]``): the second half of :func:`collect_gaussian`, shared with
-    parallel collection like :func:`linear_batch`."""
+    parallel collection like :func:`linear_batch`.
+
+    Besides ``features`` and ``action`` (read by every loss of the family), each record holds the
+    trajectory's statistics (:func:`~pgpe_rl.estimators.reinforce.trajectory_statistics`, in
+    float64 whatever the dtypes: their form cancels, see :mod:`pgpe_rl.estimators.reinforce`):
+    ``features_gram`` Σₜ φₜφₜᵀ ``[ℓ, ℓ]``, ``features_action`` Σₜ φₜaₜᵀ ``[ℓ, k]``, ``action_sq``
+    Σₜ aₜ⊙aₜ ``[k]``. They do not depend on θ, so they are computed once here, when the
+    trajectory is stored, and :class:`~pgpe_rl.objectives.GaussianReinforceLoss` reads them
+    instead of the T steps every time it reuses the record."""
     batch_shape = tuple(mu.shape[:-2])
     k = int(mu.shape[-1])
     n = data.batch_size[0] // math.prod(batch_shape)
@@ -505,10 +514,16 @@ def gaussian_batch(
     rewards = trajectories.get(("next", "reward")).squeeze(-1).to(mu.dtype)
     returns = discounted_return(rewards, gamma)
     full = (*batch_shape, n)
+    features = trajectories.get("features").to(mu.dtype)
+    action = trajectories.get("action").to(mu.dtype)
+    stats = trajectory_statistics(action.to(torch.float64), features.to(torch.float64))
     records = TensorDict(
         {
-            "features": trajectories.get("features").to(mu.dtype),
-            "action": trajectories.get("action").to(mu.dtype),
+            "features": features,
+            "action": action,
+            "features_gram": stats.gram,
+            "features_action": stats.features_action,
+            "action_sq": stats.action_sq,
             "return": returns,
             "sample_log_prob": _sum_last(trajectories.get("action_log_prob").to(mu.dtype)),
             "sampler_mu": mu.detach().unsqueeze(-3).expand(*full, *mu.shape[-2:]),

@@ -25,6 +25,7 @@ from pgpe_rl.envs import (
     MountainCarKernels,
     ToyEnv,
 )
+from pgpe_rl.estimators.reinforce import trajectory_statistics
 from pgpe_rl.estimators.scores import hyper_log_prob, policy_log_prob
 
 TASKS = [
@@ -170,7 +171,12 @@ def test_gaussian_records_follow_the_design_schema():
                              generator=torch.Generator().manual_seed(0))
     rec = batch.records
     assert set(rec.keys()) == {"features", "action", "return", "sample_log_prob", "sampler_mu",
-                               "sampler_sigma", "iteration"}
+                               "sampler_sigma", "iteration", "features_gram", "features_action",
+                               "action_sq"}
+    # the trajectory statistics of the REINFORCE loss, float64, those of the stored steps
+    stats = trajectory_statistics(rec["action"], rec["features"])
+    for key, want in zip(("features_gram", "features_action", "action_sq"), stats):
+        assert rec[key].dtype == torch.float64 and torch.equal(rec[key], want), key
     assert rec["features"].shape == (m, n, 40, ell) and rec["action"].shape == (m, n, 40, 1)
     assert rec["sampler_mu"].shape == (m, n, ell, 1) and rec["sampler_sigma"].shape == (m, n, 1)
     # features are φ of the observations the actions were taken in
