@@ -18,11 +18,14 @@ from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
     PolicyGradient,
     advantage_coefficients,
+    optimal_constant_baseline,
     policy_log_prob,
     reinforce_optimal_baseline,
     trajectory_log_weights,
     trajectory_scores,
 )
+from pgpe_rl.estimators._checks import check_returns
+from pgpe_rl.estimators.reinforce import TrajectoryStatistics, statistics_terms
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_gaussian_records, read_per_record
 
 __all__ = ["GaussianReinforceLoss"]
@@ -41,6 +44,14 @@ class GaussianReinforceLoss(SampleReuseLoss):
 
     Input: records with batch ``[*B, n]`` holding ``features`` ``[T, ℓ]``, ``action`` ``[T, k]``,
     the return, and for importance weighting Σₜ log π(aₜ|sₜ; θ′) (``sample_log_prob``).
+    Records that also hold the trajectory statistics (``features_gram`` Σₜ φₜφₜᵀ ``[ℓ, ℓ]``,
+    ``features_action`` Σₜ φₜaₜᵀ ``[ℓ, k]``, ``action_sq`` Σₜ aₜ⊙aₜ ``[k]``, float64, written by
+    :func:`pgpe_rl.collectors.gaussian_batch`; :func:`~pgpe_rl.estimators.reinforce.
+    trajectory_statistics`) are read through them: every term (log-weights, b*, the scores and
+    the surrogate's Σₜ log π) in one pass of O(ℓ²k) per record instead of four of O(T·ℓ·k), in
+    float64 whatever the policy's dtype (the error of this form: the module docstring of
+    :mod:`pgpe_rl.estimators.reinforce`). The statistics are trusted to be those of the records'
+    ``features`` and ``action``; records without them take the trajectory form.
     Output: ``loss_reinforce`` = −Σ_trials 1/n Σₙ cₙ Σₜ log π(aₜ|sₜ; M, σ) with the coefficients
     cₙ = wₙ (Rₙ − b) computed without gradient, so −∇ loss is exactly the estimator; and the
     diagnostics of :class:`pgpe_rl.objectives.PGPELoss`.
@@ -61,6 +72,9 @@ class GaussianReinforceLoss(SampleReuseLoss):
         returns: NestedKey = "return"
         sample_log_prob: NestedKey = "sample_log_prob"
         iteration: NestedKey = "iteration"
+        features_gram: NestedKey = "features_gram"
+        features_action: NestedKey = "features_action"
+        action_sq: NestedKey = "action_sq"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_reinforce", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
@@ -90,6 +104,20 @@ class GaussianReinforceLoss(SampleReuseLoss):
             keys.append(k.sample_log_prob)
         return keys
 
+    def _statistics(self, td: TensorDictBase, batch: torch.Size, ell: int, k: int) -> TrajectoryStatistics | None:
+        """The records' trajectory statistics in float64, or ``None`` when they hold none."""
+        keys = self.tensor_keys
+        names = {keys.features_gram: (ell, ell), keys.features_action: (ell, k), keys.action_sq: (k,)}
+        present = [key for key in names if td.get(key, None) is not None]
+        if not present:
+            return None
+        if len(present) != len(names):
+            missing = [key for key in names if key not in present]
+            raise KeyError(f"records hold the trajectory statistics {present} but not {missing}: all three or none")
+        return TrajectoryStatistics(*(
+            read_per_record(td, key, batch, shape, str(key), torch.float64) for key, shape in names.items()
+        ))
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         pol, keys = self.policy, self.tensor_keys
@@ -100,23 +128,39 @@ class GaussianReinforceLoss(SampleReuseLoss):
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
         features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        stats = self._statistics(td, batch, ell, k)
         mu, sigma = pol.mu, pol.sigma
+        log_q = None
+        if self.weighting == "importance":
+            log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
+        if stats is None:  # the trajectory form: four passes over the T steps
+            with torch.no_grad():
+                mu_d, sigma_d = mu.detach(), sigma.detach()
+                raw_log_w = None if log_q is None else trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
+                s_mu, s_sigma = trajectory_scores(action, features, mu_d, sigma_d)
+            logp = policy_log_prob(action, features, mu, sigma).sum(-1)  # [*B, n]
+        else:  # the statistics form: one pass of O(ℓ²k), differentiable in (M, σ) through log_prob
+            check_returns(returns, batch, returns.shape[-1])
+            f64 = torch.float64
+            terms = statistics_terms(stats, features.shape[-2], mu.to(f64), sigma.to(f64), None if log_q is None else log_q.to(f64))
+            logp = terms.log_prob.to(dt)
+            s_mu, s_sigma = terms.score_mu.detach().to(dt), terms.score_sigma.detach().to(dt)
+            raw_log_w = None if log_q is None else terms.log_weights.detach().to(dt)
         with torch.no_grad():
-            mu_d, sigma_d = mu.detach(), sigma.detach()
             log_w = truncated = None
-            if self.weighting == "importance":
-                log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
-                log_w, truncated = self._post_process(trajectory_log_weights(action, features, mu_d, sigma_d, log_q))
+            if raw_log_w is not None:
+                log_w, truncated = self._post_process(raw_log_w)
             if self.baseline_type == "none":
                 b = 0.0
             elif self.baseline_type == "moving":
                 b = self._moving(returns)
+            elif stats is None:
+                b = reinforce_optimal_baseline(action, features, mu.detach(), sigma.detach(), returns, log_w, self.leave_one_out)
             else:
-                b = reinforce_optimal_baseline(action, features, mu_d, sigma_d, returns, log_w, self.leave_one_out)
+                q = s_mu.square().sum((-1, -2)) + s_sigma.square().sum(-1)
+                b = optimal_constant_baseline(returns, q, log_w, self.leave_one_out)
             c, _ = advantage_coefficients(returns, b, log_w)
             c = c[..., 0]  # [*B, n]
-            s_mu, s_sigma = trajectory_scores(action, features, mu_d, sigma_d)
             grad = PolicyGradient((c[..., None, None] * s_mu).mean(-3), (c[..., None] * s_sigma).mean(-2))
-        logp = policy_log_prob(action, features, mu, sigma).sum(-1)  # [*B, n]
         surrogate = (c * logp).mean(-1)
         return self._output(-surrogate.sum(), b, log_w, truncated, grad.norm(), returns.shape[-1], batch, mu)

@@ -19,6 +19,7 @@ from pgpe_rl.estimators import (
     trajectory_log_weights,
     truncate_log_weights,
 )
+from pgpe_rl.estimators.reinforce import trajectory_statistics
 from pgpe_rl.objectives import GaussianReinforceLoss
 
 D64 = torch.float64
@@ -52,6 +53,14 @@ def _records(gen, pol):
     return torch.cat(parts, -1)
 
 
+def _with_statistics(td):
+    """The records with the trajectory statistics gaussian_batch adds."""
+    stats = trajectory_statistics(td["action"], td["features"])
+    out = td.clone()
+    out.update({"features_gram": stats.gram, "features_action": stats.features_action, "action_sq": stats.action_sq})
+    return out
+
+
 COMBOS = [
     c
     for c in itertools.product(["none", "moving", "optimal"], ["none", "naive", "importance"], [None, 2.0], [False, True], [False, True])
@@ -61,10 +70,15 @@ COMBOS = [
 ]
 
 
+@pytest.mark.parametrize("stats", [False, True], ids=["trajectories", "statistics"])
 @pytest.mark.parametrize("baseline,weighting,truncation,self_normalize,loo", COMBOS)
-def test_minus_gradient_of_loss_is_the_estimator(gen, baseline, weighting, truncation, self_normalize, loo):
+def test_minus_gradient_of_loss_is_the_estimator(gen, baseline, weighting, truncation, self_normalize, loo, stats):
+    """−∇ loss is the trajectory-form estimator, whether the loss reads the steps or the records'
+    statistics."""
     pol = _policy(gen)
     td = _records(gen, pol)
+    if stats:
+        td = _with_statistics(td)
     out = GaussianReinforceLoss(pol, baseline=baseline, weighting=weighting, truncation=truncation, self_normalize=self_normalize, leave_one_out=loo)(td)
     out["loss_reinforce"].backward()
     mu, sigma = pol.mu.detach(), pol.sigma.detach()
@@ -105,3 +119,118 @@ def test_errors(gen):
     td["return"][0, 1] = float("inf")
     with pytest.raises(ValueError, match=r"returns contains a non-finite value inf at index \(0, 1\)"):
         GaussianReinforceLoss(pol, weighting="naive")(td)
+
+
+# -- the statistics path (records with features_gram, features_action, action_sq) -------------------
+
+
+def _both_paths(gen, policy=None, **options):
+    """One loss, the same records with and without the statistics: (outputs, (∇M, ∇σ)) each."""
+    pol = _policy(gen) if policy is None else policy
+    td = _records(gen, pol)
+    outs, grads = [], []
+    for records in (td, _with_statistics(td)):
+        pol.mu.grad = pol.sigma.grad = None
+        out = GaussianReinforceLoss(pol, **options)(records)
+        out["loss_reinforce"].backward()
+        outs.append(out)
+        grads.append((pol.mu.grad.clone(), pol.sigma.grad.clone()))
+    return outs, grads
+
+
+def _rel(x, y):
+    x, y = x.detach(), y.detach()
+    return float((x - y).abs().max() / y.abs().max().clamp_min(1e-300))
+
+
+@pytest.mark.parametrize("baseline,weighting,truncation,self_normalize,loo", COMBOS)
+def test_statistics_path_equals_trajectory_path(gen, baseline, weighting, truncation, self_normalize, loo):
+    """The loss, its gradient, the baseline and the log-weight diagnostics agree to 1e-12 relative
+    (float64; off-policy records of two iterations, with and without truncation)."""
+    (traj, stat), ((gm_t, gs_t), (gm_s, gs_s)) = _both_paths(
+        gen, baseline=baseline, weighting=weighting, truncation=truncation, self_normalize=self_normalize, leave_one_out=loo
+    )
+    assert _rel(stat["loss_reinforce"], traj["loss_reinforce"]) < 1e-12
+    assert _rel(gm_s, gm_t) < 1e-12 and _rel(gs_s, gs_t) < 1e-12
+    for key in ("baseline", "grad_norm", "ess", "max_weight"):
+        assert _rel(stat[key], traj[key]) < 1e-12, key
+    assert float((stat["max_log_weight"] - traj["max_log_weight"]).abs().max()) < 1e-12
+    assert torch.equal(stat["frac_truncated"], traj["frac_truncated"])
+    assert stat["n_records"] == traj["n_records"]
+
+
+def test_importance_log_weights_of_both_paths_agree_and_some_are_truncated(gen, monkeypatch):
+    """The per-record log-weights the loss uses (before truncation), seen through a spy on the
+    post-processing, agree to 1e-12; the truncation level c = 2 cuts some of them, so the
+    comparison above covers truncated weights."""
+    import pgpe_rl.objectives.reinforce as module
+
+    seen = []
+    real = module.GaussianReinforceLoss._post_process
+
+    def spy(self, log_w):
+        seen.append(log_w.clone())
+        return real(self, log_w)
+
+    monkeypatch.setattr(module.GaussianReinforceLoss, "_post_process", spy)
+    (traj, stat), _ = _both_paths(gen, weighting="importance", truncation=2.0)
+    assert len(seen) == 2 and float((seen[1] - seen[0]).abs().max()) < 1e-12
+    assert float(traj["frac_truncated"].min()) > 0
+
+
+def test_statistics_path_reads_no_steps(gen, monkeypatch):
+    """With the statistics present, none of the O(T·ℓ·k) trajectory functions runs; without them,
+    the statistics form does not run."""
+    import pgpe_rl.objectives.reinforce as module
+
+    pol = _policy(gen)
+    td = _records(gen, pol)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("a trajectory-form function ran")
+
+    with monkeypatch.context() as m:
+        for name in ("trajectory_log_weights", "trajectory_scores", "reinforce_optimal_baseline", "policy_log_prob"):
+            m.setattr(module, name, boom)
+        GaussianReinforceLoss(pol, weighting="importance", truncation=2.0)(_with_statistics(td))["loss_reinforce"].backward()
+    with monkeypatch.context() as m:
+        m.setattr(module, "statistics_terms", boom)
+        GaussianReinforceLoss(pol, weighting="importance", truncation=2.0)(td)["loss_reinforce"].backward()
+
+
+def test_statistics_path_with_a_float32_policy_computes_in_float64(gen):
+    """A float32 policy on float64 records: the statistics path works in float64 and returns the
+    policy's dtype; it agrees with the float64 policy's loss to float32 rounding."""
+    pol = _policy(gen)
+    td = _with_statistics(_records(gen, pol))
+    pol32 = LinearGaussianPolicyParams(pol.mu.detach().float(), pol.sigma.detach().float())
+    out32 = GaussianReinforceLoss(pol32, weighting="importance")(td)
+    out64 = GaussianReinforceLoss(pol, weighting="importance")(td)
+    out32["loss_reinforce"].backward()
+    out64["loss_reinforce"].backward()
+    assert pol32.mu.grad.dtype == torch.float32 and out32["baseline"].dtype == torch.float32
+    assert _rel(pol32.mu.grad.double(), pol.mu.grad) < 1e-5
+
+
+def test_partial_statistics_are_an_error(gen):
+    pol = _policy(gen)
+    td = _with_statistics(_records(gen, pol)).exclude("action_sq")
+    with pytest.raises(KeyError, match=r"records hold the trajectory statistics \['features_gram', 'features_action'\] but not \['action_sq'\]"):
+        GaussianReinforceLoss(pol, weighting="naive")(td)
+    bad = _with_statistics(_records(gen, pol))
+    bad["features_gram"] = torch.zeros(*bad.batch_size, ELL, ELL + 1, dtype=D64)
+    with pytest.raises(ValueError, match=r"'features_gram' \(features_gram\) must have shape \[2, 8, 3, 3\]"):
+        GaussianReinforceLoss(pol, weighting="naive")(bad)
+
+
+def test_statistics_path_checks_returns_and_behaviour_log_likelihood(gen):
+    pol = _policy(gen)
+    td = _with_statistics(_records(gen, pol))
+    bad = td.clone()
+    bad["return"][0, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"returns contains a non-finite value inf at index \(0, 1\)"):
+        GaussianReinforceLoss(pol, baseline="none", weighting="naive")(bad)
+    bad = td.clone()
+    bad["sample_log_prob"][1, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"sample_log_prob contains a non-finite value nan at index \(1, 2\)"):
+        GaussianReinforceLoss(pol, weighting="importance")(bad)
