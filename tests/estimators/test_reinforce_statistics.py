@@ -237,3 +237,14 @@ def test_errors_name_the_field(gen):
     with pytest.raises(ValueError, match=r"log_weights must have shape \[\*B, N\] = \[2, 7\]"):
         statistics_optimal_baseline(stats, 6, mu, sigma, r, log_q[:, :3])
     assert isinstance(stats, TrajectoryStatistics)
+
+
+def test_finite_statistics_whose_sum_overflows_are_accepted(gen):
+    """The finiteness check sums first (a finite sum: every entry finite) and checks entry by entry
+    only when the sum is not finite: entries of 1e308 whose sum overflows are still accepted."""
+    a, f, mu, sigma, _, _ = _problem(gen)
+    gram, fa, asq = trajectory_statistics(a, f)
+    big = torch.full_like(asq, 1e308)
+    assert not torch.isfinite(big.sum())
+    terms = statistics_terms((gram, fa, big), 6, mu, sigma)
+    assert terms.log_prob.shape == (2, 7)
