@@ -281,10 +281,16 @@ class PolicyConfig:
 
 @dataclass
 class LoggerConfig:
+    """Where a run's monitoring goes (``pgpe_rl.monitoring``)."""
+
     tensorboard: bool = True
     csv: bool = True
     progress: bool = True
     plot: bool = True
+    # K: on a reach task with TensorBoard, every K-th iteration (and the last) logs one episode of
+    # trial 0's mean policy as an animation, video/mean_policy (pgpe_rl.trainers.video); ignored
+    # on the other tasks; null = off. configs/logger/default.yaml (the CLI's) sets 10.
+    video_every: Optional[int] = None
 
 
 @dataclass
@@ -409,6 +415,13 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     _validate_algo(c)
     _validate_run(c)
     _validate_collector(c)
+    _validate_logger(c)
+
+
+def _validate_logger(c: DictConfig) -> None:
+    k = c.logger.video_every
+    if k is not None and k < 1:
+        _fail("logger.video_every", k, "must be a positive integer (every K-th iteration) or null (no videos)")
 
 
 def _validate_algo(c: DictConfig) -> None:

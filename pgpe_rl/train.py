@@ -628,6 +628,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
     check of the config happens before any env, file or writer exists.
     """
     from pgpe_rl.monitoring import RunLogger
+    from pgpe_rl.trainers.video import log_mean_policy_video
 
     cfg, state, run_dir = _prepare(cfg, run_dir)
     run = _Run(cfg, run_dir)
@@ -650,6 +651,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
             if step % cfg.eval_every == 0 or step == cfg.iterations:
                 scalars.update(run.record_eval(step))  # evaluate on fresh episodes
             logger.log(scalars, step=step)
+            log_mean_policy_video(run, logger, step)  # logger.video_every: a reach task's mean policy, as a GIF
             if step % cfg.checkpoint_every == 0 or step == cfg.iterations:
                 logger.flush()
                 save_checkpoint(run_dir, run.state(logger.history), iteration=step)

@@ -3,3 +3,4 @@ tensorboard: false
 csv: false
 progress: false
 plot: false
+video_every: null

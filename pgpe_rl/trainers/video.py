@@ -1,0 +1,86 @@
+"""The learned reach in TensorBoard: every ``logger.video_every`` iterations of a reach run (and
+after the last), one episode of trial 0's mean policy as an animated GIF under
+``video/mean_policy`` (:meth:`pgpe_rl.monitoring.RunLogger.log_video`).
+
+The mean policy is θ = η (PGPE family) or the Gaussian policy's mean action, θ = M flattened
+row-major (REINFORCE family), as the train loop's ``eval/mean_policy_return`` evaluates it. The
+episode runs in an env of its own, and the global torch RNG is restored afterwards: a run's
+numbers are the same with or without videos (``tests/training/test_tensorboard.py``). The reach tasks
+are deterministic by default, so the episode shown is the one the evaluation scored.
+
+Cost, kept small: 160×120 frames of every 2nd control step (51 frames for T = 100), played at
+10 fps (real time: the control period is 50 ms). Rendering dominates the cost (MuJoCo's
+offscreen renderer, on the CPU with ``MUJOCO_GL=egl`` and no GPU): for T = 100, 3.2 s to render
+the 51 frames and 0.03-0.08 s to encode a GIF of 10 kB (2-DoF) to 28 kB (9-DoF), measured once on
+a 2-core machine under a load of 4.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["TAG", "WIDTH", "HEIGHT", "EVERY", "FPS", "video_due", "mean_policy_frames", "log_mean_policy_video"]
+
+TAG = "video/mean_policy"
+WIDTH, HEIGHT = 160, 120
+EVERY = 2  # render every 2nd step: the reach tasks' motion is smooth at 100 ms
+FPS = 10  # real time at EVERY = 2 (50 ms control period)
+
+
+def video_due(cfg: Any, step: int) -> bool:
+    """Whether iteration ``step`` (1-based) logs a video: ``logger.video_every`` is set,
+    TensorBoard is on, the task is a reach task, and ``step`` is a multiple of it or the last."""
+    k = cfg.logger.video_every
+    if k is None or not cfg.logger.tensorboard or not str(cfg.env.name).startswith("reach_"):
+        return False
+    return step % k == 0 or step == cfg.iterations
+
+
+def _camera(env_name: str) -> str:
+    # the recipes' cameras (configs/experiment/fig4_*.yaml): the 2-DoF arm moves in the side view
+    return "side" if env_name == "reach_2dof" else "front"
+
+
+def mean_policy_frames(run: Any, trial: int = 0) -> np.ndarray:
+    """Frames ``[T//EVERY + 1, HEIGHT, WIDTH, 3]`` uint8 of one episode of ``trial``'s mean policy
+    of a :class:`pgpe_rl.train._Run` on a reach task (initial pose first)."""
+    from pgpe_rl.collectors import collect_linear
+    from pgpe_rl.envs.render import episode_qpos, render_frames
+    from pgpe_rl.train import build_env
+
+    c = run.cfg
+    if run.family == "pgpe":
+        theta, policy = run.params.eta.detach()[trial], copy.deepcopy(run.policy)
+    else:  # a = Mᵀφ(s), the linear policy of θ = M row-major (LinearPolicy's layout)
+        theta, policy = run.params.mu.detach()[trial].flatten(), None
+    with torch.random.fork_rng(devices=[]):  # whatever draws the episode makes, not the run's
+        env = build_env(c.env, 1)
+        try:
+            env.set_seed(0)
+            batch = collect_linear(env, run.features, theta.reshape(1, 1, -1), horizon=c.env.horizon,
+                                   gamma=c.env.gamma, policy=policy)
+            qpos = episode_qpos(env, batch.trajectories[0], episode=0)
+            return render_frames(env.model, qpos[::EVERY], width=WIDTH, height=HEIGHT, camera=_camera(str(c.env.name)))
+        finally:
+            env.close()
+
+
+def log_mean_policy_video(run: Any, logger: Any, step: int) -> None:
+    """After iteration ``step``: the mean policy's video, if :func:`video_due`. Without an
+    offscreen OpenGL backend the video is skipped with a warning (the run goes on)."""
+    if not video_due(run.cfg, step):
+        return
+    from pgpe_rl.envs.render import RenderError
+
+    try:
+        frames = mean_policy_frames(run)
+    except RenderError as err:
+        warnings.warn(f"logger.video_every={run.cfg.logger.video_every}: no video of the mean policy ({err}); "
+                      "logger.video_every=null switches the videos off", RuntimeWarning, stacklevel=2)
+        return
+    logger.log_video(TAG, frames, step, fps=FPS)
