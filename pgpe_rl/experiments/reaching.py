@@ -364,19 +364,25 @@ def save_episode_filmstrip(env, rollout, episode: int, steps: list[int], path: s
 
 
 def learned_policy_film(cfg: DictConfig, size: dict[str, Any], run: MethodRun, path: str, figure: str) -> dict[str, Any]:
-    """A filmstrip of the typical episode of ``run``'s final mean policies (the trial with the
-    median return), and what it shows: the env, the rollout ``[M, T]``, the returns ``[M]``, the
-    distances ``[M, T]``, the trial shown, its joint angles ``[T + 1, nq]``, and a summary."""
+    """A filmstrip (``path``, a PNG) and an animation (``<id>_reach.gif`` beside it for a ``path``
+    ``<id>_filmstrip.png``, every step at 20 fps: real time) of the typical episode of ``run``'s
+    final mean policies (the trial with the median return), and what it shows: the env, the
+    rollout ``[M, T]``, the returns ``[M]``, the distances ``[M, T]``, the trial shown, its joint
+    angles ``[T + 1, nq]``, the animation's path and a summary."""
+    from pgpe_rl.envs.render import episode_qpos, render_frames, save_animation, save_filmstrip
+
     env, td, returns = mean_policy_rollout(run.cfg, mean_policy_theta(run.result.params))
     d = td.get(("next", "distance"))[..., 0].double().numpy()
     i = typical_trial(returns)
     its = int(run.result.eval_steps[-1])
-    qpos = save_episode_filmstrip(
-        env, td, i, size["film_steps"], path,
-        f"{figure}: {run.label}, iteration {its}, trial {i} (median return of {len(returns)}); "
-        f"{reach_text(d[i], cfg.reach_radius)}",
-        cfg.camera, size["size"],
-    )
+    # save_episode_filmstrip's steps, with the frames kept for the animation (rendered once)
+    qpos = episode_qpos(env, td, i)
+    frames = render_frames(env.model, qpos, width=size["size"][0], height=size["size"][1], camera=cfg.camera)
+    save_filmstrip(path, frames, size["film_steps"],
+                   title=f"{figure}: {run.label}, iteration {its}, trial {i} (median return of {len(returns)}); "
+                         f"{reach_text(d[i], cfg.reach_radius)}")
+    gif = str(path).removesuffix(".png").removesuffix("_filmstrip") + "_reach.gif"
+    save_animation(frames, gif, fps=20)  # the control period is 50 ms
     reach = [reach_step(d[j], cfg.reach_radius) for j in range(len(d))]
     summary = {
         "trial": i, "return": float(returns[i]), "reach_step": reach[i],
@@ -388,4 +394,5 @@ def learned_policy_film(cfg: DictConfig, size: dict[str, Any], run: MethodRun, p
         # the train loop's last evaluation of θ = η averaged 50 copies of this same episode
         "max_abs_diff_to_train_eval": float((returns - run.result.mean_policy_return[-1].to(returns.dtype)).abs().max()),
     }
-    return {"env": env, "rollout": td, "returns": returns, "distance": d, "trial": i, "qpos": qpos, "summary": summary}
+    return {"env": env, "rollout": td, "returns": returns, "distance": d, "trial": i, "qpos": qpos, "animation": gif,
+            "summary": summary}
