@@ -40,7 +40,7 @@ def tb_scalars(tb_dir: str) -> dict[tuple[str, int], list[float]]:
     for path in sorted(glob.glob(os.path.join(tb_dir, "events.out.tfevents.*"))):
         for ev in EventFileLoader(path).Load():
             for v in ev.summary.value:
-                if v.tag.startswith("_hparams_"):
+                if v.tag.startswith("_hparams_") or v.HasField("image"):  # videos are GIF images
                     continue
                 value = v.simple_value if v.HasField("simple_value") else float(tensor_util.make_ndarray(v.tensor))
                 out.setdefault((v.tag, ev.step), []).append(value)
