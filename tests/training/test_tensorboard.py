@@ -250,7 +250,7 @@ def test_video_every_is_validated():
         with pytest.raises(ConfigError, match=rf"logger\.video_every={bad}: must be a positive integer .* or null"):
             validate(compose_cfg(f"logger.video_every={bad}"))
     validate(compose_cfg("logger.video_every=1"))
-    assert compose_cfg().logger.video_every == 10  # the CLI's logger (configs/logger/default.yaml)
+    assert compose_cfg().logger.video_every == 25  # the CLI's logger (configs/logger/default.yaml)
     assert compose_cfg("logger=none").logger.video_every is None
     with pytest.raises(Exception, match="logger.video_every"):  # not an integer: refused while composing
         compose_cfg("logger.video_every=1.5")
