@@ -15,7 +15,8 @@ identical:
 
 * **mountain car** (§4.3.2, force bound 0.3, the thesis' 12 kernels, T = 40, γ = 0.95), N = 10;
   threshold: the mean policy is at the goal from step 25 on (:data:`MOUNTAIN_CAR_THRESHOLD`).
-* **reach-2dof** (§4.3.3, ``HumanoidReachEnv("reach-2dof")``, φ(s) = s, T = 100, γ = 0.9), N = 10
+* **reach-2dof** (§4.3.3, ``HumanoidReachEnv("reach-2dof", model="original")``, the first
+  reproduction's model, on which this comparison was calibrated and run; φ(s) = s, T = 100, γ = 0.9), N = 10
   (the thesis uses N = 3; evotorch's symmetric sampling needs an even N, and 10 matches mountain
   car); threshold −0.5, calibrated in :data:`REACH_THRESHOLD`.
 
@@ -160,7 +161,12 @@ class Task:
 
     def env_cfg(self) -> DictConfig:
         base = OmegaConf.structured(TrainConfig).env
-        return OmegaConf.merge(base, OmegaConf.load(CONFIGS / "env" / f"{self.name}.yaml"))
+        cfg = OmegaConf.merge(base, OmegaConf.load(CONFIGS / "env" / f"{self.name}.yaml"))
+        if self.name.startswith("reach_"):
+            # the model this comparison was run and calibrated on (REACH_THRESHOLD); the default
+            # is now "balanced" (pgpe_rl.envs.humanoid), on which it has not been rerun
+            cfg.reach_model = "original"
+        return cfg
 
 
 TASKS = {
@@ -543,12 +549,12 @@ def calibrate_reach() -> list[tuple[str, float, float]]:
     from pgpe_rl.envs import HumanoidReachEnv, IdentityFeatures
     from pgpe_rl.envs.humanoid import closest_configuration
 
-    env = HumanoidReachEnv("reach-2dof", 1, dtype=DTYPE)
+    env = HumanoidReachEnv("reach-2dof", 1, dtype=DTYPE, model="original")
     posture, _ = closest_configuration(env.model, env.target)
     cases = [("closest posture", 0.0), ("raised 0.05 rad against the sag", 0.05)]
     cases += [(f"shoulder {d:+.2f} rad", d) for d in (-0.05, -0.10, 0.15, -0.2, 0.3, -0.4)]
     theta = torch.cat([env.posture_theta(posture + np.array([d, 0.0])).reshape(1, -1) for _, d in cases]).to(DTYPE)
-    batch = collect_linear(HumanoidReachEnv("reach-2dof", len(cases), dtype=DTYPE), IdentityFeatures(4), theta,
+    batch = collect_linear(HumanoidReachEnv("reach-2dof", len(cases), dtype=DTYPE, model="original"), IdentityFeatures(4), theta,
                            horizon=100, gamma=0.9)
     dist = batch.trajectories["next", "distance"][..., -1, 0]
     out = [(what, float(batch.returns[i]), float(dist[i])) for i, (what, _) in enumerate(cases)]
