@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -26,6 +27,12 @@ NOT_EXPERIMENTS = {"train.py", "reproduce_all.py"}
 
 def recipes() -> list[str]:
     return sorted(f[:-3] for f in os.listdir(os.path.join(REPO, "recipes")) if f.endswith(".py") and f not in NOT_EXPERIMENTS)
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes so far."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,24 +53,26 @@ def main(argv: list[str] | None = None) -> int:
         if a.quick:
             cmd.append("quick=true")
         print(f"== {rid}: {' '.join(cmd[1:])}", flush=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _children_cpu()
         proc = subprocess.run(cmd, cwd=REPO)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
         summary_path = os.path.join(out, f"{rid}.json")
         if proc.returncode != 0 or not os.path.exists(summary_path):
             failed.append(rid)
-            rows.append((rid, wall, "FAILED"))
+            rows.append((rid, wall, cpu, "FAILED"))
             continue
         with open(summary_path) as f:
             summary = json.load(f)
-        rows.append((rid, wall, f"{summary['wall_time_s']:.1f} s in the recipe"))
+        rows.append((rid, wall, cpu, f"{summary['wall_time_s']:.1f} s in the recipe"))
         if a.update_figures:
             os.makedirs(os.path.join(REPO, "docs", "figures"), exist_ok=True)
             for name in os.listdir(out):
                 if name.endswith(".png") and name.startswith(rid):
                     shutil.copy(os.path.join(out, name), os.path.join(REPO, "docs", "figures", name))
-    lines = ["| recipe | wall time (process) | outcome |", "| --- | --- | --- |"]
-    lines += [f"| {rid} | {wall:.1f} s | {outcome} |" for rid, wall, outcome in rows]
+    lines = ["| recipe | wall time (process) | CPU time (user + system) | outcome |", "| --- | --- | --- | --- |"]
+    lines += [f"| {rid} | {wall:.1f} s | {cpu:.1f} s | {outcome} |" for rid, wall, cpu, outcome in rows]
+    total_wall, total_cpu = sum(r[1] for r in rows), sum(r[2] for r in rows)
+    lines.append(f"| **all** | {total_wall:.1f} s | {total_cpu:.1f} s | {len(rows) - len(failed)} of {len(rows)} ran |")
     table = "\n".join(lines)
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "summary.md"), "w") as f:

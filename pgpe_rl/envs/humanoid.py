@@ -53,7 +53,7 @@ Choices the thesis leaves open, made here (see also the model file):
   two terms' discounted sums, mean over Θ ~ N(0, I) (:func:`balanced_cost_weight`, 512 draws,
   two significant figures): 1.6·10⁻⁴ (2 DoF), 1.8·10⁻⁶ (4), 1.2·10⁻⁶ (9), shipped in ``TASKS``.
   With the thesis' k₂ = 0.0005 in our unit (the ``"original"`` model) the cost term was 15
-  (2 DoF) to 800 (9 DoF) times the distance term, and the learned policies only saved torque:
+  (2 DoF) to 490 (9 DoF) times the distance term, and the learned policies only saved torque:
   they parked the arm where gravity needs none (``docs/reaching.md``). Under the balanced model
   a hand-designed reach returns 5.8 on 2-DoF, Θ = 0 (parked 15 cm away) 0.59, the mean of
   Θ ~ N(0, I) about 0; under the original, 2.0, −3.2 and −10.
@@ -133,7 +133,7 @@ CONTROL_PERIOD = 0.05
 #: rₜ = exp(−DISTANCE_SCALE·dₜ) − k₂·min{cₜ, COST_CAP} (thesis: k₁ = 1, 10, k₂, 10000).
 DISTANCE_SCALE = 10.0
 #: The thesis' k₂ = 0.0005, of the ``"original"`` model. With our cost unit it makes the cost
-#: term 15 to 800 times the distance term for Θ ~ N(0, I) (see ``MODELS``).
+#: term 15 to 490 times the distance term for Θ ~ N(0, I) (see ``MODELS``).
 THESIS_COST_WEIGHT = 0.0005
 COST_WEIGHT = THESIS_COST_WEIGHT  # the name of earlier releases
 COST_CAP = 10000.0
