@@ -60,6 +60,25 @@ _VERSION = 2  # 2: nested keys (the trajectory), schema as a list; 1 had flat ke
 Schema = dict[NestedKey, tuple[tuple[int, ...], torch.dtype]]
 
 
+_STATISTICS = ("features_gram", "features_action", "action_sq")
+
+
+def _add_trajectory_statistics(schema: Schema, entries: dict) -> tuple[Schema, dict]:
+    """REINFORCE records saved before they carried their trajectory statistics (issue 15) get
+    them on load, computed as the collector computes them, so that an older checkpoint resumes
+    and the new records it collects match the schema."""
+    if "features" not in entries or "action" not in entries or any(k in schema for k in _STATISTICS):
+        return schema, entries
+    from pgpe_rl.estimators.reinforce import trajectory_statistics
+
+    stats = trajectory_statistics(entries["action"].to(torch.float64), entries["features"].to(torch.float64))
+    entries = {**entries, "features_gram": stats.gram, "features_action": stats.features_action,
+               "action_sq": stats.action_sq}
+    nb = entries["features"].ndim - 2  # [total, *B] then [T, ℓ]
+    schema = {**schema, **{k: (tuple(entries[k].shape[nb:]), torch.float64) for k in _STATISTICS}}
+    return schema, entries
+
+
 class StoreSchemaError(ValueError):
     """Records or a loaded file do not match the store's θ dimension, keys, shapes or dtypes."""
 
@@ -513,6 +532,7 @@ class EpisodeStore(TensorDictReplayBuffer):
                     f"shape {want}, dtype {_dtype_name(dtype)})"
                 )
             entries[key] = value
+        schema, entries = _add_trajectory_statistics(schema, entries)
         rows = TensorDict(batch_size=(total, *batch_shape))
         for key, value in entries.items():
             rows.set(key, value)
