@@ -17,7 +17,8 @@ import glob
 import math
 import os
 import sys
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, NoReturn
 
 import torch
@@ -43,6 +44,8 @@ class TrainResult:
     expected_return: torch.Tensor  # [E, M] mean return of θ ~ p(θ|ρ) on test episodes
     mean_policy_return: torch.Tensor  # [E, M] mean return of θ = η (PGPE) / the mean action (REINFORCE)
     params: dict[str, torch.Tensor]  # eta/tau or mu/sigma, [M, ...]
+    # the same at the iterations asked for with ``train(..., params_at=...)`` that this call ran
+    params_at: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------- builders
@@ -507,14 +510,18 @@ class _Run:
         self.eval_mean = list(ev["mean_policy"].unbind(0))
         return int(state["iteration"])
 
-    def result(self) -> TrainResult:
-        params = {k: v.detach().clone() for k, v in self.params.named_parameters()}
+    def current_params(self) -> dict[str, torch.Tensor]:
+        """A copy of ρ (eta/tau) or of the REINFORCE policy's (mu/sigma), ``[M, ...]``."""
+        return {k: v.detach().clone() for k, v in self.params.named_parameters()}
+
+    def result(self, params_at: dict[int, dict[str, torch.Tensor]] | None = None) -> TrainResult:
         return TrainResult(
             self.run_dir,
             torch.tensor(self.eval_steps, dtype=torch.int64),
             torch.stack(self.eval_expected) if self.eval_expected else torch.zeros(0, self.m),
             torch.stack(self.eval_mean) if self.eval_mean else torch.zeros(0, self.m),
-            params,
+            self.current_params(),
+            dict(params_at or {}),
         )
 
 
@@ -620,12 +627,16 @@ class _Progress:
             self.bar.close()
 
 
-def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainResult:
+def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: Sequence[int] = ()) -> TrainResult:
     """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
 
     Each iteration: collect → store → loss → step (:meth:`_Run.iterate`, where the options of
     :mod:`pgpe_rl.trainers.options` act after the step) → evaluate → log → checkpoint. Every
     check of the config happens before any env, file or writer exists.
+
+    ``params_at``: iterations (0 = the initial policy) whose parameters the result keeps in
+    ``params_at`` besides the final ones, among those this call runs (a resumed call does not
+    have the earlier ones). Copying them changes nothing else.
     """
     from pgpe_rl.monitoring import RunLogger
     from pgpe_rl.trainers.video import log_mean_policy_video
@@ -636,6 +647,9 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
     logger = RunLogger(run_dir, tensorboard=cfg.logger.tensorboard, csv_file=cfg.logger.csv,
                        history=[tuple(h) for h in state["history"]] if state else None)
     progress = None
+    wanted, kept = {int(i) for i in params_at}, {}
+    if start == 0 and 0 in wanted:
+        kept[0] = run.current_params()
     try:
         logger.log_hparams(_flat_hparams(cfg))  # once per (re)written set of event files
         if state is None:  # the run's config, the initial policy's evaluation, checkpoint 0
@@ -647,6 +661,8 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
         for it in range(start, cfg.iterations):
             batch, out = run.iterate(it)  # collect → store → loss → step (→ options)
             step = it + 1
+            if step in wanted:
+                kept[step] = run.current_params()
             scalars = run.diagnostics(batch, out, it)
             if step % cfg.eval_every == 0 or step == cfg.iterations:
                 scalars.update(run.record_eval(step))  # evaluate on fresh episodes
@@ -663,7 +679,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None) -> TrainRes
         run.close()
     if cfg.logger.plot:
         _plot(run, os.path.join(run_dir, "learning_curve.png"))
-    return run.result()
+    return run.result(kept)
 
 
 register_configs()

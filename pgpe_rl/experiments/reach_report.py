@@ -9,9 +9,10 @@ deterministic), with:
   and the fraction that reach at all;
 * the hand–target distance at every step, mean ± se over the trials (the distance curves).
 
-The parameters at an intermediate iteration come from the same config stopped there
-(:func:`pgpe_rl.experiments.reaching.train_snapshot`; with counter-based seeding that is the
-first part of the full run, bit for bit). Outputs: ``<id>_reach.csv`` (a row per method,
+The parameters at an intermediate iteration are those the full run kept there
+(``train(..., params_at=...)``); a run without them (another caller) gets them from the same
+config stopped there (:func:`pgpe_rl.experiments.reaching.train_snapshot`, the first part of the
+full run, bit for bit, by counter-based seeding). Outputs: ``<id>_reach.csv`` (a row per method,
 iteration and trial), ``<id>_distance.csv`` (the curves) and ``<id>_distance.png``.
 """
 
@@ -23,12 +24,16 @@ import numpy as np
 from omegaconf import DictConfig
 
 from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
-from pgpe_rl.experiments.reaching import MethodRun, mean_policy_rollout, mean_policy_theta, reach_step, train_snapshot
+from pgpe_rl.experiments.reaching import (
+    REACH_ITERATIONS,
+    MethodRun,
+    mean_policy_rollout,
+    mean_policy_theta,
+    reach_step,
+    train_snapshot,
+)
 
 __all__ = ["REACH_ITERATIONS", "REACH_WITHIN_STEPS", "reach_report"]
-
-#: the iterations whose policies are checked besides the final one (Figs 4.10, 4.11: 20 and 50)
-REACH_ITERATIONS = (20, 50)
 #: "the policy ... leads the right hand to the target object within only 10 time steps" (Fig 4.11)
 REACH_WITHIN_STEPS = 10
 
@@ -49,11 +54,13 @@ def reach_report(cfg: DictConfig, out: str, size: dict[str, Any], runs: dict[str
     for algo, run in runs.items():
         summary[run.label] = {}
         for it in iterations:
-            if it == final:
-                params, same = run.result.params, True
+            kept = getattr(run.result, "params_at", {}) or {}
+            if it == final or it in kept:  # the full run's own parameters
+                params, source = (run.result.params if it == final else kept[it]), "full run"
             else:
                 snap, same = train_snapshot(cfg, out, size, algo, it, run)
                 params = snap.result.params
+                source = "snapshot run, " + ("equal to" if same else "NOT equal to") + " the full run's evaluation"
             d, returns = _distances(run, params)
             steps = [reach_step(d[i], cfg.reach_radius) for i in range(len(d))]
             m = len(d)
@@ -74,7 +81,7 @@ def reach_report(cfg: DictConfig, out: str, size: dict[str, Any], runs: dict[str
                 "fraction_within_10_steps": within / m,
                 "final_distance_median": float(np.median(d[:, -1])),
                 "reach_step_per_trial": steps,
-                "snapshot_equals_full_run": same,
+                "params_from": source,
             }
     write_csv(f"{out}/{rid}_reach.csv", rows)
     write_csv(f"{out}/{rid}_distance.csv", curves)

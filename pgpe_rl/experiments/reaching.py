@@ -70,6 +70,9 @@ __all__ = [
     "train_and_report",
 ]
 
+#: the iterations whose policies the reach report checks besides the final one (Figs 4.10, 4.11)
+REACH_ITERATIONS = (20, 50)
+
 #: The thesis' methods of §4.3.3 (``configs/algo`` names), in the order of its list.
 THESIS_METHODS = ["iw_reinforce_ob", "niw_pgpe_ob", "pgpe_ob", "iw_pgpe_ob"]
 
@@ -146,7 +149,8 @@ class MethodRun:
     cfg: DictConfig
 
 
-def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, iterations: int, eval_every: int) -> MethodRun:
+def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, iterations: int, eval_every: int,
+               params_at: tuple[int, ...] = ()) -> MethodRun:
     from pgpe_rl.train import train
 
     tcfg = compose_train_config([
@@ -157,7 +161,7 @@ def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, i
         f"out_dir={run_dir}", *cfg.train_overrides,
     ])
     t0 = time.perf_counter()
-    res = train(tcfg, run_dir)
+    res = train(tcfg, run_dir, params_at=params_at)
     wall = time.perf_counter() - t0
     if not cfg.keep_checkpoints:
         shutil.rmtree(os.path.join(run_dir, "checkpoints"), ignore_errors=True)
@@ -170,7 +174,9 @@ def train_methods(cfg: DictConfig, out: str, size: dict[str, Any]) -> dict[str, 
     ``<out>/runs/<algo>``."""
     runs = {}
     for algo in cfg.methods:
-        run = _train_one(cfg, size, algo, os.path.join(out, "runs", algo), size["iterations"], size["eval_every"])
+        # the parameters at the iterations the reach report checks (pgpe_rl.experiments.reach_report)
+        run = _train_one(cfg, size, algo, os.path.join(out, "runs", algo), size["iterations"], size["eval_every"],
+                         params_at=REACH_ITERATIONS)
         print(f"  {run.label}: {run.wall_s:.1f} s", flush=True)
         runs[algo] = run
     return runs
