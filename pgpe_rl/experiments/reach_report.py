@@ -7,6 +7,8 @@ deterministic), with:
   to the end of the episode (:func:`pgpe_rl.experiments.reaching.reach_step`), or none;
 * the fraction of trials that reach **within 10 steps** (Fig 4.11's "within only 10 time steps")
   and the fraction that reach at all;
+* the looser count of trials whose hand *passes* within ``reach_radius`` by step 10, whether or
+  not it stays (``first_step``);
 * the hand–target distance at every step, mean ± se over the trials (the distance curves).
 
 The parameters at an intermediate iteration are those the full run kept there
@@ -63,9 +65,11 @@ def reach_report(cfg: DictConfig, out: str, size: dict[str, Any], runs: dict[str
                 source = "snapshot run, " + ("equal to" if same else "NOT equal to") + " the full run's evaluation"
             d, returns = _distances(run, params)
             steps = [reach_step(d[i], cfg.reach_radius) for i in range(len(d))]
+            first = [reach_step(d[i], cfg.reach_radius, stay=False) for i in range(len(d))]
             m = len(d)
             for i, s in enumerate(steps):
                 rows.append({"method": run.label, "iteration": it, "trial": i, "reach_step": "" if s is None else s,
+                             "first_step": "" if first[i] is None else first[i],
                              "final_distance": float(d[i, -1]), "min_distance": float(d[i].min()),
                              "mean_policy_return": float(returns[i])})
             mean = d.mean(0)
@@ -78,6 +82,7 @@ def reach_report(cfg: DictConfig, out: str, size: dict[str, Any], runs: dict[str
                 "trials": m,
                 f"reach_within_{REACH_WITHIN_STEPS}_steps": within,
                 "reach_at_all": sum(s is not None for s in steps),
+                f"pass_within_{REACH_WITHIN_STEPS}_steps": sum(f is not None and f <= REACH_WITHIN_STEPS for f in first),
                 "fraction_within_10_steps": within / m,
                 "final_distance_median": float(np.median(d[:, -1])),
                 "reach_step_per_trial": steps,

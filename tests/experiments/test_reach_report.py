@@ -33,11 +33,16 @@ def test_a_reaching_policy_counts_and_a_parked_one_does_not(tmp_path):
     out = reach_report(cfg, str(tmp_path), {"iterations": 7}, runs, "x", "test")  # 7 < 20: only the end
     s = out["IW-PGPE-OB"]["7"]
     assert s["trials"] == 3 and s["reach_within_10_steps"] == 2 and s["reach_at_all"] == 2
+    # the parked arm swings through the target on its way to the middle of the ranges: it passes
+    # within 5 cm (the looser count) but does not stay (the reach count)
+    assert s["pass_within_10_steps"] == 3
     assert s["reach_step_per_trial"][1] is None and all(k <= 10 for k in s["reach_step_per_trial"][::2])
     assert abs(s["fraction_within_10_steps"] - 2 / 3) < 1e-12
     with open(tmp_path / "x_reach.csv") as f:
         rows = list(csv.DictReader(f))
     assert [r["trial"] for r in rows] == ["0", "1", "2"]
+    assert rows[1]["reach_step"] == "" and 1 <= int(rows[1]["first_step"]) <= 10
+    assert 1 <= int(rows[0]["first_step"]) <= int(rows[0]["reach_step"])
     assert 0.1 < float(rows[1]["final_distance"]) < 0.2 and float(rows[0]["final_distance"]) < 0.05
     with open(tmp_path / "x_distance.csv") as f:
         curve = list(csv.DictReader(f))
