@@ -21,7 +21,8 @@ Choices the thesis leaves open, made here (see also the model file):
   radians in the ``"original"`` one. The units are a choice the thesis leaves open and they
   decide what its start Θ ~ N(0, I) does. Rule: one unit for every joint, its range, so that a
   unit gain moves a target by a joint's whole range at most. Measured over 512 draws of Θ ~
-  N(0, I) (T = 100; 2 / 4 / 9 DoF), the share of commanded targets beyond the joint limits falls
+  N(0, I) (T = 100; 2 / 4 / 9 DoF; ``scripts/reach_model_stats.py``), the share of commanded
+  targets beyond the joint limits falls
   from 0.41 / 0.60 / 0.75 (radians) to 0.07 / 0.18 / 0.41, of joints ending at a limit from
   0.35 / 0.52 / 0.57 to 0.07 / 0.19 / 0.39, of steps at the cost cap from 0 / 0.15 / 0.42 to
   0 / 0.02 / 0.24. (Velocities in rad/s rather than per step were worse still: 87 % (4-DoF)
@@ -52,8 +53,8 @@ Choices the thesis leaves open, made here (see also the model file):
   order of magnitude, we need to choose k₁ and k₂ reasonably"): k₁ = 1 and k₂ the ratio of the
   two terms' discounted sums, mean over Θ ~ N(0, I) (:func:`balanced_cost_weight`, 512 draws,
   two significant figures): 1.6·10⁻⁴ (2 DoF), 1.8·10⁻⁶ (4), 1.2·10⁻⁶ (9), shipped in ``TASKS``.
-  With the thesis' k₂ = 0.0005 in our unit (the ``"original"`` model) the cost term was 15
-  (2 DoF) to 490 (9 DoF) times the distance term, and the learned policies only saved torque:
+  With the thesis' k₂ = 0.0005 in our unit (the ``"original"`` model) the cost term was 14
+  (2 DoF) to 610 (9 DoF) times the distance term, and the learned policies only saved torque:
   they parked the arm where gravity needs none (``docs/reaching.md``). Under the balanced model
   a hand-designed reach returns 5.8 on 2-DoF, Θ = 0 (parked 15 cm away) 0.59, the mean of
   Θ ~ N(0, I) about 0; under the original, 2.0, −3.2 and −10.
@@ -133,7 +134,7 @@ CONTROL_PERIOD = 0.05
 #: rₜ = exp(−DISTANCE_SCALE·dₜ) − k₂·min{cₜ, COST_CAP} (thesis: k₁ = 1, 10, k₂, 10000).
 DISTANCE_SCALE = 10.0
 #: The thesis' k₂ = 0.0005, of the ``"original"`` model. With our cost unit it makes the cost
-#: term 15 to 490 times the distance term for Θ ~ N(0, I) (see ``MODELS``).
+#: term 14 to 610 times the distance term for Θ ~ N(0, I) (see ``MODELS``).
 THESIS_COST_WEIGHT = 0.0005
 COST_WEIGHT = THESIS_COST_WEIGHT  # the name of earlier releases
 COST_CAP = 10000.0
