@@ -1,0 +1,93 @@
+"""benchmarks/gym_suite.py's own pieces: ARS V2-t (Mania et al. 2018, Algorithm 2) and its state
+normaliser, on problems whose answer is known. No timing, no env episodes of the suite itself."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import numpy as np
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def suite():
+    spec = importlib.util.spec_from_file_location("gym_suite_test", os.path.join(REPO, "benchmarks", "gym_suite.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["gym_suite_test"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_normaliser_equals_numpy_on_the_states_it_was_given(suite):
+    rng = np.random.default_rng(0)
+    # the third coordinate barely moves (variance ~1e-12 ≤ 1e-8): σ = 1 there
+    batches = [rng.normal(loc=[3.0, -1.0, 5.0], scale=[0.5, 4.0, 1e-6], size=(n, 3)) for n in (1, 7, 50, 3)]
+    norm = suite.RunningNormalizer(3)
+    for b in batches:
+        norm.update(b)
+    every = np.concatenate(batches)
+    assert norm.count == len(every)
+    np.testing.assert_allclose(norm.mean, every.mean(0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(norm.var, every.var(0), rtol=1e-10, atol=1e-15)
+    # the map is frozen until refresh
+    assert np.array_equal(norm.loc, np.zeros(3)) and np.array_equal(norm.scale, np.ones(3))
+    norm.refresh()
+    np.testing.assert_allclose(norm.loc, every.mean(0), rtol=1e-12)
+    var = every.var(0)
+    expect = np.where(var > 1e-8, every.std(0), 1.0)
+    np.testing.assert_allclose(norm.scale, expect, rtol=1e-10)
+    assert var[2] <= 1e-8 and norm.scale[2] == 1.0
+    np.testing.assert_allclose(norm.apply(every), (every - every.mean(0)) / expect, rtol=1e-9, atol=1e-12)
+
+
+def test_the_ars_step_is_the_papers_update_on_a_hand_worked_case(suite):
+    """N = 3 directions, b = 2: the top two by max(r₊, r₋) are k = 2 (max 5) and k = 1 (max 4.5;
+    by r₊ alone it would be k = 0); σ_R = the population std of the four returns used;
+    M + α/(bσ_R)·Σ (r₊ − r₋) δ_k."""
+    M = np.array([[1.0], [2.0]])
+    delta = np.array([[[1.0], [0.0]], [[0.0], [1.0]], [[2.0], [-1.0]]])
+    rp, rm = np.array([4.0, 0.0, 2.0]), np.array([1.0, 4.5, 5.0])
+    used = np.array([2.0, 0.0, 5.0, 4.5])
+    expect = M + 0.1 / (2 * used.std()) * ((2.0 - 5.0) * delta[2] + (0.0 - 4.5) * delta[1])
+    np.testing.assert_allclose(suite.ars_step(M, delta, rp, rm, alpha=0.1, top=2), expect, rtol=1e-14)
+    # all returns used equal: σ_R = 0, no step (nothing is divided by it)
+    same = suite.ars_step(M, delta, np.ones(3), np.ones(3), alpha=0.1, top=2)
+    assert np.array_equal(same, M)
+
+
+def test_ars_v2t_climbs_a_one_dimensional_quadratic(suite):
+    """f(θ) = −(θ − 3)²: from M₀ = 0, ARS V2-t ends within 0.1 of the maximiser 3, and f rises."""
+    calls = []
+
+    def objective(thetas, it):
+        calls.append(it)
+        return -((thetas.reshape(-1) - 3.0) ** 2)
+
+    seen = []
+    M = suite.ars_v2t(objective, np.zeros((1, 1)), iterations=300, n_dirs=4, top=2, alpha=0.05, nu=0.1,
+                      rng=np.random.default_rng(1), after_step=lambda m, j: seen.append(float(m[0, 0])))
+    assert abs(float(M[0, 0]) - 3.0) < 0.1
+    assert calls == list(range(300)) and len(seen) == 300
+    assert -((seen[-1] - 3.0) ** 2) > -((seen[10] - 3.0) ** 2)
+
+
+def test_ars_refuses_a_top_count_outside_its_directions(suite):
+    with pytest.raises(ValueError, match="top=5"):
+        suite.ars_v2t(lambda t, i: np.zeros(len(t)), np.zeros((1, 1)), 1, n_dirs=4, top=5, alpha=0.1, nu=0.1,
+                      rng=np.random.default_rng(0))
+
+
+def test_episodes_to_threshold_and_the_censored_median(suite):
+    assert suite.first_reach([0, 10, 20, 30], [1.0, 5.0, 9.0, 12.0], 9.0) == 20
+    assert suite.first_reach([0, 10], [1.0, 5.0], 9.0) is None
+    task = suite.TASKS["InvertedPendulum-v5"]
+    res = [{"spec": {"seed": s}, "episodes_to_threshold": e, "final_return": f, "env_steps": 1, "wall_s": 1.0}
+           for s, e, f in [(0, 100, 1.0), (1, 200, 2.0), (2, None, 3.0), (3, None, 4.0), (4, None, 5.0)]]
+    sm = suite.summarise(res, task)
+    assert sm["success"] == pytest.approx(0.4)
+    assert sm["median"] == float("inf") and sm["q25"] == 200.0  # 3 of 5 never reached it: the median is > budget
+    assert sm["final_mean"] == pytest.approx(3.0) and sm["final_se"] == pytest.approx(np.std([1, 2, 3, 4, 5], ddof=1) / np.sqrt(5))
