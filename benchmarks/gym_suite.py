@@ -29,7 +29,9 @@ Methods:
   pgpe_rl's own API: ``pgpe_rl.train.train`` with ``env=gym env.id=<id> env.normalize_obs=true
   env.features=identity_bias`` (docs/gym.md), trials=1 per seed, episodes=P; their episodes and
   evaluation episodes are run by pgpe_rl's collector (its own env seeds: the same task and reset
-  distribution, other draws);
+  distribution, other draws); they start from the shipped η₀ ~ N(0, I), τ₀ = 1 (the peers from
+  Θ = 0: each method's own start); their evaluation also runs E episodes of θ ~ p(θ|ρ), not
+  counted as training episodes;
 * ``ars`` — ARS V2-t written here from the paper's Algorithm 2 (:func:`ars_v2t`): N = P/2
   antithetic directions δ_k, the b best by max(r₊, r₋), M ← M + α/(b σ_R) Σ_top (r₊ − r₋) δ_k with
   σ_R the standard deviation of the 2b returns used (no step when σ_R = 0), M₀ = 0, the running
@@ -47,7 +49,8 @@ Methods:
 
 Measured per (task, method, seed): the mean policy's curve, the episodes until it first reaches
 the threshold (None: not within the budget), the final mean-policy return, env steps and wall
-time. Aggregated per (task, method): median and IQR of episodes-to-threshold (a seed that never
+time (the table's steps/s is training env steps over the unit's whole wall time, start-up and
+evaluations included: a planning number, not a speed comparison). Aggregated per (task, method): median and IQR of episodes-to-threshold (a seed that never
 reaches it counts as > budget), success rate, final return mean ± se, and per task the ratio
 (our best method's median) / (the best peer's median). Outputs in ``--out``: one JSON per unit
 in ``units/`` (a rerun skips units already there with the same spec: the full run can be
