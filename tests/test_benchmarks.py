@@ -26,13 +26,9 @@ def test_benchmark_script_starts(script, tmp_path):
 
 
 def _peers_harness():
-    import importlib.util
+    from ._benchmarks import load_benchmark
 
-    spec = importlib.util.spec_from_file_location("peers_harness_test", os.path.join(REPO, "benchmarks", "peers.py"))
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["peers_harness_test"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("peers", "peers_harness_test")
 
 
 def test_peer_restarts_follow_the_rule_of_iw_pgpe_ob_plus():

@@ -3,23 +3,15 @@ normaliser, on problems whose answer is known. No timing, no env episodes of the
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import sys
-
 import numpy as np
 import pytest
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from ._benchmarks import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def suite():
-    spec = importlib.util.spec_from_file_location("gym_suite_test", os.path.join(REPO, "benchmarks", "gym_suite.py"))
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["gym_suite_test"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("gym_suite", "gym_suite_test")
 
 
 def test_the_normaliser_equals_numpy_on_the_states_it_was_given(suite):
