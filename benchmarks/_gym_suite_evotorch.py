@@ -1,6 +1,6 @@
 """One (task, seed, centre lr) of evotorch's PGPE for benchmarks/gym_suite.py, run in the peers' venv.
 
-    /work/peers-venv/bin/python benchmarks/_gym_suite_evotorch.py --unit '<JSON spec from gym_suite.py>'
+    .venv-peers/bin/python benchmarks/_gym_suite_evotorch.py --unit '<JSON spec from gym_suite.py>'
 
 Prints the unit's result as JSON on its last stdout line. evotorch is imported here only (never by
 pgpe_rl or gym_suite.py, never vendored). The episodes, the policy a = clip(Θᵀ[s̃; 1]), the running

@@ -1,8 +1,8 @@
 """Gymnasium suite (issue 13, item 3): episodes to a return threshold, ours against ARS V2-t and evotorch's PGPE.
 
     # peers in their own venv (never pgpe_rl's dependencies, never vendored):
-    python3 -m venv /work/peers-venv
-    /work/peers-venv/bin/pip install -c constraints.txt -r benchmarks/requirements-gym-suite.txt
+    python3 -m venv .venv-peers                                 # in the repository root (git-ignored)
+    .venv-peers/bin/pip install -c constraints.txt -r benchmarks/requirements-gym-suite.txt
     python benchmarks/gym_suite.py --quick                      # smoke: 1 seed, InvertedPendulum, seconds to a minute
     python benchmarks/gym_suite.py --seeds 100-109 --tune-seeds 0-2 --jobs 2 --out gym_suite_out   # the full run
     python benchmarks/gym_suite.py --report gym_suite_out       # table, JSON and figure again from the unit files
@@ -79,7 +79,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 import numpy as np  # noqa: E402
 
 REPO = _HERE.parent
-DEFAULT_PEERS_PYTHON = os.environ.get("GYM_SUITE_PEERS_PYTHON", "/work/peers-venv/bin/python")
+DEFAULT_PEERS_PYTHON = os.environ.get("GYM_SUITE_PEERS_PYTHON", str(REPO / ".venv-peers" / "bin" / "python"))
 
 
 @dataclass(frozen=True)
