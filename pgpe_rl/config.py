@@ -548,9 +548,18 @@ def _validate_run(c: DictConfig) -> None:
             _fail("env.id", e.id, "env.name=gym needs a Gymnasium id")
         if a.family != "pgpe":
             _fail("algo.family", a.family, "env.name=gym (episodes that end early) is wired for the PGPE family only")
-        if c.collector.workers != 1 or c.collector.shards not in (None, 1):
-            _fail("collector.workers", c.collector.workers, "env.name=gym collects in this process (collector.workers=1); "
-                  "use pgpe_rl.collectors.EpisodeCollector(workers=K) from Python for several processes")
+        col = c.collector
+        if col.shards is not None and col.shards != col.workers:
+            _fail("collector.shards", col.shards, "env.name=gym: its bits never depend on the workers, so there are no "
+                  "shards to fix; leave it null")
+        if col.workers > 1 or str(col.backend) == "ray":
+            from pgpe_rl.trainers.episode_task import eval_round
+
+            slots = {"trials·episodes": c.trials * c.episodes, "trials·c (evaluation round)": c.trials * eval_round(2 * c.eval_episodes, c.episodes)}
+            for what, num in slots.items():
+                if num % col.workers:
+                    _fail("collector.workers", col.workers, f"env.name=gym: must divide {what} = {num} "
+                          "(each worker runs an equal share of the slots)")
         if e.features not in ("auto", "identity", "identity_bias"):
             _fail("env.features", e.features, "env.name=gym takes auto | identity | identity_bias")
         if e.max_episode_steps is not None and e.max_episode_steps < 1:

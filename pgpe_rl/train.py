@@ -13,6 +13,7 @@ Entry points: ``pgpe-train`` (console script) and ``recipes/train.py``, both Hyd
 
 from __future__ import annotations
 
+import functools
 import glob
 import math
 import os
@@ -128,6 +129,21 @@ def _worker_policy(cfg_policy: DictConfig, features: torch.nn.Module, k: int):
     return LinearPolicy(features, action_dim=k)
 
 
+def _gym_remote(cfg: DictConfig) -> bool:
+    from pgpe_rl.trainers.episode_task import remote_collection
+
+    return remote_collection(cfg)
+
+
+def _gym_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
+    """A collection worker's env of ``env.name=gym``: ``num_envs`` slots whose first is episode
+    ``first_index`` (:func:`pgpe_rl.envs.make_gym_env`)."""
+    from pgpe_rl.envs import make_gym_env
+
+    return make_gym_env(cfg_env.id, num_envs, dtype=getattr(torch, cfg_env.dtype), seed=0, first_index=first_index,
+                        max_episode_steps=cfg_env.max_episode_steps, field="env.id")
+
+
 def _shard_count(cfg: DictConfig) -> int:
     col = cfg.collector
     return col.workers if col.shards is None else col.shards
@@ -141,12 +157,10 @@ def build_sharded_collector(cfg: DictConfig, family: str):
     ``"train"``, ``"eval"`` (M·E, Gaussian) and ``"eval_mean"`` (M·E, the mean action) for
     REINFORCE. Everything it sends to its workers is picklable: partials over the env's config.
     """
-    import functools
-
     from pgpe_rl.collectors import CollectionKind, ShardedCollector
 
     col, shards = cfg.collector, _shard_count(cfg)
-    if shards == 1:
+    if shards == 1 or cfg.env.name == "gym":  # gym: TorchRL's collectors (pgpe_rl.trainers.episode_task)
         return None
     m, n, e, t = cfg.trials, cfg.episodes, cfg.eval_episodes, cfg.env.horizon
     if family == "pgpe":
@@ -181,7 +195,10 @@ class _Run:
         a, e, x = cfg.algo, cfg.env, cfg.algo.explore
         self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
         self.family = a.family
-        self.train_env = build_env(e, self.m * self.n)
+        # env.name=gym on workers (collector.workers > 1 or backend=ray): each worker builds its
+        # own env; this process keeps one env of one slot for the specs.
+        self.gym_remote = e.name == "gym" and _gym_remote(cfg)
+        self.train_env = build_env(e, 1 if self.gym_remote else self.m * self.n)
         # On a deterministic task (no random start, no noise: mountain car, the reach tasks) every
         # episode of the mean policy is the same episode: it is run once per trial, not e times.
         self.mean_episodes = 1 if getattr(self.train_env, "deterministic", False) else self.e
@@ -190,7 +207,7 @@ class _Run:
             from pgpe_rl.trainers.episode_task import eval_round
 
             eval_slots = eval_round(2 * self.e, self.n)
-        self.eval_env = build_env(e, self.m * eval_slots)
+        self.eval_env = self.train_env if self.gym_remote else build_env(e, self.m * eval_slots)
         self.eval_env_mean = build_env(e, self.m * self.mean_episodes) if self.family == "reinforce" else None
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)
@@ -211,6 +228,7 @@ class _Run:
                 self.episode_task = EpisodeTaskCollection(
                     cfg, self.train_env, self.eval_env, self.features,
                     lambda k: _worker_policy(cfg.policy, self.features, k),
+                    env_factory=functools.partial(_gym_worker_env, e),
                 )
             d = self.policy.param_dim
             eta0 = x.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)

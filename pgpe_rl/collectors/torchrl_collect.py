@@ -359,6 +359,19 @@ class EpisodeCollector:
             normalizer.update(obs, mask)
         return batch
 
+    def set_seed(self, seed: int) -> None:
+        """Seed the next collection: every slot's env, in this process or on every worker, gets
+        the same ``seed`` (``static_seed=True``), so that slot j of a worker whose first episode
+        index is i draws what slot i + j of one env of E slots draws (a Gymnasium env seeds its
+        slot with seed + i + j). Through the collector's own ``set_seed`` (TorchRL's
+        ``Collector``, ``MultiSyncCollector`` or ``RayCollector``)."""
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise TypeError(f"seed must be an int; got {seed!r}")
+        if not 0 <= seed < 2**32:
+            # a worker process also seeds numpy's global generator with it (np.random.seed)
+            raise ValueError(f"seed must be in [0, 2**32); got {seed}")
+        self._collector.set_seed(seed, static_seed=True)
+
     # ------------------------------------------------------------------ lifetime
     def shutdown(self) -> None:
         """Stop the collector (its workers, if any) and close an env built here."""

@@ -10,6 +10,15 @@ normaliser shared by both, and its state in the checkpoint.
 Randomness stays counter-based, as in the rest of the loop: before each collection the env is
 seeded from (seed, stream, iteration), so a resumed run draws exactly what the uninterrupted run
 drew (the normaliser's statistics travel in the checkpoint).
+
+Where the episodes run (``collector.*``): ``workers=1`` (the default) in this process, by
+TorchRL's ``Collector`` over one in-process vectorised env; ``workers=K`` by TorchRL's
+``MultiSyncCollector``, K processes of E/K slots each; ``backend=ray`` by TorchRL's
+``RayCollector``, K Ray actors (``ray_address``; ``ray_cpus_per_worker`` for the training's, 0 for
+the evaluation's, which never run at the same time). Each worker builds its own env from the
+config (``env_factory``) with slot indices offset by its share, and every worker gets the same
+seed per collection, so a run's bits do not depend on ``workers`` or ``backend``
+(``tests/training/test_gym_runs.py``).
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ from omegaconf import DictConfig
 
 from pgpe_rl._seeding import derive_seed
 
-__all__ = ["EpisodeTaskCollection", "eval_round"]
+__all__ = ["EpisodeTaskCollection", "eval_round", "remote_collection"]
 
 
 def eval_round(per_trial: int, cap: int) -> int:
@@ -31,24 +40,42 @@ def eval_round(per_trial: int, cap: int) -> int:
     return max(c for c in range(1, min(per_trial, cap) + 1) if per_trial % c == 0)
 
 
+def _env_seed(base: int, stream: str, it: int) -> int:
+    """The collection's env seed: the top 32 bits of :func:`derive_seed`'s 63 (a TorchRL worker
+    also seeds numpy's global generator with it, which takes < 2³²)."""
+    return derive_seed(base, stream, it) >> 31
+
+
+def remote_collection(cfg: DictConfig) -> bool:
+    """True when the episodes run outside this process: ``collector.workers`` > 1 or
+    ``collector.backend=ray``."""
+    return cfg.collector.workers > 1 or str(cfg.collector.backend) == "ray"
+
+
 class EpisodeTaskCollection:
     """Training and evaluation collections of ``env.name=gym`` for the PGPE family.
 
     Args:
-        cfg: the run's config (``env``, ``trials``, ``episodes``, ``eval_episodes``, ``seed``).
-        train_env: the env of M·N slots (:func:`pgpe_rl.train.build_env`).
+        cfg: the run's config (``env``, ``trials``, ``episodes``, ``eval_episodes``, ``seed``,
+            ``collector``).
+        train_env: the env of M·N slots (:func:`pgpe_rl.train.build_env`); with workers
+            (:func:`remote_collection`) any env of the task, read for its specs only.
         eval_env: the env of M·c slots, c = :func:`eval_round` (2E, N): the evaluation's 2E
-            episodes per trial run in 2E/c rounds.
+            episodes per trial run in 2E/c rounds; with workers, read for its specs only.
         features: φ.
         inner_policy: a function ``k → θ-policy`` (``LinearPolicy`` / ``MLPPolicy`` over φ).
+        env_factory: with workers, ``env_factory(num_envs, first_index=i)`` builds a worker's env
+            (picklable: :func:`pgpe_rl.train.build_env`'s partial).
     """
 
-    def __init__(self, cfg: DictConfig, train_env, eval_env, features: torch.nn.Module, inner_policy) -> None:
+    def __init__(self, cfg: DictConfig, train_env, eval_env, features: torch.nn.Module, inner_policy,
+                 env_factory=None) -> None:
         from pgpe_rl.collectors import EpisodeCollector, episode_policy
 
-        e = cfg.env
+        e, col = cfg.env, cfg.collector
         self.cfg = cfg
         self.m, self.n, self.e = cfg.trials, cfg.episodes, cfg.eval_episodes
+        remote = remote_collection(cfg)
         k = int(train_env.full_action_spec["action"].shape[-1])
         self.policy = episode_policy(
             train_env, features, self.m * self.n, normalize_obs=e.normalize_obs, trials=self.m,
@@ -56,15 +83,32 @@ class EpisodeTaskCollection:
         )
         # the evaluation applies the training map (the same normaliser module) and never updates it
         self.round = eval_round(2 * self.e, self.n)
-        if tuple(eval_env.batch_size) != (self.m * self.round,):
+        if not remote and tuple(eval_env.batch_size) != (self.m * self.round,):
             raise ValueError(f"the evaluation env must have M·c = {self.m * self.round} slots; got {tuple(eval_env.batch_size)}")
         self.eval_policy = episode_policy(
             eval_env, features, self.m * self.round, normalizer=self.policy.normalizer,
             clip_actions=e.clip_actions, policy=inner_policy(k),
         )
         self.train_env, self.eval_env = train_env, eval_env
-        self.train = EpisodeCollector(train_env, self.policy, horizon=e.horizon)
-        self.eval = EpisodeCollector(eval_env, self.eval_policy, horizon=e.horizon)
+        if remote:
+            if env_factory is None:
+                raise ValueError("collector.workers > 1 or collector.backend=ray needs an env_factory")
+            def opts(cpus: float) -> dict[str, Any]:
+                out: dict[str, Any] = {"workers": col.workers, "backend": str(col.backend)}
+                if str(col.backend) == "ray":
+                    init = {"address": col.ray_address, "logging_level": "WARNING"}
+                    if col.ray_address is None:
+                        init["include_dashboard"] = False
+                    out["ray_options"] = {"ray_init_config": init, "remote_configs": {"num_cpus": cpus, "num_gpus": 0}}
+                return out
+
+            self.train = EpisodeCollector(env_factory, self.policy, horizon=e.horizon, **opts(col.ray_cpus_per_worker))
+            # The evaluation's Ray actors reserve no CPU: they never run while the training's do,
+            # and a cluster sized for K training actors would otherwise wait forever for K more.
+            self.eval = EpisodeCollector(env_factory, self.eval_policy, horizon=e.horizon, **opts(0))
+        else:
+            self.train = EpisodeCollector(train_env, self.policy, horizon=e.horizon)
+            self.eval = EpisodeCollector(eval_env, self.eval_policy, horizon=e.horizon)
 
     @property
     def normalizer(self):
@@ -78,7 +122,7 @@ class EpisodeTaskCollection:
         """One episode per θ ``[M, N, d]`` of iteration ``it``; adds its states to the normaliser's
         running statistics (the map applied changes only at :meth:`refresh`)."""
         c = self.cfg
-        self.train_env.set_seed(derive_seed(c.seed, "env", it))
+        self.train.set_seed(_env_seed(c.seed, "env", it))
         return self.train.collect(theta, gamma=c.env.gamma, iteration=it, eta=eta, tau=tau)
 
     def evaluate(self, both: torch.Tensor, it: int) -> torch.Tensor:
@@ -87,7 +131,7 @@ class EpisodeTaskCollection:
         c = self.cfg
         out = []
         for r, start in enumerate(range(0, both.shape[-2], self.round)):
-            self.eval_env.set_seed(derive_seed(c.seed, f"eval_env/{r}", it))
+            self.eval.set_seed(_env_seed(c.seed, f"eval_env/{r}", it))
             part = both[..., start : start + self.round, :]
             out.append(self.eval.collect(part, gamma=c.env.gamma, iteration=it, update_normalizer=False).returns)
         return torch.cat(out, -1)

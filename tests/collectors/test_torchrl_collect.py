@@ -362,3 +362,7 @@ def test_bad_input_names_the_field():
             collector.collect(torch.zeros(4, 2, dtype=torch.float64), gamma=1.0)
         with pytest.raises(ValueError, match="NaN or inf"):
             collector.collect(torch.full((4, 3), math.nan, dtype=torch.float64), gamma=1.0)
+        with pytest.raises(ValueError, match=r"seed must be in \[0, 2\*\*32\); got 4294967296"):
+            collector.set_seed(2**32)  # a worker would pass it to np.random.seed
+        with pytest.raises(TypeError, match="seed must be an int"):
+            collector.set_seed(True)

@@ -78,7 +78,10 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
         (("env.id=NoSuchTask-v0",), "env.id='NoSuchTask-v0'", "is not a Gymnasium id"),
         (("env.id=CartPole-v1",), "env.id='CartPole-v1'", "Discrete"),
         (("algo=reinforce",), "algo.family='reinforce'", "PGPE family only"),
-        (("collector.workers=2",), "collector.workers=2", "collector.workers=1"),
+        (("collector.workers=3",), "collector.workers=3", "must divide trials·episodes = 100"),
+        (("trials=2", "episodes=4", "eval_episodes=3", "collector.workers=4"), "collector.workers=4",
+         "must divide trials·c (evaluation round) = 6"),
+        (("collector.workers=2", "collector.shards=4"), "collector.shards=4", "leave it null"),
         (("env.features=mountain_car_kernels",), "env.features='mountain_car_kernels'", "auto | identity | identity_bias"),
         (("env.max_episode_steps=0",), "env.max_episode_steps=0", "≥ 1"),
         (("env.normalizer_clear_shift=0",), "env.normalizer_clear_shift=0.0", "> 0"),
@@ -123,3 +126,48 @@ def test_the_evaluation_runs_in_rounds_no_larger_than_the_training_batch():
         assert torch.equal(r, again)  # each round seeded from (seed, round, iteration)
     finally:
         run.close()
+
+
+def _same_run(a, b):
+    for k in a.params:
+        assert torch.equal(a.params[k], b.params[k]), k
+    assert torch.equal(a.expected_return, b.expected_return)
+    assert torch.equal(a.mean_policy_return, b.mean_policy_return)
+
+
+WORKER_RUN = (*PENDULUM, "iterations=3", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
+
+
+def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path):
+    """collector.workers=2: TorchRL's MultiSyncCollector, 2 processes of 6 training slots (and of
+    4 evaluation slots) each, every worker seeded alike per collection and its slots offset by its
+    share: the same episodes, the same normaliser, the same ρ as in one process."""
+    from tests.collectors._workers import descendants
+
+    from pgpe_rl.train import _Run
+
+    one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
+    before = descendants()
+    run = _Run(compose_cfg(*WORKER_RUN, "collector.workers=2"), run_dir=str(tmp_path / "probe"))
+    try:
+        from torchrl.collectors import MultiSyncCollector
+
+        assert isinstance(run.episode_task.train._collector, MultiSyncCollector)
+        assert run.episode_task.train.workers == 2 and tuple(run.train_env.batch_size) == (1,)  # specs only here
+        assert len(descendants() - before) >= 4  # 2 training + 2 evaluation workers
+    finally:
+        run.close()
+    two = train(compose_cfg(*WORKER_RUN, "collector.workers=2"), run_dir=str(tmp_path / "two"))
+    _same_run(one, two)
+    a, b = latest_checkpoint(str(tmp_path / "one")), latest_checkpoint(str(tmp_path / "two"))
+    assert a["history"] == b["history"]
+    assert all(torch.equal(a["episode_task"]["normalizer"][k], b["episode_task"]["normalizer"][k])
+               for k in a["episode_task"]["normalizer"])
+
+
+def test_ray_actors_from_the_cli_give_the_one_process_bits(tmp_path, local_ray):
+    """collector=ray collector.workers=2: TorchRL's RayCollector (2 training actors of 1 CPU and 2
+    evaluation actors of none, on the running Ray of 2 CPUs), the one-process bits."""
+    one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
+    ray_run = train(compose_cfg(*WORKER_RUN, "collector=ray", "collector.workers=2"), run_dir=str(tmp_path / "ray"))
+    _same_run(one, ray_run)
