@@ -42,6 +42,20 @@ def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
     assert torch.equal(mask.sum(-1), length)
 
 
+@pytest.mark.parametrize("gym_id, d", [("Hopper-v5", 12 * 3), ("HalfCheetah-v5", 18 * 6), ("MountainCarContinuous-v0", 3),
+                                        ("Swimmer-v5", 9 * 2), ("Pendulum-v1", 4)])
+def test_each_suite_task_and_one_outside_it_trains_from_the_cli_config(tmp_path, gym_id, d):
+    """``env=gym env.id=<id>`` as written, normalised, without a wrapper: the suite's MuJoCo tasks,
+    mountain car, and Swimmer-v5 / Pendulum-v1 outside the suite; θ of d = (o + 1)·k."""
+    args = ("env=gym", f"env.id={gym_id}", "env.horizon=30", "env.normalize_obs=true", "trials=1", "episodes=2",
+            "eval_episodes=1", "iterations=2", "logger.progress=false", "logger.plot=false", "logger.tensorboard=false")
+    res = train(compose_cfg(*args), run_dir=str(tmp_path))
+    assert res.params["eta"].shape == (1, d)
+    assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (3, 1)
+    lengths = [v for tag, _, v in latest_checkpoint(str(tmp_path))["history"] if tag == "train/episode_length"]
+    assert len(lengths) == 2 and all(1 <= v <= 30 for v in lengths)
+
+
 def test_a_resumed_gym_run_with_a_normaliser_is_bit_identical(tmp_path):
     """Counter-based seeds per collection and the normaliser's statistics in the checkpoint."""
     args = (*PENDULUM, "iterations=4", "checkpoint_every=2", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
