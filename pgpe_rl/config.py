@@ -83,6 +83,11 @@ class Weighting(enum.StrEnum):
     importance = "importance"
 
 
+class Proposal(enum.StrEnum):
+    sampler = "sampler"  # each record against its own ρ′ (§4.2.1)
+    mixture = "mixture"  # against the window's mixture of samplers (the balance heuristic; beyond the thesis)
+
+
 class OptimizerKind(enum.StrEnum):
     normalized = "normalized"
     sgd = "sgd"
@@ -210,6 +215,9 @@ class AlgoConfig:
     symmetric: bool = False  # symmetric sampling (§3.4.1), PGPE only
     weighting: Weighting = Weighting.importance
     truncation: Optional[float] = None  # w ← min{w, c}
+    # the density a record's weight divides by: sampler (its own ρ′, the thesis) | mixture (the
+    # window's samplers, multiple importance sampling's balance heuristic; PGPE family only)
+    proposal: Proposal = Proposal.sampler
     self_normalize: bool = False
     leave_one_out: bool = False
     # ξ of the moving-average baseline: the thesis gives no value; 0.1 is the value of
@@ -479,6 +487,8 @@ def _validate_algo(c: DictConfig) -> None:
         _fail("algo.window", a.window, "must be ≥ 1 or null (keep all)")
     if a.baseline == "moving" and a.weighting != "none":
         _fail("algo.baseline", a.baseline, f"the moving average is on-policy; it needs algo.weighting=none, not {a.weighting}")
+    if a.proposal != "sampler" and (a.weighting != "importance" or a.family != "pgpe"):
+        _fail("algo.proposal", a.proposal, f"needs algo.weighting=importance and algo.family=pgpe; got {a.weighting}, {a.family}")
     if (a.truncation is not None or a.self_normalize) and a.weighting != "importance":
         _fail("algo.weighting", a.weighting, "algo.truncation / algo.self_normalize need algo.weighting=importance")
     if a.leave_one_out and a.baseline not in ("optimal", "optimal_per_coordinate"):

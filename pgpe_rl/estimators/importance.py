@@ -24,6 +24,7 @@ from pgpe_rl.estimators.scores import hyper_log_prob
 
 __all__ = [
     "log_importance_weights",
+    "mixture_log_prob",
     "truncate_log_weights",
     "self_normalize_log_weights",
     "effective_sample_size",
@@ -56,6 +57,57 @@ def log_importance_weights(
     check_per_sample("sample_log_prob", sample_log_prob, eta.shape[:-1], n)
     check_finite("sample_log_prob", sample_log_prob)
     return hyper_log_prob(theta, eta, tau) - sample_log_prob
+
+
+def mixture_log_prob(
+    theta: torch.Tensor, sampler_eta: torch.Tensor, sampler_tau: torch.Tensor, groups: torch.Tensor | None = None
+) -> torch.Tensor:
+    """log q̄(θₙ), q̄ = Σⱼ (nⱼ/N) p(·|ρ′ⱼ): the density of the window's mixture of samplers.
+
+    Used in place of log p(θₙ|ρ′ₙ) in :func:`log_importance_weights`, w(θₙ) = p(θₙ|ρ)/q̄(θₙ) is
+    the *balance heuristic* of multiple importance sampling (Veach & Guibas 1995; for policy
+    gradients Jie & Abbeel 2010): every record is weighed against all the samplers that drew the
+    window (nⱼ records from sampler j, N in all), not only its own. The estimate stays unbiased
+    (E over the samplers of Σₙ w f / N = E_{p(·|ρ)} f, the draws being stratified by sampler), and
+    a record drawn where its own sampler was thin but another's was not no longer gets a huge
+    weight. Not in the thesis (§4.2.1 weighs each record against its own ρ′).
+
+    Args:
+        theta: ``[*B, N, d]`` the window's samples.
+        sampler_eta, sampler_tau: ``[*B, N, d]``, the ρ′ = (η′, τ′) that drew each record (the
+            records' ``sampler_eta``/``sampler_tau``; a diagonal Gaussian, so not for records
+            re-expressed by :func:`pgpe_rl.envs.remap_records`).
+        groups: optional ``[N]`` integer labels of records that share a sampler in every trial
+            (the records' iteration): the mixture is then summed over the J distinct samplers
+            (O(J·N·d)) instead of over all N records' (O(N²·d)); checked.
+
+    Returns:
+        ``[*B, N]``. With one sampler it is log p(θ|ρ′) (to rounding).
+    """
+    if sampler_eta.shape != theta.shape or sampler_tau.shape != theta.shape:
+        raise ValueError(f"sampler_eta and sampler_tau must have theta's shape [*B, N, d] = {list(theta.shape)}; "
+                         f"got {tuple(sampler_eta.shape)} and {tuple(sampler_tau.shape)}")
+    n = theta.shape[-2]
+    check_hyper_params(sampler_eta.reshape(-1, theta.shape[-1]), sampler_tau.reshape(-1, theta.shape[-1]))
+    check_finite("theta", theta)
+    if groups is None:
+        first = torch.arange(n, device=theta.device)
+        log_counts = torch.zeros(n, dtype=theta.dtype, device=theta.device)
+    else:
+        if tuple(groups.shape) != (n,):
+            raise ValueError(f"groups must have shape [N] = [{n}]; got {tuple(groups.shape)}")
+        labels, inverse, counts = torch.unique(groups, return_inverse=True, return_counts=True)
+        first = torch.full((len(labels),), n, dtype=torch.int64, device=theta.device).scatter_reduce(
+            0, inverse, torch.arange(n, device=theta.device), reduce="amin")
+        rep = inverse  # record n's sampler is the one of record first[inverse[n]]
+        for x, name in ((sampler_eta, "sampler_eta"), (sampler_tau, "sampler_tau")):
+            if not torch.equal(x, x[..., first[rep], :]):
+                raise ValueError(f"groups: records with the same label must share their sampler; {name} differs within a group")
+        log_counts = counts.to(theta.dtype).log()
+    eta_j, tau_j = sampler_eta[..., first, :], sampler_tau[..., first, :]  # [*B, J, d]
+    # log p(θₙ|ρ′ⱼ) for every sampler j and record n: [*B, J, N]
+    log_q = hyper_log_prob(theta.unsqueeze(-3), eta_j, tau_j)
+    return torch.logsumexp(log_q + log_counts[:, None], dim=-2) - math.log(n)
 
 
 def truncate_log_weights(

@@ -16,6 +16,7 @@ from pgpe_rl.estimators import (
     RhoGradient,
     centered_ranks,
     log_importance_weights,
+    mixture_log_prob,
     natural_gradient_scale,
     pgpe_optimal_baseline,
     pgpe_optimal_baseline_blockwise,
@@ -116,6 +117,7 @@ def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 Baseline = Literal["none", "moving", "optimal", "optimal_per_coordinate"]
 Weighting = Literal["none", "naive", "importance"]
+Proposal = Literal["sampler", "mixture"]
 Shaping = Literal["none", "centered_rank"]
 
 
@@ -178,6 +180,11 @@ class PGPELoss(SampleReuseLoss):
             for what the baseline then means).
         natural: multiply the estimate by the inverse Fisher of p(θ|ρ), (τ², τ²/2) per coordinate
             (not in the thesis; :func:`pgpe_rl.estimators.natural_gradient_scale`).
+        proposal: the density each record is weighed against (importance only): ``"sampler"``,
+            its own ρ′ (§4.2.1, the recorded ``sample_log_prob``), or ``"mixture"``, the window's
+            mixture of samplers (the balance heuristic of multiple importance sampling; not in the
+            thesis: :func:`pgpe_rl.estimators.mixture_log_prob`, from the records'
+            ``sampler_eta``/``sampler_tau``, grouped by ``iteration``).
 
     The moving-average state (one value per trial) is the buffer ``moving_baseline``; each
     forward call is one update of it.
@@ -191,6 +198,8 @@ class PGPELoss(SampleReuseLoss):
         returns: NestedKey = "return"
         sample_log_prob: NestedKey = "sample_log_prob"
         iteration: NestedKey = "iteration"
+        sampler_eta: NestedKey = "sampler_eta"
+        sampler_tau: NestedKey = "sampler_tau"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_pgpe", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
@@ -210,9 +219,14 @@ class PGPELoss(SampleReuseLoss):
         leave_one_out: bool = False,
         shaping: Shaping = "none",
         natural: bool = False,
+        proposal: Proposal = "sampler",
     ) -> None:
         if shaping not in ("none", "centered_rank"):
             raise ValueError(f"shaping must be 'none' or 'centered_rank'; got {shaping!r}")
+        if proposal not in ("sampler", "mixture"):
+            raise ValueError(f"proposal must be 'sampler' or 'mixture'; got {proposal!r}")
+        if proposal == "mixture" and weighting != "importance":
+            raise ValueError(f"proposal='mixture' weighs records by importance: it needs weighting='importance', not {weighting!r}")
         super().__init__(
             hyper_policy.batch_shape, hyper_policy.eta, baseline=baseline, weighting=weighting, truncation=truncation,
             self_normalize=self_normalize, xi=xi, leave_one_out=leave_one_out,
@@ -221,12 +235,28 @@ class PGPELoss(SampleReuseLoss):
         self.symmetric = bool(symmetric)
         self.shaping = shaping
         self.natural = bool(natural)
+        self.proposal = proposal
 
     def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
         if self.weighting == "importance":
-            keys.append(self.tensor_keys.sample_log_prob)
+            if self.proposal == "mixture":
+                keys += [self.tensor_keys.sampler_eta, self.tensor_keys.sampler_tau]
+            else:
+                keys.append(self.tensor_keys.sample_log_prob)
         return keys
+
+    def _mixture_log_prob(self, td: TensorDictBase, theta: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+        keys, d = self.tensor_keys, theta.shape[-1]
+        s_eta = read_per_record(td, keys.sampler_eta, batch, (d,), "sampler_eta", theta.dtype)
+        s_tau = read_per_record(td, keys.sampler_tau, batch, (d,), "sampler_tau", theta.dtype)
+        groups = None
+        it = td.get(keys.iteration, None)
+        if it is not None:
+            flat = it.reshape(-1, theta.shape[-2])
+            if bool((flat == flat[:1]).all()):
+                groups = flat[0]
+        return mixture_log_prob(theta, s_eta, s_tau, groups)
 
     # -- the estimator, without gradient -------------------------------------------------
     def coefficients(self, theta, returns, log_q, eta, tau):
@@ -343,7 +373,9 @@ class PGPELoss(SampleReuseLoss):
         theta = read_per_record(td, keys.theta, batch, (eta.shape[-1],), "theta", dt)
         returns = read_per_record(td, keys.returns, batch, (), "return", dt)
         log_q = None
-        if self.weighting == "importance":
+        if self.weighting == "importance" and self.proposal == "mixture":
+            log_q = self._mixture_log_prob(td, theta, batch)
+        elif self.weighting == "importance":
             log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
         eta_d, tau_d = eta.detach(), tau.detach()
         with torch.no_grad():

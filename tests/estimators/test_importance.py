@@ -14,6 +14,7 @@ from pgpe_rl.estimators import (
     iw_pgpe_ob_gradient,
     log_importance_weight_range,
     log_importance_weights,
+    mixture_log_prob,
     pgpe_gradient,
     pgpe_optimal_baseline,
     self_normalize_log_weights,
@@ -155,3 +156,29 @@ def test_sample_log_prob_shape_and_finiteness_are_checked(gen):
     bad[1, 2] = float("inf")
     with pytest.raises(ValueError, match=r"sample_log_prob contains a non-finite value inf at index \(1, 2\)"):
         log_importance_weights(theta, eta, tau, bad)
+
+
+def test_the_mixture_of_one_sampler_is_that_sampler(gen):
+    theta, _, _, _, eta_p, tau_p, log_q = _reuse(gen)
+    s_eta, s_tau = eta_p.unsqueeze(-2).expand_as(theta), tau_p.unsqueeze(-2).expand_as(theta)
+    for groups in (None, torch.zeros(theta.shape[-2], dtype=torch.int64)):
+        torch.testing.assert_close(mixture_log_prob(theta, s_eta, s_tau, groups), log_q, rtol=0, atol=1e-12)
+
+
+def test_the_mixture_density_is_the_count_weighted_mean_of_the_samplers(gen):
+    """q̄(θ) = Σⱼ (nⱼ/N) p(θ|ρ′ⱼ) for 2 samplers holding 5 and 3 of N = 8 records."""
+    theta, _, _, _, eta_p, tau_p, _ = _reuse(gen)
+    eta_b, tau_b = eta_p - 0.7, 1.3 * tau_p
+    groups = torch.tensor([0, 0, 1, 0, 1, 0, 1, 0])  # any order
+    pick = groups.bool()[:, None]
+    s_eta = torch.where(pick, eta_b.unsqueeze(-2), eta_p.unsqueeze(-2))
+    s_tau = torch.where(pick, tau_b.unsqueeze(-2), tau_p.unsqueeze(-2))
+    want = (5 / 8 * hyper_log_prob(theta, eta_p, tau_p).exp() + 3 / 8 * hyper_log_prob(theta, eta_b, tau_b).exp()).log()
+    torch.testing.assert_close(mixture_log_prob(theta, s_eta, s_tau, groups), want, rtol=1e-12, atol=0)
+    torch.testing.assert_close(mixture_log_prob(theta, s_eta, s_tau), want, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="sampler_eta differs within a group"):
+        mixture_log_prob(theta, s_eta, s_tau, torch.zeros(8, dtype=torch.int64))
+    with pytest.raises(ValueError, match=r"groups must have shape \[N\] = \[8\]"):
+        mixture_log_prob(theta, s_eta, s_tau, groups[:4])
+    with pytest.raises(ValueError, match="sampler_eta and sampler_tau must have theta's shape"):
+        mixture_log_prob(theta, eta_p, tau_p)

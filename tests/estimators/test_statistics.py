@@ -44,6 +44,7 @@ from pgpe_rl.estimators import (
     iw_pgpe_gradient,
     iw_pgpe_ob_gradient,
     log_importance_weights,
+    mixture_log_prob,
     moving_average_baseline,
     pgpe_gradient,
     pgpe_optimal_baseline,
@@ -346,6 +347,36 @@ def _iw_ob_loo(gen, which, per_coordinate=False):
     return pgpe_gradient(theta, r, e, t, b, lw), ref
 
 
+# A window of three samplers, as IW-PGPE-OB's reuse holds after three iterations: ρ′ wider, ρ′
+# narrower and shifted, and ρ itself, with n_j = 4, 3, 3 of the N = 10 records.
+MIXTURE = [REUSE["wider"], REUSE["narrower"], (ETA, TAU)]
+MIXTURE_COUNTS = (4, 3, 3)
+
+
+def _mixture_draw(gen, m, n):
+    """Samples from the three samplers of :data:`MIXTURE`, each record's sampler and group
+    (iteration) recorded, and log p(θ|ρ′) of its own sampler."""
+    groups = torch.repeat_interleave(torch.arange(3), torch.tensor(MIXTURE_COUNTS))
+    assert len(groups) == n
+    s_eta = torch.stack([MIXTURE[j][0] for j in groups.tolist()]).expand(m, n, 3)
+    s_tau = torch.stack([MIXTURE[j][1] for j in groups.tolist()]).expand(m, n, 3)
+    theta = s_eta + s_tau * torch.randn(m, n, 3, generator=gen, dtype=D64)
+    own = hyper_log_prob(theta.unsqueeze(-2), s_eta, s_tau).squeeze(-1)  # each record under its own ρ′
+    return theta, _returns(theta, gen), ETA.expand(m, -1), TAU.expand(m, -1), s_eta, s_tau, groups, own
+
+
+def _iw_mixture(gen, leave_one_out=False):
+    theta, r, e, t, s_eta, s_tau, groups, own = _mixture_draw(gen, M, N)
+    log_q = mixture_log_prob(theta, s_eta, s_tau, groups)
+    if not leave_one_out:
+        return iw_pgpe_gradient(theta, r, e, t, log_q), iw_pgpe_gradient(theta, r, e, t, own)
+    lw = log_importance_weights(theta, e, t, log_q)
+    b = pgpe_optimal_baseline(theta, r, e, t, lw, leave_one_out=True)
+    lw_own = log_importance_weights(theta, e, t, own)
+    b_own = pgpe_optimal_baseline(theta, r, e, t, lw_own, leave_one_out=True)
+    return pgpe_gradient(theta, r, e, t, b, lw), pgpe_gradient(theta, r, e, t, b_own, lw_own)
+
+
 UNBIASED = {
     "PGPE": _plain,
     "PGPE-MB": _moving,
@@ -360,6 +391,10 @@ UNBIASED = {
     "IW-PGPE-OB (leave-one-out, rho' wider)": lambda g: _iw_ob_loo(g, "wider"),
     "IW-PGPE-OB (leave-one-out, rho' narrower, shifted)": lambda g: _iw_ob_loo(g, "narrower"),
     "IW-PGPE-OB per coordinate (leave-one-out, rho' wider)": lambda g: _iw_ob_loo(g, "wider", per_coordinate=True),
+    # multiple importance weights (the balance heuristic): the "ref" is the same draws weighed by
+    # each record's own sampler, so the ratio is Var[mixture] / Var[own sampler]
+    "IW-PGPE, mixture of 3 samplers": _iw_mixture,
+    "IW-PGPE-OB (leave-one-out), mixture of 3 samplers": lambda g: _iw_mixture(g, leave_one_out=True),
 }
 
 def _variance(est: torch.Tensor) -> torch.Tensor:
@@ -388,6 +423,11 @@ VARIANCE_RATIO_MAX = {
     "PGPE-OB-SyS per coordinate (leave-one-out)": 1.64,
     "IW-PGPE-OB (leave-one-out, rho' wider)": 1.38,
     "IW-PGPE-OB per coordinate (leave-one-out, rho' wider)": 1.54,
+    # Var[mixture weights] / Var[own-sampler weights] on the same draws (the balance heuristic's
+    # gain): over 20 seeds mean 0.11, SD 0.07, max 0.23 (0.10, 0.07, 0.22 with the OB); mean + 4 SD
+    # rounded up. Each record's own weights (the thesis' §4.2.1) give 1.
+    "IW-PGPE, mixture of 3 samplers": 0.5,
+    "IW-PGPE-OB (leave-one-out), mixture of 3 samplers": 0.5,
     "REINFORCE-OB (leave-one-out)": 1.59,
     "IW-REINFORCE-OB (leave-one-out)": 1.68,
 }

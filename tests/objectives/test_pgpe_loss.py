@@ -149,6 +149,8 @@ def test_minus_gradient_of_loss_is_the_estimator(gen, baseline, symmetric, weigh
         (dict(baseline="mean"), "baseline must be"),
         (dict(weighting="iw"), "weighting must be"),
         (dict(baseline="moving", xi=0.0), "xi"),
+        (dict(weighting="naive", proposal="mixture"), "needs weighting='importance'"),
+        (dict(weighting="importance", proposal="balance"), "proposal must be"),
     ],
 )
 def test_invalid_combinations_are_rejected(gen, kwargs, match):
@@ -480,3 +482,46 @@ def test_the_estimate_passes_gradcheck_against_the_composed_surrogate(gen, kind)
             return -grad_output * est.grad.eta, -grad_output * est.grad.tau
 
     assert torch.autograd.gradcheck(Check.apply, (eta0.clone().requires_grad_(), tau0.clone().requires_grad_()), rtol=1e-6, atol=1e-8)
+
+
+def _with_samplers(gen, hp):
+    """:func:`_records` plus each record's sampler (``sampler_eta``/``sampler_tau``), recovered
+    from the draws: the newest iteration's is ρ, the older ones' the shifted ρ′ it drew from."""
+    eta, tau = hp.eta.detach(), hp.tau.detach()
+    g = torch.Generator().manual_seed(7)
+    samplers = [(eta + 0.3 * torch.randn(eta.shape, generator=g, dtype=D64), tau * (0.8 + 0.4 * torch.rand(tau.shape, generator=g, dtype=D64)))
+                for _ in range(ITERS - 1)] + [(eta, tau)]
+    parts = []
+    for it, (e, t) in enumerate(samplers):
+        eps = t.unsqueeze(-2) * torch.randn(*B, 2 * P, D, generator=gen, dtype=D64)
+        theta = e.unsqueeze(-2) + eps
+        parts.append(TensorDict({
+            "theta": theta, "return": -(theta - 0.5).square().sum(-1),
+            "sample_log_prob": hyper_log_prob(theta, e, t), "iteration": torch.full((*B, 2 * P), it),
+            "sampler_eta": e.unsqueeze(-2).expand(*B, 2 * P, D), "sampler_tau": t.unsqueeze(-2).expand(*B, 2 * P, D),
+        }, batch_size=[*B, 2 * P]))
+    return torch.cat(parts, -1)
+
+
+def test_mixture_proposal_weighs_each_record_against_the_window_of_samplers(gen):
+    """proposal="mixture": the loss's gradient is IW-PGPE-OB's with log q = the mixture's log
+    density (pgpe_rl.estimators.mixture_log_prob, grouped by iteration); it differs from the
+    own-sampler weights, and grouping by iteration equals the sum over every record's sampler."""
+    from pgpe_rl.estimators import iw_pgpe_ob_gradient, mixture_log_prob
+
+    hp = _hp(gen)
+    td = _with_samplers(gen, hp)
+    theta, s_eta, s_tau = td["theta"], td["sampler_eta"], td["sampler_tau"]
+    log_mix = mixture_log_prob(theta, s_eta, s_tau, td["iteration"][0])
+    torch.testing.assert_close(log_mix, mixture_log_prob(theta, s_eta, s_tau), rtol=0, atol=1e-12)
+    grads = {}
+    for proposal in ("sampler", "mixture"):
+        hp.eta.grad = hp.tau.grad = None
+        loss = PGPELoss(hp, baseline="optimal", weighting="importance", truncation=2.0, proposal=proposal)
+        loss(td)["loss_pgpe"].backward()
+        grads[proposal] = torch.cat([hp.eta.grad, hp.tau.grad], -1).clone()
+    want, _ = iw_pgpe_ob_gradient(theta, td["return"], hp.eta.detach(), hp.tau.detach(), log_mix, truncation=2.0)
+    torch.testing.assert_close(grads["mixture"], -torch.cat([want.eta, want.tau], -1), rtol=1e-10, atol=1e-12)
+    assert not torch.allclose(grads["mixture"], grads["sampler"])
+    with pytest.raises(KeyError, match="sampler_eta"):
+        PGPELoss(hp, weighting="importance", proposal="mixture")(td.exclude("sampler_eta"))

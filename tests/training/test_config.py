@@ -195,6 +195,8 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=rwr", "algo.reward_beta=0"], r"algo\.reward_beta=0\.0: must be > 0"),
     (["algo=tiw_enac", "algo.ridge=-1"], r"algo\.ridge=-1\.0: must be ≥ 0"),
     (["algo=rwr", "algo.truncation=2"], r"algo\.weighting='none': algo\.truncation"),
+    (["algo=pgpe_ob", "algo.proposal=mixture"], r"algo\.proposal='mixture': needs algo\.weighting=importance"),
+    (["algo=iw_reinforce_ob", "algo.proposal=mixture"], r"algo\.proposal='mixture': .* algo\.family=pgpe"),
     (["algo=r3", "algo.optim.updates_per_iteration=2"], r"algo\.optim\.updates_per_iteration=2: the EM update .* one update per iteration"),
     (["algo=iw_reinforce_ob", "algo.explore.growth=2"], r"algo\.explore\.growth=2\.0: .* PGPE family"),
     (["algo=reinforce_ob", "algo.optim.tau_max_change=0.2"], r"algo\.optim\.tau_max_change=0\.2: bounds τ of p\(θ\|ρ\): a PGPE option"),
