@@ -32,6 +32,9 @@ Methods:
   distribution, other draws); they start from the shipped η₀ ~ N(0, I), τ₀ = 1 (the peers from
   Θ = 0: each method's own start); their evaluation also runs E episodes of θ ~ p(θ|ρ), not
   counted as training episodes;
+* ``iw_pgpe_ob_plus_mis`` (only with ``--methods``): IW-PGPE-OB+ with multiple importance weights
+  (``algo=iw_pgpe_ob_plus_mis``: each record weighed against the mixture of the window's
+  samplers, the balance heuristic), a measured variant that the ratio never picks (:data:`MEASURED`);
 * ``ars`` — ARS V2-t written here from the paper's Algorithm 2 (:func:`ars_v2t`): N = P/2
   antithetic directions δ_k, the b best by max(r₊, r₋), M ← M + α/(b σ_R) Σ_top (r₊ − r₋) δ_k with
   σ_R the standard deviation of the 2b returns used (no step when σ_R = 0), M₀ = 0, the running
@@ -104,6 +107,9 @@ TASKS = {
     "MountainCarContinuous-v0": Task("MountainCarContinuous-v0", 90.0, 10, 2000, 999, 0.02, 0.03, 5),
 }
 OURS = ("iw_pgpe_ob", "iw_pgpe_ob_plus")
+#: pgpe_rl variants measured beside the table's methods but never picked as "ours best" (they were
+#: not chosen on other seeds): IW-PGPE-OB+ with multiple importance weights (algo.proposal=mixture).
+MEASURED = ("iw_pgpe_ob_plus_mis",)
 #: evotorch's centre learning rates (ClipUp's max speed is evotorch's default for each)
 EVOTORCH_LRS = (0.005, 0.01125, 0.02, 0.05)
 
@@ -481,6 +487,8 @@ def aggregate(results: list[dict], tasks: dict[str, Task], seeds: list[int], tun
         t = {"threshold": task.threshold, "population": task.population, "budget": task.budget, "methods": sums}
         ours = peer = None
         for m, s in sums.items():
+            if m in MEASURED:
+                continue
             if m in OURS and _better(s, sums.get(ours)):
                 ours = m
             if m not in OURS and _better(s, sums.get(peer)):
