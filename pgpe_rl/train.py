@@ -72,12 +72,8 @@ def build_env(cfg_env: DictConfig, num_envs: int):
 
         return HumanoidReachEnv(name.replace("_", "-"), num_envs=num_envs, dtype=dtype,
                                 model=str(cfg_env.reach_model))
-    if name == "gym":
-        from pgpe_rl.envs import make_gym_env
-
-        # in this process, one episode per slot, retired when it ends (seeded per collection)
-        return make_gym_env(cfg_env.id, num_envs, dtype=dtype, seed=0, max_episode_steps=cfg_env.max_episode_steps,
-                            field="env.id")
+    if name == "gym":  # in this process, one episode per slot, retired when it ends (seeded per collection)
+        return _gym_worker_env(cfg_env, num_envs)
     raise ValueError(f"env.name={name!r} is not a known task")
 
 
@@ -129,15 +125,9 @@ def _worker_policy(cfg_policy: DictConfig, features: torch.nn.Module, k: int):
     return LinearPolicy(features, action_dim=k)
 
 
-def _gym_remote(cfg: DictConfig) -> bool:
-    from pgpe_rl.trainers.episode_task import remote_collection
-
-    return remote_collection(cfg)
-
-
 def _gym_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
-    """A collection worker's env of ``env.name=gym``: ``num_envs`` slots whose first is episode
-    ``first_index`` (:func:`pgpe_rl.envs.make_gym_env`)."""
+    """The env of ``env.name=gym`` (this process' or a collection worker's): ``num_envs`` slots
+    whose first is episode ``first_index`` (:func:`pgpe_rl.envs.make_gym_env`)."""
     from pgpe_rl.envs import make_gym_env
 
     return make_gym_env(cfg_env.id, num_envs, dtype=getattr(torch, cfg_env.dtype), seed=0, first_index=first_index,
@@ -197,7 +187,9 @@ class _Run:
         self.family = a.family
         # env.name=gym on workers (collector.workers > 1 or backend=ray): each worker builds its
         # own env; this process keeps one env of one slot for the specs.
-        self.gym_remote = e.name == "gym" and _gym_remote(cfg)
+        from pgpe_rl.trainers.episode_task import remote_collection
+
+        self.gym_remote = e.name == "gym" and remote_collection(cfg)
         self.train_env = build_env(e, 1 if self.gym_remote else self.m * self.n)
         # On a deterministic task (no random start, no noise: mountain car, the reach tasks) every
         # episode of the mean policy is the same episode: it is run once per trial, not e times.
