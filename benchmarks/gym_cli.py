@@ -8,7 +8,11 @@ the time of a training iteration (collect → store → loss → step → refres
 time the start-up plus two evaluations; the peak resident memory is the child's
 (``getrusage(RUSAGE_CHILDREN).ru_maxrss``, the largest of the runs).
 
-    python benchmarks/gym_cli.py [--id Hopper-v5] [--k 3] [--trials 10] [--episodes 10]
+    python benchmarks/gym_cli.py [--id Hopper-v5] [--k 3] [--trials 10] [--episodes 10] [--set collector.workers=2]
+
+``--set KEY=VALUE`` (repeatable) adds an override to both runs, e.g. ``collector.workers=2`` for
+TorchRL's ``MultiSyncCollector`` of 2 processes; the peak is then that of the largest single
+process (``ru_maxrss`` of the children is a maximum, not a sum).
 
 Before issue 13 the same command stopped at once (a dtype error, then "episode 0 signalled done
 at step 7"); with a wrapper and torchrl's GymEnv the issue measured 21 GB for 100 training
@@ -38,10 +42,11 @@ def main() -> None:
     p.add_argument("--k", type=int, default=3, help="training iterations timed (beyond the first)")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an extra override of both runs")
     a = p.parse_args()
     tmp = tempfile.mkdtemp(prefix="gym_cli_")
     common = ["env=gym", f"env.id={a.id}", f"trials={a.trials}", f"episodes={a.episodes}", "env.normalize_obs=true",
-              "algo=iw_pgpe_ob_plus", "eval_every=100000", "logger.progress=false", "logger.plot=false"]
+              "algo=iw_pgpe_ob_plus", "eval_every=100000", "logger.progress=false", "logger.plot=false", *a.set]
     try:
         t1 = run([*common, "iterations=1", f"hydra.run.dir={tmp}/a"])
         tk = run([*common, f"iterations={1 + a.k}", f"hydra.run.dir={tmp}/b"])
@@ -49,8 +54,9 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
     per_it = (tk - t1) / a.k
-    print(f"pgpe-train env=gym env.id={a.id} trials={a.trials} episodes={a.episodes} (eval_episodes=100, IW-PGPE-OB+, normalised)")
-    print(f"peak resident memory: {peak_gib:.2f} GiB")
+    extra = "".join(f" {o}" for o in a.set)
+    print(f"pgpe-train env=gym env.id={a.id} trials={a.trials} episodes={a.episodes}{extra} (eval_episodes=100, IW-PGPE-OB+, normalised)")
+    print(f"peak resident memory: {peak_gib:.2f} GiB" + (" (the largest single process)" if a.set else ""))
     print(f"one training iteration: {per_it:.2f} s   (start-up + 2 evaluations of {2 * 100 * a.trials} episodes + 1 iteration: {t1:.1f} s)")
 
 
