@@ -571,6 +571,8 @@ def main() -> None:
     if a.report:  # re-aggregate whatever unit files are there
         results = [json.loads(f.read_text()) for f in sorted((out / "units").glob("*.json"))]
         results = [r for r in results if r["spec"]["task"]["id"] in tasks]
+        if not results:
+            raise SystemExit(f"--report {a.report}: no unit files of --tasks {a.tasks} in {out / 'units'}")
         tasks = {t: Task(**next(r["spec"]["task"] for r in results if r["spec"]["task"]["id"] == t)) for t in tasks if any(r["spec"]["task"]["id"] == t for r in results)}
         aggregate(results, tasks, seeds, {}, tune_seeds, notes, out, label)
         return

@@ -83,3 +83,11 @@ def test_episodes_to_threshold_and_the_censored_median(suite):
     assert sm["success"] == pytest.approx(0.4)
     assert sm["median"] == float("inf") and sm["q25"] == 200.0  # 3 of 5 never reached it: the median is > budget
     assert sm["final_mean"] == pytest.approx(3.0) and sm["final_se"] == pytest.approx(np.std([1, 2, 3, 4, 5], ddof=1) / np.sqrt(5))
+
+
+def test_report_of_a_directory_without_units_names_it(suite, tmp_path, monkeypatch):
+    """--report on a directory with no unit files of the asked tasks: an error naming the flag and
+    the folder, not a matplotlib traceback from a figure of zero tasks."""
+    monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--report", str(tmp_path)])
+    with pytest.raises(SystemExit, match=r"--report .*no unit files of --tasks InvertedPendulum-v5 in .*units"):
+        suite.main()
