@@ -562,8 +562,9 @@ def _validate_run(c: DictConfig) -> None:
         if col.shards is not None and col.shards != col.workers:
             _fail("collector.shards", col.shards, "env.name=gym: its bits never depend on the workers, so there are no "
                   "shards to fix; leave it null")
-        if col.workers > 1 or str(col.backend) == "ray":
-            from pgpe_rl.trainers.episode_task import eval_round
+        from pgpe_rl.trainers.episode_task import eval_round, remote_collection
+
+        if remote_collection(c):
 
             slots = {"trials·episodes": c.trials * c.episodes, "trials·c (evaluation round)": c.trials * eval_round(2 * c.eval_episodes, c.episodes)}
             for what, num in slots.items():

@@ -99,9 +99,9 @@ def mixture_log_prob(
         labels, inverse, counts = torch.unique(groups, return_inverse=True, return_counts=True)
         first = torch.full((len(labels),), n, dtype=torch.int64, device=theta.device).scatter_reduce(
             0, inverse, torch.arange(n, device=theta.device), reduce="amin")
-        rep = inverse  # record n's sampler is the one of record first[inverse[n]]
+        # record n's sampler is the one of record first[inverse[n]]
         for x, name in ((sampler_eta, "sampler_eta"), (sampler_tau, "sampler_tau")):
-            if not torch.equal(x, x[..., first[rep], :]):
+            if not torch.equal(x, x[..., first[inverse], :]):
                 raise ValueError(f"groups: records with the same label must share their sampler; {name} differs within a group")
         log_counts = counts.to(theta.dtype).log()
     eta_j, tau_j = sampler_eta[..., first, :], sampler_tau[..., first, :]  # [*B, J, d]
