@@ -29,9 +29,11 @@ Methods:
   pgpe_rl's own API: ``pgpe_rl.train.train`` with ``env=gym env.id=<id> env.normalize_obs=true
   env.features=identity_bias`` (docs/gym.md), trials=1 per seed, episodes=P; their episodes and
   evaluation episodes are run by pgpe_rl's collector (its own env seeds: the same task and reset
-  distribution, other draws); they start from the shipped η₀ ~ N(0, I), τ₀ = 1 (the peers from
-  Θ = 0: each method's own start); their evaluation also runs E episodes of θ ~ p(θ|ρ), not
-  counted as training episodes;
+  distribution, other draws); they start from env=gym's start η₀ = 0, τ₀ = 0.3
+  (``env.default_tau0``/``default_eta0_std``, chosen on the tuning seeds; before it, the thesis'
+  η₀ ~ N(0, I), τ₀ = 1), the peers from Θ = 0 (each method's own perturbation); ``--set KEY=VALUE``
+  adds an override to their runs (kept in the unit's spec); their evaluation also runs E episodes
+  of θ ~ p(θ|ρ), not counted as training episodes;
 * ``iw_pgpe_ob_plus_mis`` (only with ``--methods``): IW-PGPE-OB+ with multiple importance weights
   (``algo=iw_pgpe_ob_plus_mis``: each record weighed against the mixture of the window's
   samplers, the balance heuristic), a measured variant that the ratio never picks (:data:`MEASURED`);
@@ -318,7 +320,7 @@ def run_ours(spec: dict) -> dict:
     overrides = ["env=gym", f"env.id={task.id}", f"env.horizon={task.horizon}", "env.normalize_obs=true",
                  "env.features=identity_bias", f"algo={spec['method']}", "trials=1", f"episodes={task.population}",
                  f"eval_episodes={spec['eval_episodes']}", f"eval_every={k}", f"iterations={iters}", f"seed={spec['seed']}",
-                 "logger=none", f"checkpoint_every={iters}", "store.keep_trajectories=false"]
+                 "logger=none", f"checkpoint_every={iters}", "store.keep_trajectories=false", *spec.get("set", [])]
     register_configs()
     with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
         cfg = compose("config", overrides=overrides)
@@ -519,6 +521,8 @@ def main() -> None:
     p.add_argument("--horizon", action="append", metavar="TASK=T")
     p.add_argument("--eval-every", type=int, default=0, help="K iterations between evaluations (0: ~40 over the budget)")
     p.add_argument("--eval-episodes", type=int, default=3)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a Hydra override for pgpe_rl's methods only (repeatable; kept in each unit's spec)")
     p.add_argument("--jobs", type=int, default=2, help="units run at once (one process, one core each)")
     p.add_argument("--peers-python", default=DEFAULT_PEERS_PYTHON, help="the python of the peers' venv (evotorch)")
     p.add_argument("--out", default="gym_suite_out")
@@ -585,6 +589,8 @@ def main() -> None:
         s = {"task": asdict(task), "method": method, "seed": seed, "eval_episodes": a.eval_episodes}
         if lr is not None:
             s["lr"] = lr
+        if a.set and method not in ("ars", "evotorch"):
+            s["set"] = list(a.set)
         return s
 
     start = time.perf_counter()

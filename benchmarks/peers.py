@@ -93,7 +93,7 @@ import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from pgpe_rl.collectors import collect_linear  # noqa: E402
-from pgpe_rl.config import TrainConfig  # noqa: E402
+from pgpe_rl.config import TrainConfig, explore_start  # noqa: E402
 from pgpe_rl.train import _gen, build_env, build_features, train  # noqa: E402
 
 REPO = _HERE.parent
@@ -720,7 +720,7 @@ def run_task(task: Task, seeds: int, base_seed: int, peer_tau0s: list[float], it
         r = run_ours(task, ev, label, algo, overrides, seeds, base_seed, iterations)
         if label == OURS[OURS_BEST][0] or label == OURS_BEST:
             r.setting = f"configs/algo/{algo}.yaml"
-        add(r, float(our_config(task, algo, overrides, seeds, base_seed).algo.explore.tau0))
+        add(r, explore_start(our_config(task, algo, overrides, seeds, base_seed))[0])
         if not torch.equal(r.curve[0], results[0].curve[0]):
             raise AssertionError("ours and the peers did not start from the same mean policy")
     return results, rows

@@ -30,6 +30,7 @@ __all__ = [
     "AlgoConfig",
     "OptimConfig",
     "ExploreConfig",
+    "explore_start",
     "RestartConfig",
     "EnvConfig",
     "PolicyConfig",
@@ -180,9 +181,10 @@ class OptimConfig:
 class ExploreConfig:
     """``algo.explore``: the search distribution's start and its bounds."""
 
-    tau0: float = 1.0  # initial τ (or σ for REINFORCE)
+    tau0: Optional[float] = None  # initial τ (or σ for REINFORCE); null: the task's env.default_tau0
     tau_floor: float = 0.05
-    eta0_std: float = 1.0  # η₀ ~ N(0, eta0_std²) per coordinate (the thesis: N(0, 1))
+    # η₀ ~ N(0, eta0_std²) per coordinate; null: the task's env.default_eta0_std
+    eta0_std: Optional[float] = None
     # Beyond the thesis (off by default): where every return used is equal (a plateau, zero
     # gradient), τ ← min(growth·τ, tau_max) after the update.
     growth: Optional[float] = None
@@ -262,6 +264,10 @@ class EnvConfig:
     # The thesis' step constant c of ε = c/‖∇ρĴ‖ for this task: 1 for mountain car, 0.1 for the
     # toy and the humanoid (§4.3). It states none for cart-pole (§3.4.2); 0.1 is our choice.
     default_lr: float = 1.0
+    # The search's start where algo.explore leaves it null, as default_lr: the thesis' η₀ ~ N(0, I)
+    # and τ₀ = 1 (§4.3) for its tasks; env=gym sets a smaller one (configs/env/gym.yaml, docs/gym.md).
+    default_tau0: float = 1.0
+    default_eta0_std: float = 1.0
     force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
     # the reach tasks' model (pgpe_rl.envs.humanoid): balanced (the default; §4.3.3's rule) or
     # original (the first reproduction's, under which the cost swamps the distance: docs/reaching.md)
@@ -426,6 +432,15 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     _validate_logger(c)
 
 
+def explore_start(cfg: DictConfig | TrainConfig) -> tuple[float, float]:
+    """(τ₀, η₀'s standard deviation) of a run: ``algo.explore.tau0`` / ``eta0_std``, or the task's
+    ``env.default_tau0`` / ``default_eta0_std`` where they are null (as ``algo.optim.lr`` and
+    ``env.default_lr``)."""
+    x, e = cfg.algo.explore, cfg.env
+    return (float(x.tau0 if x.tau0 is not None else e.default_tau0),
+            float(x.eta0_std if x.eta0_std is not None else e.default_eta0_std))
+
+
 def _validate_logger(c: DictConfig) -> None:
     k = c.logger.video_every
     if k is not None and k < 1:
@@ -454,18 +469,21 @@ def _validate_algo(c: DictConfig) -> None:
         _fail("algo.optim.min_ess", o.min_ess, "must be in (0, 1] (a fraction of the records) or null")
     if o.kind == "trust_region" and a.natural:
         _fail("algo.natural", a.natural, "algo.optim.kind=trust_region applies the inverse Fisher itself; set algo.natural=false")
-    # -- algo.explore
-    if not x.tau0 > 0:
-        _fail("algo.explore.tau0", x.tau0, "must be > 0 (a standard deviation)")
+    # -- algo.explore (τ₀ and η₀'s scale: the task's where null, and the error names where each came from)
+    tau0, eta0_std = explore_start(c)
+    tau0_key = "algo.explore.tau0" if x.tau0 is not None else "env.default_tau0"
+    eta0_key = "algo.explore.eta0_std" if x.eta0_std is not None else "env.default_eta0_std"
+    if not tau0 > 0:
+        _fail(tau0_key, tau0, "must be > 0 (a standard deviation)")
     if not x.tau_floor > 0:
         _fail("algo.explore.tau_floor", x.tau_floor, "must be > 0")
-    if x.tau0 < x.tau_floor:
+    if tau0 < x.tau_floor:
         # training clamps τ (σ) to the floor after every update, so a τ₀ below it is a start the
         # run never returns to: the first iteration would sample below the floor
-        _fail("algo.explore.tau0", x.tau0,
-              f"below the floor algo.explore.tau_floor={x.tau_floor}: set algo.explore.tau0 ≥ algo.explore.tau_floor")
-    if not x.eta0_std >= 0:
-        _fail("algo.explore.eta0_std", x.eta0_std, "must be ≥ 0")
+        _fail(tau0_key, tau0,
+              f"below the floor algo.explore.tau_floor={x.tau_floor}: set {tau0_key} ≥ algo.explore.tau_floor")
+    if not eta0_std >= 0:
+        _fail(eta0_key, eta0_std, "must be ≥ 0")
     if x.growth is not None and not x.growth > 1:
         _fail("algo.explore.growth", x.growth, "must be > 1 or null")
     if not x.tau_max > 0:

@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
 from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, save_checkpoint
-from pgpe_rl.config import ConfigError, TrainConfig, from_yaml, register_configs, to_yaml, validate
+from pgpe_rl.config import ConfigError, TrainConfig, explore_start, from_yaml, register_configs, to_yaml, validate
 
 __all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
 
@@ -207,6 +207,7 @@ class _Run:
         # env.name=gym: episodes that end early, through TorchRL's collector (PGPE family only)
         self.episode_task = None
         lr = a.optim.lr if a.optim.lr is not None else e.default_lr
+        tau0, eta0_std = explore_start(cfg)
         init = _gen(cfg.seed, "init", 0)
         store = {"keep_trajectories": cfg.store.keep_trajectories, "memmap_dir": cfg.store.memmap_dir}
         if self.family == "pgpe":
@@ -223,8 +224,8 @@ class _Run:
                     env_factory=functools.partial(_gym_worker_env, e),
                 )
             d = self.policy.param_dim
-            eta0 = x.eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
-            self.params = GaussianHyperPolicy(eta0, x.tau0, tau_floor=x.tau_floor)
+            eta0 = eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
+            self.params = GaussianHyperPolicy(eta0, tau0, tau_floor=x.tau_floor)
             self.loss = PGPELoss(
                 self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
                 self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out, shaping=a.shaping, natural=a.natural,
@@ -233,8 +234,8 @@ class _Run:
             tensors = [self.params.eta, self.params.tau]
             self.store = EpisodeStore(a.window, theta_dim=d, **store)
         else:
-            mu0 = x.eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
-            self.params = LinearGaussianPolicyParams(mu0, x.tau0, sigma_floor=x.tau_floor)
+            mu0 = eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
+            self.params = LinearGaussianPolicyParams(mu0, tau0, sigma_floor=x.tau_floor)
             self.loss = _reinforce_update(a, self.params)
             tensors = [self.params.mu, self.params.sigma]
             self.store = EpisodeStore(a.window, **store)

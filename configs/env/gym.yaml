@@ -12,3 +12,11 @@ dtype: float64
 default_lr: 0.1
 clip_actions: true
 normalize_obs: false
+# The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0 and τ₀ = 0.3 on the
+# normalised observations, as the peers start at Θ = 0 with a small perturbation (ARS ν = 0.03);
+# the thesis' τ₀ = 1, η₀ ~ N(0, I) saturates the actions of a linear policy over ~18 features.
+# Chosen on tuning seeds 0-2 of benchmarks/gym_suite.py's four tasks, by the suite's own order
+# (median episodes, success, final return) summed over the tasks, among τ₀ = 1 with η₀ ~ N(0, I)
+# and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
+default_tau0: 0.3
+default_eta0_std: 0.0

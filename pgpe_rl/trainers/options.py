@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 
 from pgpe_rl._seeding import derived_generator
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
+from pgpe_rl.config import explore_start
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
@@ -250,6 +251,7 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         opts.append(PlateauGrowth(a.explore.growth, a.explore.tau_max, on_policy=a.weighting == "none"))
     if pgpe and a.restart.patience is not None:
         r = a.restart
-        opts.append(Restarts(params, patience=r.patience, tau0=a.explore.tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
-                             eta0_std=a.explore.eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1))
+        tau0, eta0_std = explore_start(cfg)
+        opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
+                             eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1))
     return opts

@@ -11,7 +11,7 @@ import re
 import pytest
 from omegaconf import OmegaConf
 
-from pgpe_rl.config import ConfigError, TrainConfig, _float_keys, validate
+from pgpe_rl.config import ConfigError, TrainConfig, _float_keys, explore_start, validate
 
 from ._util import cli, compose_cfg
 
@@ -114,9 +114,10 @@ FLOATS = _float_keys()
 def test_the_float_keys_are_those_of_the_schema():
     keys = {k for k, _ in FLOATS}
     assert {"algo.explore.tau0", "algo.explore.eta0_std", "algo.optim.lr", "algo.explore.tau_floor", "algo.truncation", "env.gamma",
-            "env.force_bound", "policy.action_scale", "collector.ray_cpus_per_worker"} <= keys
+            "env.force_bound", "env.default_tau0", "env.default_eta0_std", "policy.action_scale", "collector.ray_cpus_per_worker"} <= keys
     assert "seed" not in keys and "algo.window" not in keys  # ints
-    assert dict(FLOATS)["algo.optim.lr"] and not dict(FLOATS)["algo.explore.tau0"]  # null allowed / not
+    assert dict(FLOATS)["algo.optim.lr"] and dict(FLOATS)["algo.explore.tau0"]  # null allowed (the task's)
+    assert not dict(FLOATS)["algo.explore.tau_floor"] and not dict(FLOATS)["env.default_tau0"]  # not
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +152,27 @@ def test_tau0_below_its_floor_is_refused(overrides):
 def test_tau0_at_its_floor_is_accepted():
     validate(compose_cfg("algo.explore.tau0=0.05"))
     validate(compose_cfg("algo.explore.tau_floor=0.5", "algo.explore.tau0=0.5"))
+
+
+def test_a_null_start_is_the_tasks():
+    """algo.explore.tau0 / eta0_std null (the schema's default): the task's env.default_tau0 /
+    default_eta0_std, as algo.optim.lr null is env.default_lr; a value given wins."""
+    cfg = compose_cfg()
+    assert cfg.algo.explore.tau0 is None and cfg.algo.explore.eta0_std is None
+    assert explore_start(cfg) == (1.0, 1.0)  # the thesis' τ₀ = 1, η₀ ~ N(0, I) on its tasks
+    gym = compose_cfg("env=gym")
+    assert explore_start(gym) == (gym.env.default_tau0, gym.env.default_eta0_std) != (1.0, 1.0)
+    assert explore_start(compose_cfg("env=gym", "algo.explore.tau0=0.7", "algo.explore.eta0_std=0.2")) == (0.7, 0.2)
+
+
+def test_a_bad_task_start_is_refused_naming_the_env_key():
+    with pytest.raises(ConfigError, match=r"^env\.default_tau0=0\.01: below the floor algo\.explore\.tau_floor=0\.05: set env\.default_tau0"):
+        validate(compose_cfg("env.default_tau0=0.01"))
+    with pytest.raises(ConfigError, match=r"^env\.default_tau0=-1\.0: must be > 0"):
+        validate(compose_cfg("env.default_tau0=-1"))
+    with pytest.raises(ConfigError, match=r"^env\.default_eta0_std=-1\.0: must be ≥ 0"):
+        validate(compose_cfg("env.default_eta0_std=-1"))
+    validate(compose_cfg("env.default_tau0=0.01", "algo.explore.tau0=0.5"))  # the algo's value is the one used
 
 
 def test_the_cap_of_tau_growth_below_the_floor_is_refused():

@@ -42,6 +42,18 @@ def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
     assert torch.equal(mask.sum(-1), length)
 
 
+def test_a_gym_run_starts_from_the_tasks_start_unless_the_algo_sets_one(tmp_path):
+    """env=gym's start (configs/env/gym.yaml: η₀ = 0, τ₀ = env.default_tau0, docs/gym.md), not the
+    thesis' η₀ ~ N(0, I), τ₀ = 1, which algo.explore still sets where asked."""
+    cfg = compose_cfg(*PENDULUM, "iterations=0")
+    assert (cfg.env.default_tau0, cfg.env.default_eta0_std) == (0.3, 0.0)
+    res = train(cfg, run_dir=str(tmp_path / "task"))
+    assert not res.params["eta"].any() and res.params["eta"].shape == (2, 5)
+    assert torch.equal(res.params["tau"], torch.full_like(res.params["tau"], 0.3))
+    res = train(compose_cfg(*PENDULUM, "iterations=0", "algo.explore.tau0=1", "algo.explore.eta0_std=1"), run_dir=str(tmp_path / "algo"))
+    assert res.params["eta"].all() and torch.equal(res.params["tau"], torch.ones_like(res.params["tau"]))
+
+
 @pytest.mark.parametrize("gym_id, d", [("Hopper-v5", 12 * 3), ("HalfCheetah-v5", 18 * 6), ("MountainCarContinuous-v0", 3),
                                         ("Swimmer-v5", 9 * 2), ("Pendulum-v1", 4)])
 def test_each_suite_task_and_one_outside_it_trains_from_the_cli_config(tmp_path, gym_id, d):
