@@ -419,6 +419,18 @@ def summarise(results: list[dict], task: Task) -> dict:
             "steps_per_s": float(sum(r["env_steps"] for r in results) / max(sum(r["wall_s"] for r in results), 1e-9))}
 
 
+def choose_lrs(tune: list[dict], tasks: dict[str, Task]) -> dict[str, float]:
+    """evotorch's centre lr per task: the best summary (:func:`_better`) over the tuning units."""
+    tuned = {}
+    for tid, task in tasks.items():
+        best = None
+        for lr in sorted({r["spec"]["lr"] for r in tune if r["spec"]["task"]["id"] == tid and r["spec"]["method"] == "evotorch"}):
+            sm = summarise([r for r in tune if r["spec"]["task"]["id"] == tid and r["spec"].get("lr") == lr], task)
+            if _better(sm, best):
+                best, tuned[tid] = sm, lr
+    return tuned
+
+
 def _better(a: dict, b: dict | None) -> bool:
     """Smaller median episodes, then higher success, then higher final return."""
     return b is None or (a["median"], -a["success"], -a["final_mean"]) < (b["median"], -b["success"], -b["final_mean"])
@@ -578,7 +590,12 @@ def main() -> None:
         if not results:
             raise SystemExit(f"--report {a.report}: no unit files of --tasks {a.tasks} in {out / 'units'}")
         tasks = {t: Task(**next(r["spec"]["task"] for r in results if r["spec"]["task"]["id"] == t)) for t in tasks if any(r["spec"]["task"]["id"] == t for r in results)}
-        aggregate(results, tasks, seeds, {}, tune_seeds, notes, out, label)
+        # evotorch's lr as the run chose it on the tuning seeds; its other lrs' units on the
+        # reported seeds (an earlier grid's choice) are left out, as the run leaves them
+        tuned = choose_lrs([r for r in results if r["spec"]["seed"] in tune_seeds], tasks) if tune_seeds else {}
+        results = [r for r in results if r["spec"]["method"] != "evotorch" or r["spec"]["task"]["id"] not in tuned
+                   or r["spec"]["lr"] == tuned[r["spec"]["task"]["id"]]]
+        aggregate(results, tasks, seeds, tuned, tune_seeds, notes, out, label)
         return
 
     if "evotorch" in methods and not Path(a.peers_python).exists():
@@ -599,12 +616,7 @@ def main() -> None:
     if "evotorch" in methods and tune_seeds and len(lrs) > 1:
         print(f"tuning evotorch's centre lr over {lrs} on seeds {tune_seeds}", flush=True)
         tune = run_units([spec(t, "evotorch", s, lr) for t in tasks.values() for lr in lrs for s in tune_seeds], out, a.peers_python, a.jobs)
-        for tid, task in tasks.items():
-            best = None
-            for lr in lrs:
-                sm = summarise([r for r in tune if r["spec"]["task"]["id"] == tid and r["spec"]["lr"] == lr], task)
-                if _better(sm, best):
-                    best, tuned[tid] = sm, lr
+        tuned = choose_lrs(tune, tasks)
         print(f"chosen: {tuned}", flush=True)
     specs = []
     for t in tasks.values():

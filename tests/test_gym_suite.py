@@ -91,3 +91,36 @@ def test_report_of_a_directory_without_units_names_it(suite, tmp_path, monkeypat
     monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--report", str(tmp_path)])
     with pytest.raises(SystemExit, match=r"--report .*no unit files of --tasks InvertedPendulum-v5 in .*units"):
         suite.main()
+
+
+def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeypatch):
+    """--report re-chooses evotorch's lr on the tuning seeds, as the run did, and says so; the
+    reported seeds' units of another lr (an earlier grid's choice) do not enter the table, even
+    where they would look better."""
+    import json
+
+    task = suite.TASKS["InvertedPendulum-v5"]
+    spec_task = {**suite.asdict(task), "threshold": 10.0, "budget": 300}
+    units = tmp_path / "units"
+    units.mkdir()
+
+    def unit(method, seed, reach, lr=None):
+        spec = {"task": spec_task, "method": method, "seed": seed, "eval_episodes": 3, **({"lr": lr} if lr else {})}
+        curve_r = [0.0, 20.0 if reach <= 100 else 0.0, 20.0]
+        r = suite.unit_result(spec, [0, 100, reach if reach > 100 else 200], curve_r, 10, 1.0)
+        (units / f"{spec_task['id']}__{suite.method_name(method, lr)}__s{seed}.json").write_text(json.dumps(r))
+
+    for s in (0, 1):
+        unit("evotorch", s, 100, lr=0.05)  # better on the tuning seeds
+        unit("evotorch", s, 200, lr=0.01)
+    for s in (100, 101):
+        unit("evotorch", s, 200, lr=0.05)
+        unit("evotorch", s, 100, lr=0.01)  # better on the reported seeds: must not be picked
+        unit("iw_pgpe_ob_plus", s, 100)
+    monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--seeds", "100-101",
+                                     "--tune-seeds", "0-1", "--report", str(tmp_path)])
+    suite.main()
+    text = (tmp_path / "gym_suite.md").read_text()
+    assert "evotorch_lr0.05" in text and "evotorch_lr0.01 " not in text and "| evotorch_lr0.01 |" not in text
+    assert "chosen on the tuning seeds [0, 1]: InvertedPendulum-v5: 0.05" in text
+    assert "| InvertedPendulum-v5 | iw_pgpe_ob_plus | evotorch_lr0.05 | 0.50 |" in text
