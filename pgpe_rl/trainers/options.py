@@ -27,8 +27,8 @@ import torch
 from tensordict import TensorDictBase
 
 from pgpe_rl._seeding import derived_generator
-from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 from pgpe_rl.config import explore_start
+from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
