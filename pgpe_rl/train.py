@@ -250,7 +250,12 @@ class _Run:
             self.opts.append(torch.optim.SGD(scale, lr=o.tau_lr))
         self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(opt, gamma=o.lr_decay) for opt in self.opts] if o.lr_decay < 1 else []
         self.bounds = TauBounds(o.tau_max_change)  # τ's floor (and its bound per iteration) after every step
-        self.options = [] if self.em else iteration_options(cfg, self.params)  # beyond the thesis, off by default
+        # the kept search of restarts is remapped across the observation normaliser's moves
+        # (pgpe_rl.trainers.Restarts) where the policy is linear in the normalised observation
+        norm = getattr(self.episode_task, "normalizer", None)
+        if norm is not None and (cfg.policy.kind != "linear" or norm.clip is not None):
+            norm = None
+        self.options = [] if self.em else iteration_options(cfg, self.params, norm, self.k)  # beyond the thesis, off by default
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []

@@ -23,7 +23,7 @@ from pgpe_rl.envs.features import (
     MountainCarKernels,
 )
 from pgpe_rl.envs.gym import GymEpisodesEnv, GymSpaceError, check_gym_id, make_gym_env
-from pgpe_rl.envs.normalizer import ObservationNormalizer, remap_linear_theta, remap_records
+from pgpe_rl.envs.normalizer import ObservationNormalizer, remap_linear_tau, remap_linear_theta, remap_records
 from pgpe_rl.envs.mountain_car import VALLEY_BOTTOM, MountainCarEnv
 from pgpe_rl.envs.toy import ToyEnv
 
@@ -46,6 +46,7 @@ __all__ = [
     "check_gym_id",
     "make_gym_env",
     "remap_linear_theta",
+    "remap_linear_tau",
     "remap_records",
     "wrap_angle",
     *_HUMANOID,

@@ -33,7 +33,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["ObservationNormalizer", "remap_linear_theta", "remap_records"]
+__all__ = ["ObservationNormalizer", "remap_linear_theta", "remap_linear_tau", "remap_records"]
 
 
 class ObservationNormalizer(nn.Module):
@@ -192,6 +192,29 @@ def remap_linear_theta(
     return torch.cat([w_new.flatten(-2), b_new], dim=-1), log_det.expand(theta.shape[:-1])
 
 
+def remap_linear_tau(
+    tau: torch.Tensor,
+    old_loc: torch.Tensor,
+    old_scale: torch.Tensor,
+    new_loc: torch.Tensor,
+    new_scale: torch.Tensor,
+    action_dim: int,
+    *,
+    bias: bool = True,
+) -> torch.Tensor:
+    """The marginal standard deviations of θ′ (:func:`remap_linear_theta`) for θ ~ N(η, diag τ²):
+    W′'s are τ_W σ′/σ; b′ = b + Wᵀ Δ (Δ = (μ′ − μ)/σ) has variance τ_b² + Σᵢ τ_Wᵢ² Δᵢ² (the image is
+    not diagonal; these are its diagonal). Shapes as :func:`remap_linear_theta`."""
+    o, k = old_loc.shape[-1], int(action_dim)
+    ratio = new_scale / old_scale
+    tau_w = tau[..., : o * k].unflatten(-1, (o, k))
+    parts = [(tau_w * ratio.unsqueeze(-1)).flatten(-2)]
+    if bias:
+        shift = (new_loc - old_loc) / old_scale
+        parts.append((tau[..., o * k :].square() + (tau_w.square() * shift.square().unsqueeze(-1)).sum(-2)).sqrt())
+    return torch.cat(parts, -1)
+
+
 def remap_records(records, normalizer: ObservationNormalizer, *, action_dim: int, bias: bool = True):
     """Records ``[*B, n]`` earned under older maps (their ``obs_loc``/``obs_scale``), expressed
     in ``normalizer``'s current map: each θ becomes the θ′ that runs the same policy (so the
@@ -221,13 +244,6 @@ def remap_records(records, normalizer: ObservationNormalizer, *, action_dim: int
     if "sampler_eta" in records.keys():
         eta, tau = records.get("sampler_eta"), records.get("sampler_tau").to(theta.dtype)
         out.set("sampler_eta", remap_linear_theta(eta, old_loc, old_scale, new_loc, new_scale, action_dim, bias=bias)[0])
-        k = int(action_dim)
-        ratio = (new_scale / old_scale).expand_as(old_scale)
-        tau_w = tau[..., : o * k].unflatten(-1, (o, k))
-        parts = [(tau_w * ratio.unsqueeze(-1)).flatten(-2)]
-        if bias:
-            shift = ((new_loc - old_loc) / old_scale).expand_as(old_loc)
-            var_b = tau[..., o * k :].square() + (tau_w.square() * shift.square().unsqueeze(-1)).sum(-2)
-            parts.append(var_b.sqrt())
-        out.set("sampler_tau", torch.cat(parts, -1).to(records.get("sampler_tau").dtype))
+        new_tau = remap_linear_tau(tau, old_loc, old_scale, new_loc.expand_as(old_loc), new_scale.expand_as(old_scale), action_dim, bias=bias)
+        out.set("sampler_tau", new_tau.to(records.get("sampler_tau").dtype))
     return out

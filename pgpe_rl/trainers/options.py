@@ -181,14 +181,26 @@ class Restarts:
 
     State (checkpointed): per trial the best return and the iterations since it rose, and with
     ``keep_best`` the incumbent (score, η, τ), score −∞ while there is none.
+
+    ``normalizer`` (an :class:`~pgpe_rl.envs.ObservationNormalizer` of the linear policy's
+    observations, ``action_dim`` k and ``bias`` as the features): the incumbent also keeps the
+    observation map it was learned under, and the last iteration's return to it expresses its
+    (η, τ) in the present map (:func:`~pgpe_rl.envs.remap_linear_theta`), so that θ = η acts as it
+    did when the search ended. Without it the stored η would mean another policy once the map
+    has moved (on InvertedPendulum-v5 a kept search that balanced for 1000 steps scored 26).
     """
 
     name = "restart"
 
     def __init__(self, params: GaussianHyperPolicy, *, patience: int, tau0: float, fresh_eta: bool = False,
-                 keep_best: bool = False, eta0_std: float = 1.0, seed: int = 0, last_iteration: int | None = None):
+                 keep_best: bool = False, eta0_std: float = 1.0, seed: int = 0, last_iteration: int | None = None,
+                 normalizer: Any = None, action_dim: int | None = None, bias: bool = True):
         if patience < 1:
             raise ValueError(f"patience must be ≥ 1; got {patience!r}")
+        if normalizer is not None and action_dim is None:
+            raise ValueError("a normalizer needs the policy's action_dim to remap the kept search")
+        self.normalizer, self.action_dim, self.bias = normalizer, action_dim, bias
+        self.incumbent_map: tuple[torch.Tensor, torch.Tensor] | None = None  # (loc, scale) [M, o]
         self.patience, self.tau0, self.fresh_eta, self.keep_best = patience, tau0, fresh_eta, keep_best
         self.eta0_std, self.seed, self.last_iteration = eta0_std, seed, last_iteration
         batch, dtype = params.eta.shape[:-1], params.eta.dtype
@@ -216,19 +228,47 @@ class Restarts:
                 fresh = self.eta0_std * torch.randn(hp.eta.shape, generator=derived_generator(self.seed, "restart", it), dtype=hp.eta.dtype)
                 hp.eta.copy_(torch.where(restarted.unsqueeze(-1), fresh, hp.eta.detach()))
             if self.keep_best:
+                previous = self.incumbent[0]
                 self.incumbent = keep_best_search(self.incumbent, ended, restarted)
+                if self.normalizer is not None:
+                    self._keep_map(self.incumbent[0] != previous)
                 if it == self.last_iteration:  # the last update: end on the best search
                     last = torch.where(restarted, torch.full_like(ended[0], -math.inf), ended[0])
                     back = self.incumbent[0] > last
-                    hp.eta.copy_(torch.where(back.unsqueeze(-1), self.incumbent[1], hp.eta.detach()))
-                    hp.tau.copy_(torch.where(back.unsqueeze(-1), self.incumbent[2], hp.tau.detach()))
+                    best_eta, best_tau = self._in_present_map(self.incumbent[1], self.incumbent[2])
+                    hp.eta.copy_(torch.where(back.unsqueeze(-1), best_eta, hp.eta.detach()))
+                    hp.tau.copy_(torch.where(back.unsqueeze(-1), best_tau, hp.tau.detach()))
                     diag["ended_on_best"] = back  # trials sent back to their best search
         return {"restarted": restarted, **diag}
+
+    def _present_map(self) -> tuple[torch.Tensor, torch.Tensor]:
+        n = self.normalizer
+        shape = (*self.best_return.shape, n.obs_dim)
+        return (n.loc.to(self.best_return.dtype).expand(shape).clone(), n.scale.to(self.best_return.dtype).expand(shape).clone())
+
+    def _keep_map(self, taken: torch.Tensor) -> None:
+        """The observation map of each trial whose incumbent was just replaced (all on first use)."""
+        now = self._present_map()
+        if self.incumbent_map is None:
+            self.incumbent_map = now
+            return
+        self.incumbent_map = tuple(torch.where(taken.unsqueeze(-1), b, a) for a, b in zip(self.incumbent_map, now))
+
+    def _in_present_map(self, eta: torch.Tensor, tau: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.normalizer is None or self.incumbent_map is None:
+            return eta, tau
+        from pgpe_rl.envs import remap_linear_tau, remap_linear_theta
+
+        (loc, scale), (loc_now, scale_now) = self.incumbent_map, self._present_map()
+        eta_now = remap_linear_theta(eta, loc, scale, loc_now, scale_now, self.action_dim, bias=self.bias)[0]
+        return eta_now, remap_linear_tau(tau, loc, scale, loc_now, scale_now, self.action_dim, bias=self.bias)
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"best_return": self.best_return.clone(), "stale": self.stale.clone()}
         if self.incumbent is not None:
             state["incumbent"] = [t.clone() for t in self.incumbent]
+        if self.incumbent_map is not None:
+            state["incumbent_map"] = [t.clone() for t in self.incumbent_map]
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -237,11 +277,17 @@ class Restarts:
         # a checkpoint written before the options were pieces always held an incumbent
         if self.keep_best and "incumbent" in state:
             self.incumbent = tuple(t.clone() for t in state["incumbent"])
+        # a checkpoint from before the maps were kept: the next replacement sets them (until then
+        # the kept η is taken as of the present map, as it was before)
+        self.incumbent_map = tuple(t.clone() for t in state["incumbent_map"]) if "incumbent_map" in state else None
 
 
-def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGaussianPolicyParams) -> list[IterationOption]:
+def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGaussianPolicyParams,
+                      normalizer: Any = None, action_dim: int | None = None) -> list[IterationOption]:
     """The options ``cfg`` switches on, in the order they act: the further steps first, then τ's
-    growth on a plateau, then the restarts (which judge the iteration's fresh returns)."""
+    growth on a plateau, then the restarts (which judge the iteration's fresh returns).
+    ``normalizer``/``action_dim``: the linear policy's observation normaliser, for the restarts'
+    kept search (:class:`Restarts`)."""
     a = cfg.algo
     opts: list[IterationOption] = []
     if a.optim.updates_per_iteration > 1:
@@ -253,5 +299,7 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         r = a.restart
         tau0, eta0_std = explore_start(cfg)
         opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
-                             eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1))
+                             eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1,
+                             normalizer=normalizer if r.keep_best else None, action_dim=action_dim,
+                             bias=cfg.env.features != "identity"))
     return opts

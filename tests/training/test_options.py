@@ -171,6 +171,41 @@ def test_restarts_end_nowhere_before_the_last_iteration():
     assert hp.tau.detach()[1].item() == 1.0  # still the restarted search
 
 
+def test_restarts_keep_best_remaps_the_kept_search_into_the_present_observation_map():
+    """With the linear policy's normaliser, the search sent back at the end acts as it did under
+    the map it was learned in: a = Wᵀ(s − μ)/σ + b is the same for every s after the map moved
+    (without the remap the stored η would mean another policy: a kept search on
+    InvertedPendulum-v5 that balanced for 1000 steps scored 26 at the end)."""
+    from pgpe_rl.envs import ObservationNormalizer
+
+    o, k = 2, 1
+    norm = ObservationNormalizer(o, trials=2)
+    eta0 = torch.tensor([[0.5, -0.2, 0.1], [-0.7, 0.3, 0.4]], dtype=D64)
+    hp = GaussianHyperPolicy(eta0.clone(), 0.05)
+    opt = Restarts(hp, patience=2, tau0=1.0, fresh_eta=True, keep_best=True, eta0_std=1.0, seed=7, last_iteration=3,
+                   normalizer=norm, action_dim=k)
+    map_a = (torch.tensor([[0.0, 0.0], [1.0, -2.0]], dtype=D64), torch.tensor([[1.0, 1.0], [2.0, 0.5]], dtype=D64))
+    map_b = (torch.tensor([[0.3, 0.1], [1.5, -1.0]], dtype=D64), torch.tensor([[1.2, 0.9], [3.0, 0.25]], dtype=D64))
+    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [5.0, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
+    for it, r in enumerate(seq):
+        norm.loc.copy_((map_a if it < 3 else map_b)[0])  # the map moves before the last iteration
+        norm.scale.copy_((map_a if it < 3 else map_b)[1])
+        out = opt.after_step(_Stand(hp), _records(r, it), None, {})
+    assert out["ended_on_best"].tolist() == [False, True]
+    s = torch.randn(50, o, generator=torch.Generator().manual_seed(0), dtype=D64)
+
+    def act(theta, loc, scale):
+        return ((s - loc) / scale) @ theta[:o].view(o, k) + theta[o:]
+
+    kept = act(eta0[1], map_a[0][1], map_a[1][1])  # trial 1's search ended at iteration 2 at η = eta0[1]
+    assert torch.allclose(act(hp.eta.detach()[1], map_b[0][1], map_b[1][1]), kept, rtol=1e-12, atol=1e-12)
+    assert not torch.allclose(act(eta0[1], map_b[0][1], map_b[1][1]), kept)  # the stored η alone would not
+    assert torch.equal(hp.eta.detach()[0], eta0[0])  # trial 0 never ended a search: untouched
+    tau_b = hp.tau.detach()[1]
+    assert torch.allclose(tau_b[:o], 0.05 * map_b[1][1] / map_a[1][1])  # W's marginal scale follows σ′/σ
+    assert opt.state_dict()["incumbent_map"][0][1].tolist() == map_a[0][1].tolist()
+
+
 def test_restarts_state_round_trips():
     _, opt, _ = _restart_case(fresh_eta=True, keep_best=True)
     hp = GaussianHyperPolicy(torch.zeros(2, 1, dtype=D64), 1.0)
