@@ -204,6 +204,11 @@ class RestartConfig:
     # keep the best ended search (η, τ and the mean return of the iteration it ended at) and end
     # the run on it where the last search has not done better (IPOP-CMA-ES returns its best too)
     keep_best: bool = False
+    # an iteration that samples the search's best return again (above the lowest it has sampled)
+    # counts as a rise: a search on a return cap (InvertedPendulum's 1000) is not restarted off it.
+    # Off by default: on mountain car's quantised returns it also holds searches on a tie below
+    # the goal (docs/gym.md has the measurement)
+    ties_are_progress: bool = False
 
 
 @dataclass
@@ -493,8 +498,8 @@ def _validate_algo(c: DictConfig) -> None:
     # -- algo.restart
     if r.patience is not None and r.patience < 1:
         _fail("algo.restart.patience", r.patience, "must be ≥ 1 or null")
-    if r.patience is None and (r.fresh_eta or r.keep_best):
-        key = "algo.restart.fresh_eta" if r.fresh_eta else "algo.restart.keep_best"
+    if r.patience is None and (r.fresh_eta or r.keep_best or r.ties_are_progress):
+        key = next(f"algo.restart.{k}" for k in ("fresh_eta", "keep_best", "ties_are_progress") if getattr(r, k))
         _fail(key, True, "applies to restarts: set algo.restart.patience too")
     # -- the estimator
     if not 0 < a.xi <= 1:

@@ -25,6 +25,8 @@ optim:
   tau_max_change: 0.2
 # On a plateau (every return used equal, so every gradient is exactly zero: mountain car before
 # any episode reaches the goal) τ ← min(4τ, 8): the search widens instead of resampling as is.
+# Only a plateau at the lowest return the trial has sampled: equal returns above it are a
+# maximum the search climbed to (a return cap), which widening would throw it off.
 explore:
   growth: 4.0
   tau_max: 8.0

@@ -129,7 +129,7 @@ def fisher_normalized_step(
 
 
 def plateau_tau_growth(
-    tau: torch.Tensor, returns: torch.Tensor, growth: float, tau_max: float
+    tau: torch.Tensor, returns: torch.Tensor, growth: float, tau_max: float, low: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Widen the search where the returns carry no information (not in the thesis).
 
@@ -139,9 +139,14 @@ def plateau_tau_growth(
     τ_max) (elementwise, never lowering a τ already above τ_max). Elsewhere τ is returned
     unchanged bit for bit.
 
+    With ``low``, the lowest return the trial has sampled, a plateau counts only at that low:
+    equal returns above it are a maximum the search climbed to (a return cap: every episode of
+    InvertedPendulum-v5 balancing for the whole horizon), where widening would only throw the
+    search off it.
+
     Args:
         tau: ``[*B, d]``. returns: ``[*B, n]``, the returns the estimator used.
-        growth: g > 1. tau_max: the cap.
+        growth: g > 1. tau_max: the cap. low: ``[*B]`` or None (every plateau counts).
 
     Returns:
         ``(tau, plateau [*B])``.
@@ -151,6 +156,8 @@ def plateau_tau_growth(
     if not tau_max > 0:
         raise ValueError(f"tau_max must be > 0; got {tau_max!r}")
     plateau = (returns == returns[..., :1]).all(-1)
+    if low is not None:
+        plateau = plateau & (returns[..., 0] <= low)
     grown = torch.maximum(torch.minimum(growth * tau, torch.full_like(tau, tau_max)), tau)
     return torch.where(plateau.unsqueeze(-1), grown, tau), plateau
 
@@ -163,6 +170,7 @@ def stagnation_restart(
     patience: int,
     tau_restart: float,
     reset_best: bool = False,
+    low: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Widen the search again where it has stopped finding anything better (not in the thesis).
 
@@ -175,10 +183,17 @@ def stagnation_restart(
     search is judged by what it finds itself, not against the search before it, which a fresh
     search from a new η would otherwise have to beat within ``patience`` iterations.
 
+    With ``low``, the lowest return the trial's search has sampled, an iteration that samples its
+    best again counts as a rise where the best is above that low: the search sits on a maximum it
+    climbed to and cannot exceed (a return cap), not on a plateau it never left (where the best is
+    the low: mountain car's floor, which still restarts). Returns that vary continuously never tie,
+    so there nothing changes.
+
     Args:
         tau: ``[*B, d]``. best, stale: ``[*B]`` (float, int64). returns: ``[*B, N]``, the returns
             of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0.
-            reset_best: forget the best where a trial restarts.
+            reset_best: forget the best where a trial restarts. low: ``[*B]`` or None (only a
+            higher return is a rise).
 
     Returns:
         ``(tau, best, stale, restarted [*B])``.
@@ -189,6 +204,8 @@ def stagnation_restart(
         raise ValueError(f"the restart τ must be > 0; got {tau_restart!r}")
     new = returns.max(-1).values
     improved = new > best
+    if low is not None:
+        improved = improved | ((new == best) & (best > low))
     best = torch.maximum(best, new)
     stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
     restarted = stale >= patience

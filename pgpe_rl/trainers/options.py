@@ -141,7 +141,13 @@ class PlateauGrowth:
     """``algo.explore.growth``, beyond the thesis: on a plateau of equal returns the gradient is
     exactly zero and PGPE would sample the same p(θ|ρ) again; there τ ← min(growth·τ, tau_max)
     instead (``plateau_tau_growth``), after the iteration's steps. The returns judged are those
-    the estimator used: the window, or this iteration's records for an on-policy method."""
+    the estimator used: the window, or this iteration's records for an on-policy method.
+
+    Only a plateau at the lowest return the trial has sampled counts: equal returns above it are
+    a maximum the search climbed to (a return cap), which widening would throw it off.
+
+    State (checkpointed): per trial the lowest return judged so far (none before the first
+    iteration, and in a checkpoint from before it was kept: the next window sets it)."""
 
     name = "plateau_growth"
 
@@ -151,6 +157,7 @@ class PlateauGrowth:
         if not tau_max > 0:
             raise ValueError(f"tau_max must be > 0; got {tau_max!r}")
         self.growth, self.tau_max, self.on_policy = growth, tau_max, on_policy
+        self.low: torch.Tensor | None = None
 
     def after_step(self, run: Stepper, records: TensorDictBase, window: TensorDictBase,
                    out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -159,15 +166,18 @@ class PlateauGrowth:
         used = records if self.on_policy else window
         with torch.no_grad():
             tau = run.params.tau.detach()
-            grown, plateau = plateau_tau_growth(tau, used["return"].reshape(*tau.shape[:-1], -1), self.growth, self.tau_max)
+            returns = used["return"].reshape(*tau.shape[:-1], -1).to(tau.dtype)
+            lowest = returns.amin(-1)
+            self.low = lowest if self.low is None else torch.minimum(self.low, lowest)
+            grown, plateau = plateau_tau_growth(tau, returns, self.growth, self.tau_max, low=self.low)
             run.params.tau.copy_(grown)
         return {"plateau": plateau}
 
     def state_dict(self) -> dict[str, Any]:
-        return {}
+        return {} if self.low is None else {"low": self.low.clone()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        pass
+        self.low = state["low"].clone() if "low" in state else None
 
 
 class Restarts:
@@ -179,8 +189,16 @@ class Restarts:
     last iteration (``last_iteration``) ends each trial on it where the last search has not done
     better.
 
-    State (checkpointed): per trial the best return and the iterations since it rose, and with
-    ``keep_best`` the incumbent (score, η, τ), score −∞ while there is none.
+    With ``ties_are_progress`` an iteration that samples the search's best return again, where
+    that best is above the lowest return the search has sampled, counts as a rise
+    (``stagnation_restart``'s ``low``): a search on a return cap (InvertedPendulum-v5 balancing
+    for the whole horizon) is not restarted off it; a search that never left its floor (mountain
+    car before the goal) still is.
+
+    State (checkpointed): per trial the best return, the lowest return of the present search and
+    the iterations since the best rose, and with ``keep_best`` the incumbent (score, η, τ), score
+    −∞ while there is none. A checkpoint from before the lowest return was kept takes the best
+    for it (a tie is then not a rise until a lower return is sampled).
 
     ``normalizer`` (an :class:`~pgpe_rl.envs.ObservationNormalizer` of the linear policy's
     observations, ``action_dim`` k and ``bias`` as the features): the incumbent also keeps the
@@ -194,7 +212,8 @@ class Restarts:
 
     def __init__(self, params: GaussianHyperPolicy, *, patience: int, tau0: float, fresh_eta: bool = False,
                  keep_best: bool = False, eta0_std: float = 1.0, seed: int = 0, last_iteration: int | None = None,
-                 normalizer: Any = None, action_dim: int | None = None, bias: bool = True):
+                 normalizer: Any = None, action_dim: int | None = None, bias: bool = True,
+                 ties_are_progress: bool = False):
         if patience < 1:
             raise ValueError(f"patience must be ≥ 1; got {patience!r}")
         if normalizer is not None and action_dim is None:
@@ -203,8 +222,10 @@ class Restarts:
         self.incumbent_map: tuple[torch.Tensor, torch.Tensor] | None = None  # (loc, scale) [M, o]
         self.patience, self.tau0, self.fresh_eta, self.keep_best = patience, tau0, fresh_eta, keep_best
         self.eta0_std, self.seed, self.last_iteration = eta0_std, seed, last_iteration
+        self.ties_are_progress = ties_are_progress
         batch, dtype = params.eta.shape[:-1], params.eta.dtype
         self.best_return = torch.full(batch, -math.inf, dtype=dtype)
+        self.low = torch.full(batch, math.inf, dtype=dtype)  # the present search's lowest sampled return
         self.stale = torch.zeros(batch, dtype=torch.int64)
         self.incumbent: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         if keep_best:
@@ -221,9 +242,13 @@ class Restarts:
         with torch.no_grad():
             # ρ as the search ends, before a restart replaces it (kept with keep_best only)
             ended = (returns.mean(-1), hp.eta.detach().clone(), hp.tau.detach().clone()) if self.keep_best else None
+            self.low = torch.minimum(self.low, returns.amin(-1).to(self.low.dtype))
             tau, self.best_return, self.stale, restarted = stagnation_restart(
-                hp.tau.detach(), self.best_return, self.stale, returns, self.patience, self.tau0, reset_best=self.fresh_eta)
+                hp.tau.detach(), self.best_return, self.stale, returns, self.patience, self.tau0, reset_best=self.fresh_eta,
+                low=self.low if self.ties_are_progress else None)
             hp.tau.copy_(tau)
+            if self.fresh_eta:  # a new search: its own lowest return, as its own best
+                self.low = torch.where(restarted, torch.full_like(self.low, math.inf), self.low)
             if self.fresh_eta and bool(restarted.any()):
                 fresh = self.eta0_std * torch.randn(hp.eta.shape, generator=derived_generator(self.seed, "restart", it), dtype=hp.eta.dtype)
                 hp.eta.copy_(torch.where(restarted.unsqueeze(-1), fresh, hp.eta.detach()))
@@ -264,7 +289,7 @@ class Restarts:
         return eta_now, remap_linear_tau(tau, loc, scale, loc_now, scale_now, self.action_dim, bias=self.bias)
 
     def state_dict(self) -> dict[str, Any]:
-        state: dict[str, Any] = {"best_return": self.best_return.clone(), "stale": self.stale.clone()}
+        state: dict[str, Any] = {"best_return": self.best_return.clone(), "low": self.low.clone(), "stale": self.stale.clone()}
         if self.incumbent is not None:
             state["incumbent"] = [t.clone() for t in self.incumbent]
         if self.incumbent_map is not None:
@@ -273,6 +298,7 @@ class Restarts:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_return = state["best_return"].clone()
+        self.low = state["low"].clone() if "low" in state else self.best_return.clone()
         self.stale = state["stale"].clone()
         # a checkpoint written before the options were pieces always held an incumbent
         if self.keep_best and "incumbent" in state:
@@ -301,5 +327,5 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
                              eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1,
                              normalizer=normalizer if r.keep_best else None, action_dim=action_dim,
-                             bias=cfg.env.features != "identity"))
+                             bias=cfg.env.features != "identity", ties_are_progress=r.ties_are_progress))
     return opts

@@ -202,6 +202,42 @@ def test_plateau_tau_growth_widens_only_where_every_return_is_equal():
         plateau_tau_growth(tau, returns, growth=1.0, tau_max=4.0)
 
 
+def test_plateau_tau_growth_with_low_widens_a_plateau_at_the_low_only():
+    """Equal returns at the lowest the trial has sampled (mountain car's floor) widen τ; equal
+    returns above it (a return cap the search climbed to) do not."""
+    from pgpe_rl.estimators import plateau_tau_growth
+
+    tau = torch.ones(3, 2, dtype=D64)
+    returns = torch.tensor([[-17.43] * 3, [1000.0] * 3, [1000.0, 990.0, 1000.0]], dtype=D64)
+    low = torch.tensor([-17.43, 25.0, 25.0], dtype=D64)
+    out, plateau = plateau_tau_growth(tau, returns, growth=2.0, tau_max=4.0, low=low)
+    assert plateau.tolist() == [True, False, False]
+    assert torch.equal(out, torch.tensor([[2.0, 2.0], [1.0, 1.0], [1.0, 1.0]], dtype=D64))
+    assert plateau_tau_growth(tau, returns, growth=2.0, tau_max=4.0)[1].tolist() == [True, True, False]  # without low
+
+
+def test_stagnation_restart_with_low_takes_a_return_to_a_best_above_the_low_as_a_rise():
+    """Trial 0 sits on a cap it climbed to (its best 1000 sampled again, its low 25): never stale.
+    Trial 1 never left its floor (best = low = −17.43): restarts after patience iterations, as
+    without ``low``. Trial 2 falls below its best: stale as before."""
+    from pgpe_rl.estimators import stagnation_restart
+
+    tau = torch.full((3, 1), 0.05, dtype=D64)
+    best = torch.tensor([1000.0, -17.43, 50.0], dtype=D64)
+    low = torch.tensor([25.0, -17.43, 10.0], dtype=D64)
+    stale = torch.zeros(3, dtype=torch.int64)
+    r = torch.tensor([[1000.0, 400.0], [-17.43, -17.43], [40.0, 20.0]], dtype=D64)
+    restarts = []
+    for _ in range(2):
+        tau, best, stale, restarted = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0, low=low)
+        restarts.append(restarted.tolist())
+    assert restarts == [[False, False, False], [False, True, True]]
+    assert tau[:, 0].tolist() == [0.05, 1.0, 1.0]
+    *_, plain = stagnation_restart(torch.full((3, 1), 0.05, dtype=D64), torch.tensor([1000.0, -17.43, 50.0], dtype=D64),
+                                   torch.ones(3, dtype=torch.int64), r, patience=2, tau_restart=1.0)
+    assert plain.tolist() == [True, True, True]  # without low a tie is no rise
+
+
 def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_best():
     from pgpe_rl.estimators import stagnation_restart
 

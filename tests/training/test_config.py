@@ -230,6 +230,7 @@ def test_multirun_over_seeds(tmp_path):
     (["algo=iw_pgpe_ob_plus", "algo.restart.patience=null", "algo.restart.keep_best=true"],
      r"algo\.restart\.fresh_eta=True: applies to restarts: set algo\.restart\.patience too"),
     (["algo=iw_pgpe_ob", "algo.restart.keep_best=true"], r"algo\.restart\.keep_best=True: applies to restarts"),
+    (["algo=iw_pgpe_ob", "algo.restart.ties_are_progress=true"], r"algo\.restart\.ties_are_progress=True: applies to restarts"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):

@@ -129,13 +129,49 @@ def test_plateau_growth_of_an_on_policy_method_judges_this_iterations_records():
     assert hp.tau.item() == 2.0
 
 
+def test_plateau_growth_leaves_a_trial_on_a_return_cap_it_climbed_to():
+    """Trial 0's window was below the cap once; when every return is the cap it is not widened.
+    Trial 1's equal returns are the lowest it has sampled: widened, as before. The low is state."""
+    hp = GaussianHyperPolicy(torch.zeros(2, 1, dtype=D64), 0.5)
+    grow = PlateauGrowth(2.0, tau_max=8.0)
+    first = grow.after_step(_Stand(hp), None, _records([[25.0, 1000.0], [-17.43, -17.43]], 0), {})
+    capped = grow.after_step(_Stand(hp), None, _records([[1000.0, 1000.0], [-17.43, -17.43]], 1), {})
+    assert first["plateau"].tolist() == [False, True] and capped["plateau"].tolist() == [False, True]
+    assert hp.tau.detach()[:, 0].tolist() == [0.5, 2.0]
+    other = PlateauGrowth(2.0, tau_max=8.0)
+    other.load_state_dict(grow.state_dict())
+    assert other.low.tolist() == [25.0, -17.43]
+    fresh = PlateauGrowth(2.0, tau_max=8.0)
+    fresh.load_state_dict({})  # a checkpoint from before the low was kept
+    assert fresh.low is None and fresh.state_dict() == {}
+
+
+def test_restarts_with_ties_as_progress_leave_a_search_on_a_return_cap_and_restart_one_on_its_floor():
+    """Patience 2, ``ties_are_progress``. Trial 0 climbs to the cap 1000 and samples it again every
+    iteration: no restart. Trial 1 samples its floor, every return equal, from the start: restarts
+    at iteration 2 (two iterations after its first), and its fresh search's low starts again (−12,
+    not −17.43). By default (ties are no progress) trial 0 restarts at iteration 2 too."""
+    hp = GaussianHyperPolicy(torch.zeros(2, 1, dtype=D64), 0.05)
+    opt = Restarts(hp, patience=2, tau0=1.0, fresh_eta=True, keep_best=False, eta0_std=1.0, seed=7, ties_are_progress=True)
+    seq = [[[25.0, 1000.0], [-17.43, -17.43]], [[1000.0, 300.0], [-17.43, -17.43]], [[1000.0, 1000.0], [-17.43, -17.43]],
+           [[1000.0, 1000.0], [-9.0, -12.0]]]
+    outs = [opt.after_step(_Stand(hp), _records(r, it), None, {}) for it, r in enumerate(seq)]
+    assert [o["restarted"].tolist() for o in outs] == [[False, False], [False, False], [False, True], [False, False]]
+    assert opt.low.tolist() == [25.0, -12.0] and opt.stale.tolist() == [0, 0]
+    assert hp.tau.detach()[0].item() == 0.05  # the capped search untouched
+    hp = GaussianHyperPolicy(torch.zeros(2, 1, dtype=D64), 0.05)
+    plain = Restarts(hp, patience=2, tau0=1.0, fresh_eta=True, keep_best=False, eta0_std=1.0, seed=7)  # the default
+    outs = [plain.after_step(_Stand(hp), _records(r, it), None, {}) for it, r in enumerate(seq)]
+    assert [o["restarted"].tolist() for o in outs] == [[False, False], [False, False], [True, True], [False, False]]
+
+
 # ---------------------------------------------------------------------------- Restarts
 def _restart_case(fresh_eta, keep_best, last_iteration=3):
     hp = GaussianHyperPolicy(torch.tensor([[0.5], [-0.7]], dtype=D64), 0.05)
     opt = Restarts(hp, patience=2, tau0=1.0, fresh_eta=fresh_eta, keep_best=keep_best, eta0_std=1.0, seed=7,
                    last_iteration=last_iteration)
     # trial 0 beats its best every iteration; trial 1 not after its first: it restarts at iteration 2
-    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [5.0, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
+    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [4.5, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
     outs = [opt.after_step(_Stand(hp), _records(r, it), None, {}) for it, r in enumerate(seq)]
     return hp, opt, outs
 
@@ -186,7 +222,7 @@ def test_restarts_keep_best_remaps_the_kept_search_into_the_present_observation_
                    normalizer=norm, action_dim=k)
     map_a = (torch.tensor([[0.0, 0.0], [1.0, -2.0]], dtype=D64), torch.tensor([[1.0, 1.0], [2.0, 0.5]], dtype=D64))
     map_b = (torch.tensor([[0.3, 0.1], [1.5, -1.0]], dtype=D64), torch.tensor([[1.2, 0.9], [3.0, 0.25]], dtype=D64))
-    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [5.0, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
+    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [4.5, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
     for it, r in enumerate(seq):
         norm.loc.copy_((map_a if it < 3 else map_b)[0])  # the map moves before the last iteration
         norm.scale.copy_((map_a if it < 3 else map_b)[1])
@@ -212,6 +248,10 @@ def test_restarts_state_round_trips():
     other = Restarts(hp, patience=2, tau0=1.0, fresh_eta=True, keep_best=True)
     other.load_state_dict(opt.state_dict())
     assert torch.equal(other.best_return, opt.best_return) and torch.equal(other.stale, opt.stale)
+    assert torch.equal(other.low, opt.low)
+    older = {k: v for k, v in opt.state_dict().items() if k != "low"}  # a checkpoint from before the low was kept
+    other.load_state_dict(older)
+    assert torch.equal(other.low, opt.best_return)
     assert all(torch.equal(a, b) for a, b in zip(other.incumbent, opt.incumbent))
     with pytest.raises(ValueError, match="patience"):
         Restarts(hp, patience=0, tau0=1.0)
@@ -224,6 +264,9 @@ def test_the_config_switches_on_the_options_in_the_order_they_act():
     opts = iteration_options(cfg, GaussianHyperPolicy(torch.zeros(1, 1, dtype=D64)))
     assert [type(o) for o in opts] == [ReweightedSteps, PlateauGrowth, Restarts]
     assert (opts[0].steps, opts[1].growth, opts[2].patience, opts[2].last_iteration) == (8, 4.0, 5, cfg.iterations - 1)
+    assert not opts[2].ties_are_progress
+    cfg = compose_cfg("algo=iw_pgpe_ob_plus", "algo.restart.ties_are_progress=true")
+    assert iteration_options(cfg, GaussianHyperPolicy(torch.zeros(1, 1, dtype=D64)))[2].ties_are_progress
 
 
 # ---------------------------------------------------------------------------- in training
@@ -316,7 +359,7 @@ def test_training_restart_redraws_eta_and_resumes_bit_identical(tmp_path):
     ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
     ckpt = latest_checkpoint(str(tmp_path / "ref"))
     assert set(ckpt["options"]) == {"reweighted_steps", "plateau_growth", "restart"}
-    assert set(ckpt["options"]["restart"]) == {"best_return", "stale"}  # no incumbent without keep_best
+    assert set(ckpt["options"]["restart"]) == {"best_return", "low", "stale"}  # no incumbent without keep_best
     _drop_last_checkpoint(str(tmp_path / "ref"), 5)
     res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
     for k in ref.params:
@@ -343,6 +386,7 @@ def _as_flat_layout(state: dict) -> dict:
     algo = plain["algo"]
     for (section, key), old in _FLAT.items():
         algo[old] = algo[section].pop(key)
+    algo["restart"].pop("ties_are_progress")  # added after the split: no flat name
     for section in ("optim", "explore", "restart"):
         assert not algo.pop(section)
     plain.pop("store")
