@@ -581,27 +581,48 @@ def _plot(run: _Run, path: str) -> None:
     plt.close(fig)
 
 
-def _resume_state(run_dir: str) -> tuple[dict[str, Any], DictConfig]:
+#: The checkpoint a ``resume=`` check read with ``keep_checkpoint``, for the run that follows in
+#: this process (``pgpe-train`` checks the config, then runs: one read of a checkpoint whose store
+#: may be large, not two). One entry, keyed by the run directory and the names, sizes and mtimes
+#: of its checkpoint files: a directory changed in between is read again.
+_CHECKED: dict[str, tuple[tuple, dict[str, Any]]] = {}
+
+
+def _checkpoint_files(run_dir: str) -> tuple:
+    from pgpe_rl.checkpoint import _list
+
+    return tuple((path, (st := os.stat(path)).st_size, st.st_mtime_ns) for _, path in _list(run_dir))
+
+
+def _resume_state(run_dir: str, keep: bool = False) -> tuple[dict[str, Any], DictConfig]:
     """The newest checkpoint of the run ``resume=run_dir`` continues and its own config, validated
-    (a check added since the run started applies to it as well)."""
-    state = latest_checkpoint(run_dir)
+    (a check added since the run started applies to it as well). ``keep``: hold the state for the
+    next call on the same unchanged directory (:data:`_CHECKED`), which takes it."""
+    files = _checkpoint_files(run_dir)
+    held = _CHECKED.pop(run_dir, None)
+    state = held[1] if held is not None and held[0] == files else latest_checkpoint(run_dir)
     if state is None:
         raise FileNotFoundError(f"resume={run_dir!r}: no checkpoint in {os.path.join(run_dir, 'checkpoints')}")
     cfg = from_yaml(state["config_yaml"])
     validate(cfg)
+    if keep:
+        _CHECKED.clear()
+        _CHECKED[run_dir] = (files, state)
     return state, cfg
 
 
-def check_config(cfg: DictConfig | TrainConfig) -> DictConfig:
+def check_config(cfg: DictConfig | TrainConfig, keep_checkpoint: bool = False) -> DictConfig:
     """Every check a run makes of its config before it builds or writes anything: :func:`validate`,
     and with ``resume=<dir>`` a checkpoint in ``<dir>`` whose config validates. Returns the config
     the run will have (with ``resume``, the resumed run's own). ``pgpe-train`` calls it on every
     job's config before Hydra creates a directory (:class:`ValidateFirst`); :func:`train` makes the
-    same checks."""
+    same checks. ``keep_checkpoint``: the checkpoint read for ``resume`` is held for the
+    :func:`train` call that follows on the same directory, which then does not read it again (the
+    directory unchanged: the files' names, sizes and mtimes)."""
     c = cfg if isinstance(cfg, DictConfig) else OmegaConf.structured(cfg)
     validate(c)
     if c.resume:
-        return _resume_state(c.resume)[1]
+        return _resume_state(c.resume, keep=keep_checkpoint)[1]
     return c
 
 
@@ -771,7 +792,7 @@ class ValidateFirst(Callback):
 
         job = _job_config(config)
         try:
-            check_config(job)
+            check_config(job, keep_checkpoint=True)  # the run that follows takes the checkpoint read here
         except _REFUSED as err:
             _refuse(err)
         if job.resume:

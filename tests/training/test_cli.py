@@ -11,6 +11,7 @@ import os
 import re
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
@@ -107,6 +108,33 @@ def test_resume_continues_in_its_own_directory(tmp_path):
     ValidateFirst().on_run_start(config=cfg)
     # Hydra's run_job creates hydra.run.dir and writes hydra.output_subdir there
     assert cfg.hydra.run.dir == str(run_dir) and cfg.hydra.output_subdir is None
+
+
+def test_a_checked_resume_reads_its_checkpoint_once(tmp_path, monkeypatch):
+    """pgpe-train checks resume=<dir> (ValidateFirst) and then runs it: the run takes the state
+    the check read instead of reading the checkpoint again, and ends where a plain resume does;
+    a directory that changed in between is read again."""
+    import pgpe_rl.train as T
+
+    run_dir = tmp_path / "run"
+    full = train(compose_cfg(*TOY, "iterations=4"), run_dir=str(run_dir))
+    os.unlink(run_dir / "checkpoints" / "ckpt_00000004.pt")  # resume from iteration 3
+    reads = []
+    real = T.latest_checkpoint
+    monkeypatch.setattr(T, "latest_checkpoint", lambda d: reads.append(d) or real(d))
+    cfg = compose_cfg(f"resume={run_dir}")
+    T.check_config(cfg, keep_checkpoint=True)
+    res = train(cfg)
+    assert reads == [str(run_dir)]  # the check's read only
+    for k in full.params:
+        assert torch.equal(full.params[k], res.params[k]), k
+    assert not T._CHECKED  # taken, not held on
+    T.check_config(cfg, keep_checkpoint=True)
+    os.unlink(run_dir / "checkpoints" / "ckpt_00000004.pt")  # the resumed run's last: the directory changed
+    train(cfg)
+    assert len(reads) == 3  # read again
+    T.check_config(cfg)  # without keep_checkpoint nothing is held
+    assert not T._CHECKED
 
 
 # ---------------------------------------------------------------------------- the real command
