@@ -294,7 +294,7 @@ def test_no_process_is_started_by_default(gen):
     policy = episode_policy(env, IdentityBiasFeatures(11), 10)
     with EpisodeCollector(env, policy, horizon=50) as collector:
         collector.collect(_theta(gen, (10, 36), 0.05), gamma=1.0)
-        assert descendants() == before
+        assert not descendants() - before  # none started (one left by an earlier test may end meanwhile)
     env.close()
 
 

@@ -151,7 +151,7 @@ def test_no_process_is_started():
     before = descendants()
     env = make_gym_env("Hopper-v5", 20, seed=0)
     env.rollout(5, break_when_any_done=False)
-    assert descendants() == before
+    assert not descendants() - before  # none started (one left by an earlier test may end meanwhile)
     env.close()
 
 
