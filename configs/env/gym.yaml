@@ -20,3 +20,5 @@ normalize_obs: false
 # and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
 default_tau0: 0.3
 default_eta0_std: 0.0
+# A task whose return is capped (InvertedPendulum-v5's 1000): algo.restart.ties_are_progress=true
+# keeps IW-PGPE-OB+'s restarts off a solved search (off by default; docs/gym.md has both sides).
