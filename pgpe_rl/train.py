@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
-from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, save_checkpoint
+from pgpe_rl.checkpoint import CheckpointError, _list as _checkpoint_list, latest_checkpoint, save_checkpoint
 from pgpe_rl.config import ConfigError, TrainConfig, explore_start, from_yaml, register_configs, to_yaml, validate
 
 __all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
@@ -589,9 +589,7 @@ _CHECKED: dict[str, tuple[tuple, dict[str, Any]]] = {}
 
 
 def _checkpoint_files(run_dir: str) -> tuple:
-    from pgpe_rl.checkpoint import _list
-
-    return tuple((path, (st := os.stat(path)).st_size, st.st_mtime_ns) for _, path in _list(run_dir))
+    return tuple((path, (st := os.stat(path)).st_size, st.st_mtime_ns) for _, path in _checkpoint_list(run_dir))
 
 
 def _resume_state(run_dir: str, keep: bool = False) -> tuple[dict[str, Any], DictConfig]:
