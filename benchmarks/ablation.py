@@ -92,13 +92,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="2 seeds, 3 iterations, the first 3 rows: a smoke run")
     ap.add_argument("--rows", nargs="+", metavar="TEXT", help="only the rows whose label contains one of these")
+    ap.add_argument("--reach-model", choices=sorted(peers.REACH_THRESHOLDS), default="balanced",
+                    help="reach-2dof's env.reach_model ('original': the model IW-PGPE-OB+ was chosen on)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
     md = []
     t0 = time.perf_counter()
     for name in args.task:
-        task = peers.TASKS[name]
+        task = peers.TASKS[name].with_reach_model(args.reach_model)
         ev = peers.Evaluator(task)
         seeds, iterations = (2, 3) if args.quick else (SEEDS[name], None)
         rows = [r for r in ROWS if name in r[3] and (not args.rows or any(t in r[0] for t in args.rows))]

@@ -15,10 +15,11 @@ identical:
 
 * **mountain car** (§4.3.2, force bound 0.3, the thesis' 12 kernels, T = 40, γ = 0.95), N = 10;
   threshold: the mean policy is at the goal from step 25 on (:data:`MOUNTAIN_CAR_THRESHOLD`).
-* **reach-2dof** (§4.3.3, ``HumanoidReachEnv("reach-2dof", model="original")``, the first
-  reproduction's model, on which this comparison was calibrated and run; φ(s) = s, T = 100, γ = 0.9), N = 10
-  (the thesis uses N = 3; evotorch's symmetric sampling needs an even N, and 10 matches mountain
-  car); threshold −0.5, calibrated in :data:`REACH_THRESHOLD`.
+* **reach-2dof** (§4.3.3, ``HumanoidReachEnv("reach-2dof")`` on the model ``pgpe-train`` uses,
+  ``balanced``; ``--reach-model original`` gives the first reproduction's, on which IW-PGPE-OB+
+  was chosen; φ(s) = s, T = 100, γ = 0.9), N = 10 (the thesis uses N = 3; evotorch's symmetric
+  sampling needs an even N, and 10 matches mountain car); thresholds 3.5 (balanced) and −0.5
+  (original), calibrated in :data:`REACH_THRESHOLDS`.
 
 Methods (seeds of ours are batched as trials of one ``pgpe_rl.train.train`` call; each peer seed
 is its own searcher / agent, and their episodes of one round go through the env together):
@@ -110,15 +111,20 @@ def _goal_by_step(step: int, horizon: int = 40, gamma: float = 0.95) -> float:
 #: at the goal from step 25 to 40, −Σ_{t<25} γ^(t−1) + Σ_{t=25}^{40} γ^(t−1) = −10.8907 (the
 #: issue's "−10.89", rounded: taken literally, ≥ −10.89 would ask for step 24).
 MOUNTAIN_CAR_THRESHOLD = _goal_by_step(25) - 1e-9
-#: reach-2dof (``--calibrate-reach`` prints these): the hand-designed reaching policies of
-#: ``HumanoidReachEnv.posture_theta`` (the closed loop holds a posture; the hand gets there in
-#: about 4 steps) score 0.53 at the posture closest to the target (gravity sags the hand 2.5 cm
-#: off), 1.91 with the shoulder target raised 0.05 rad against the sag (0.3 cm off), −0.66 and
-#: −0.83 with postures whose hand settles 5.5 and 5.2 cm away, −1.9 at 8 cm, −2.7 to −3.4 at
-#: 13 cm, −5.0 at 24 cm; θ ~ N(0, I) scores −8.4 (median) and −2.3 (99th percentile of 2000).
-#: The first step, the same for every Θ, costs 3.85 whatever the policy. −0.5: the hand is held
-#: within about 5 cm of the target — a reach about as good as the hand-designed posture policy.
-REACH_THRESHOLD = -0.5
+#: reach-2dof (``--calibrate-reach --reach-model M`` prints these): the hand-designed reaching
+#: policies of ``HumanoidReachEnv.posture_theta`` (the closed loop holds a posture; the hand gets
+#: there in about 4 steps). One rule for both models: the threshold is the return of the best
+#: posture whose hand settles 5 cm or more from the target, rounded up to the next 0.5, so that
+#: reaching it takes a hand held within about 5 cm.
+#: ``original``: 0.53 at the posture closest to the target (gravity sags the hand 2.5 cm off),
+#: 1.91 raised 0.05 rad against the sag (0.3 cm off), −0.66 and −0.83 with the hand 5.5 and
+#: 5.2 cm away, −1.9 at 8 cm, −2.7 to −3.4 at 13 cm, −5.0 at 24 cm; θ ~ N(0, I) scores −8.4
+#: (median) and −2.3 (99th percentile of 2000), and 0.3 % of those θ reach −0.5.
+#: ``balanced`` (decided by the rule before any comparison was run on it): 4.23 closest (2.6 cm),
+#: 5.74 raised (0.3 cm), 3.20 and 2.92 at 5.5 and 5.3 cm, 1.90 at 8 cm, 0.46 to 1.07 at 13 cm,
+#: −0.97 at 24 cm; θ ~ N(0, I): −0.61 (median), 4.35 (99th percentile), and 3.5 % of those θ
+#: reach 3.5 (a random Θ that swings the hand past the target early scores well at γ = 0.9).
+REACH_THRESHOLDS = {"original": -0.5, "balanced": 3.5}
 
 #: the peers' grids per task, each bracketing the peer's best (the best is never an end point but
 #: where the end point is the smallest step that still moves in the budget): on mountain car the
@@ -154,6 +160,7 @@ class Task:
     episodes: int  # N per iteration
     budget: int  # episodes per seed
     threshold: float
+    reach_model: str | None = None  # reach tasks: env.reach_model (REACH_THRESHOLDS is per model)
 
     @property
     def iterations(self) -> int:
@@ -162,16 +169,20 @@ class Task:
     def env_cfg(self) -> DictConfig:
         base = OmegaConf.structured(TrainConfig).env
         cfg = OmegaConf.merge(base, OmegaConf.load(CONFIGS / "env" / f"{self.name}.yaml"))
-        if self.name.startswith("reach_"):
-            # the model this comparison was run and calibrated on (REACH_THRESHOLD); the default
-            # is now "balanced" (pgpe_rl.envs.humanoid), on which it has not been rerun
-            cfg.reach_model = "original"
+        if self.reach_model is not None:
+            cfg.reach_model = self.reach_model
         return cfg
+
+    def with_reach_model(self, model: str) -> Task:
+        """The reach task on ``model`` with that model's threshold (:data:`REACH_THRESHOLDS`)."""
+        if self.reach_model is None:
+            return self
+        return dataclasses.replace(self, reach_model=model, threshold=REACH_THRESHOLDS[model])
 
 
 TASKS = {
     "mountain_car": Task("mountain_car", 10, 1000, MOUNTAIN_CAR_THRESHOLD),
-    "reach_2dof": Task("reach_2dof", 10, 1000, REACH_THRESHOLD),
+    "reach_2dof": Task("reach_2dof", 10, 1000, REACH_THRESHOLDS["balanced"], "balanced"),
 }
 
 
@@ -542,24 +553,24 @@ def run_mushroom(task: Task, ev: Evaluator, eta0: torch.Tensor, eps: float, base
     return _peer_result(ev, "MushroomRL PGPE", f"eps={eps}", restarters, final, curve, wall, base_seed)
 
 
-def calibrate_reach() -> list[tuple[str, float, float]]:
-    """The returns behind :data:`REACH_THRESHOLD`: hand-designed posture policies (the closest
-    posture, raised against gravity's sag, and offset so the hand settles farther away) and
-    θ ~ N(0, I). Returns (what, return, final hand–target distance [m])."""
+def calibrate_reach(model: str = "balanced") -> list[tuple[str, float, float]]:
+    """The returns behind :data:`REACH_THRESHOLDS` on ``model``: hand-designed posture policies
+    (the closest posture, raised against gravity's sag, and offset so the hand settles farther
+    away) and θ ~ N(0, I). Returns (what, return, final hand–target distance [m])."""
     from pgpe_rl.envs import HumanoidReachEnv, IdentityFeatures
     from pgpe_rl.envs.humanoid import closest_configuration
 
-    env = HumanoidReachEnv("reach-2dof", 1, dtype=DTYPE, model="original")
+    env = HumanoidReachEnv("reach-2dof", 1, dtype=DTYPE, model=model)
     posture, _ = closest_configuration(env.model, env.target)
     cases = [("closest posture", 0.0), ("raised 0.05 rad against the sag", 0.05)]
     cases += [(f"shoulder {d:+.2f} rad", d) for d in (-0.05, -0.10, 0.15, -0.2, 0.3, -0.4)]
     theta = torch.cat([env.posture_theta(posture + np.array([d, 0.0])).reshape(1, -1) for _, d in cases]).to(DTYPE)
-    batch = collect_linear(HumanoidReachEnv("reach-2dof", len(cases), dtype=DTYPE, model="original"), IdentityFeatures(4), theta,
+    batch = collect_linear(HumanoidReachEnv("reach-2dof", len(cases), dtype=DTYPE, model=model), IdentityFeatures(4), theta,
                            horizon=100, gamma=0.9)
     dist = batch.trajectories["next", "distance"][..., -1, 0]
     out = [(what, float(batch.returns[i]), float(dist[i])) for i, (what, _) in enumerate(cases)]
     g = torch.Generator().manual_seed(0)
-    r = Evaluator(TASKS["reach_2dof"]).returns(torch.randn(2000, 8, generator=g, dtype=DTYPE))
+    r = Evaluator(TASKS["reach_2dof"].with_reach_model(model)).returns(torch.randn(2000, 8, generator=g, dtype=DTYPE))
     for q in (0.5, 0.99):
         out.append((f"θ ~ N(0, I), quantile {q}", float(torch.quantile(r, q)), math.nan))
     return out
@@ -740,11 +751,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (the machine is shared)")
     ap.add_argument("--quick", action="store_true", help="2 seeds, 3 iterations: a smoke run, no claims")
     ap.add_argument("--calibrate-reach", action="store_true", help="print the returns behind the reach threshold")
+    ap.add_argument("--reach-model", choices=sorted(REACH_THRESHOLDS), default="balanced",
+                    help="reach-2dof's env.reach_model (the default is pgpe-train's; 'original': the first reproduction's)")
     ap.add_argument("--replot", nargs="+", metavar="PEERS_JSON",
                     help="only draw --figure from the peers.json of earlier runs (tasks merged)")
     args = ap.parse_args(argv)
     if args.calibrate_reach:
-        for what, ret, dist in calibrate_reach():
+        for what, ret, dist in calibrate_reach(args.reach_model):
             print(f"{what:40s} return {ret:7.3f}" + ("" if math.isnan(dist) else f"   hand {100 * dist:5.1f} cm from the target"))
         return {}
     if args.replot:
@@ -761,7 +774,9 @@ def main(argv: list[str] | None = None) -> dict:
     report: dict = {"base_seed": args.base_seed, "tasks": {}}
     md = []
     for name in args.task:
-        task = TASKS[name] if args.budget is None else dataclasses.replace(TASKS[name], budget=args.budget)
+        task = TASKS[name].with_reach_model(args.reach_model)
+        if args.budget is not None:
+            task = dataclasses.replace(task, budget=args.budget)
         seeds = 2 if args.quick else (args.seeds or SEEDS[name])
         print(f"{name}: {seeds} seeds (base seed {args.base_seed}), N = {task.episodes}, budget {task.budget}")
         tau0s = list(args.peer_tau0 or PEER_TAU0[name])

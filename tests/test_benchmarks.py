@@ -65,3 +65,21 @@ def test_peer_restarts_follow_the_rule_of_iw_pgpe_ob_plus():
     assert (got is None) == (expect is None)
     if got is not None:
         assert torch.equal(got[0], expect[0]) and torch.equal(got[1], expect[1])
+
+
+def test_peers_reach_task_runs_the_model_pgpe_train_runs():
+    """benchmarks/peers.py's reach-2dof is the task `pgpe-train env=reach_2dof` builds (the
+    default reach model, not a variant pinned in the benchmark), with that model's threshold;
+    `--reach-model original` swaps model and threshold together."""
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.config import TrainConfig
+
+    peers = _peers_harness()
+    cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig).env, OmegaConf.load(os.path.join(REPO, "configs", "env", "reach_2dof.yaml")))
+    task = peers.TASKS["reach_2dof"]
+    assert task.env_cfg().reach_model == cfg.reach_model
+    assert task.threshold == peers.REACH_THRESHOLDS[cfg.reach_model]
+    old = task.with_reach_model("original")
+    assert (old.env_cfg().reach_model, old.threshold) == ("original", peers.REACH_THRESHOLDS["original"])
+    assert peers.TASKS["mountain_car"].with_reach_model("original") == peers.TASKS["mountain_car"]
