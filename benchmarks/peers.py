@@ -126,13 +126,17 @@ MOUNTAIN_CAR_THRESHOLD = _goal_by_step(25) - 1e-9
 #: reach 3.5 (a random Θ that swings the hand past the target early scores well at γ = 0.9).
 REACH_THRESHOLDS = {"original": -0.5, "balanced": 3.5}
 
-#: the peers' grids per task, each bracketing the peer's best (the best is never an end point but
-#: where the end point is the smallest step that still moves in the budget): on mountain car the
-#: issue's {0.1, 0.5, 1.0}; on reach-2dof the best of that grid was its smallest value (0.1 for
-#: both peers on the reported seeds), so its grid goes down to 0.02 / 0.01
-EVOTORCH_LRS = {"mountain_car": (0.1, 0.5, 1.0), "reach_2dof": (0.02, 0.05, 0.1, 0.5)}
+#: the peers' grids per task (reach-2dof: per reach model), each bracketing the peer's best (the
+#: best is never an end point but where the end point is the smallest step that still moves in the
+#: budget): on mountain car the issue's {0.1, 0.5, 1.0}; on reach-2dof's original model the best
+#: of that grid was its smallest value (0.1 for both peers on the reported seeds), so its grid goes
+#: down to 0.02 / 0.01; on the balanced model the best of the original's grid was its largest
+#: value (evotorch 0.5, MushroomRL 1.0, on the reported seeds), so its grid goes up to 2 / 10
+EVOTORCH_LRS = {"mountain_car": (0.1, 0.5, 1.0), "reach_2dof/original": (0.02, 0.05, 0.1, 0.5),
+                "reach_2dof/balanced": (0.05, 0.1, 0.5, 1.0, 2.0)}
 EVOTORCH_STDEV_LR = 0.1
-MUSHROOM_EPS = {"mountain_car": (0.1, 1.0, 10.0), "reach_2dof": (0.01, 0.03, 0.1, 1.0)}
+MUSHROOM_EPS = {"mountain_car": (0.1, 1.0, 10.0), "reach_2dof/original": (0.01, 0.03, 0.1, 1.0),
+                "reach_2dof/balanced": (0.1, 1.0, 3.0, 10.0)}
 FINAL_SAMPLES = {"mountain_car": 100, "reach_2dof": 20}
 #: reported seeds per task (mountain car is cheap; the MuJoCo task costs ~1 min per method)
 SEEDS = {"mountain_car": 40, "reach_2dof": 20}
@@ -172,6 +176,11 @@ class Task:
         if self.reach_model is not None:
             cfg.reach_model = self.reach_model
         return cfg
+
+    @property
+    def grid_key(self) -> str:
+        """The key of the peers' grids: the task, and for a reach task its model."""
+        return self.name if self.reach_model is None else f"{self.name}/{self.reach_model}"
 
     def with_reach_model(self, model: str) -> Task:
         """The reach task on ``model`` with that model's threshold (:data:`REACH_THRESHOLDS`)."""
@@ -707,11 +716,11 @@ def run_task(task: Task, seeds: int, base_seed: int, peer_tau0s: list[float], it
         # with a wider initial search the grids scale with it: ClipUp's step by τ₀, the length
         # √eps of MushroomRL's step by τ₀ (eps by τ₀²)
         note = "" if tau0 == 1.0 else f", τ₀={tau0:g}"
-        for lr in EVOTORCH_LRS[task.name]:
+        for lr in EVOTORCH_LRS[task.grid_key]:
             r = run_evotorch(task, ev, eta0, lr * tau0, base_seed, tau0=tau0, iterations=iterations)
             r.setting += note
             add(r, tau0)
-        for eps in MUSHROOM_EPS[task.name]:
+        for eps in MUSHROOM_EPS[task.grid_key]:
             r = run_mushroom(task, ev, eta0, eps * tau0**2, base_seed, tau0=tau0, iterations=iterations)
             r.setting += note
             add(r, tau0)

@@ -83,3 +83,6 @@ def test_peers_reach_task_runs_the_model_pgpe_train_runs():
     old = task.with_reach_model("original")
     assert (old.env_cfg().reach_model, old.threshold) == ("original", peers.REACH_THRESHOLDS["original"])
     assert peers.TASKS["mountain_car"].with_reach_model("original") == peers.TASKS["mountain_car"]
+    for model in peers.REACH_THRESHOLDS:  # each model has its own peer grids
+        key = task.with_reach_model(model).grid_key
+        assert peers.EVOTORCH_LRS[key] and peers.MUSHROOM_EPS[key]
