@@ -86,3 +86,70 @@ def test_peers_reach_task_runs_the_model_pgpe_train_runs():
     for model in peers.REACH_THRESHOLDS:  # each model has its own peer grids
         key = task.with_reach_model(model).grid_key
         assert peers.EVOTORCH_LRS[key] and peers.MUSHROOM_EPS[key]
+
+
+def _ess_window_harness():
+    from ._benchmarks import load_benchmark
+
+    return load_benchmark("ess_window", "ess_window_harness_test")
+
+
+def test_max_ess_window_keeps_the_suffix_of_largest_ess():
+    """benchmarks/ess_window.py's rule: per trial, the newest K iterations whose weights have the
+    largest Kish ESS (the library's effective_sample_size on exactly those records), the smallest
+    such K on a tie; the newest iteration is always in."""
+    import math
+
+    import torch
+
+    from pgpe_rl.estimators import effective_sample_size
+
+    bench = _ess_window_harness()
+    g = torch.Generator().manual_seed(5)
+    its = torch.arange(6).repeat_interleave(4)  # 6 iterations of 4 records, oldest first
+    log_w = torch.randn(7, its.numel(), generator=g, dtype=torch.float64) * 1.5
+    log_w[0, :4] += 6.0  # one trial whose oldest iteration carries huge weights: dropped
+    log_w[1, 19] += 12.0  # one record of the second-newest iteration holds all the weight: K = 1
+    log_w[2] = 0.0
+    log_w[2, :4] = -math.inf  # equal weights, the oldest iteration weightless: a tie, K = 5
+    inside = bench.max_ess_window(log_w, its.expand(7, -1))
+    for b in range(7):
+        ess = [float(effective_sample_size(log_w[b, its > 5 - k])) for k in range(1, 7)]
+        k = int(inside[b].sum()) // 4
+        assert torch.equal(inside[b], its > 5 - k), b  # a suffix of whole iterations
+        assert ess[k - 1] == max(ess) and all(e < ess[k - 1] for e in ess[: k - 1]), (b, k, ess)
+    assert not bool(inside[0, :4].any())
+    assert int(inside[1].sum()) == 4 and int(inside[2].sum()) == 20
+
+
+def test_ess_window_offset_zeroes_a_records_weight_in_the_loss():
+    """The mechanism the script measures with: a record whose log q is raised by its offset drops
+    out of PGPELoss's IW-PGPE-OB estimate, baseline included; what remains is the estimate on the
+    records kept, times n_kept/N (both the fused and the composed path)."""
+    import torch
+    from tensordict import TensorDict
+
+    from pgpe_rl.distributions import GaussianHyperPolicy
+    from pgpe_rl.estimators import hyper_log_prob
+    from pgpe_rl.objectives import PGPELoss
+
+    bench = _ess_window_harness()
+    g = torch.Generator().manual_seed(2)
+    for n, d in ((12, 3), (600, 12)):  # the composition, and the fused kernel (n·d ≥ 4096)
+        eta0, tau0 = torch.randn(d, generator=g, dtype=torch.float64), torch.rand(d, generator=g, dtype=torch.float64) + 0.5
+        theta = eta0 + tau0 * torch.randn(n, d, generator=g, dtype=torch.float64)
+        log_q = hyper_log_prob(theta, eta0, tau0)
+        returns = -(theta - 0.3).square().sum(-1) + torch.randn(n, generator=g, dtype=torch.float64)
+        keep = torch.arange(n) >= n // 3
+
+        def grad(th, r, lq):
+            hp = GaussianHyperPolicy(eta0 + 0.05, tau0 * 0.97)
+            loss = PGPELoss(hp, baseline="optimal", weighting="importance", truncation=2.0)
+            out = loss(TensorDict({"theta": th, "return": r, "sample_log_prob": lq}, batch_size=[th.shape[0]]))
+            out["loss_pgpe"].backward()
+            return torch.cat([hp.eta.grad, hp.tau.grad]), out["baseline"]
+
+        g_off, b_off = grad(theta, returns, torch.where(keep, log_q, log_q + bench._OUTSIDE))
+        g_cut, b_cut = grad(theta[keep], returns[keep], log_q[keep])
+        torch.testing.assert_close(g_off, g_cut * (int(keep.sum()) / n), rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(b_off, b_cut, rtol=1e-9, atol=1e-12)
