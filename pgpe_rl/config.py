@@ -89,6 +89,11 @@ class Proposal(enum.StrEnum):
     mixture = "mixture"  # against the window's mixture of samplers (the balance heuristic; beyond the thesis)
 
 
+class ReuseWindow(enum.StrEnum):
+    fixed = "fixed"  # the last algo.window iterations (all where null), the thesis
+    max_ess = "max_ess"  # of those, per trial the newest K with the largest ESS (beyond the thesis)
+
+
 class OptimizerKind(enum.StrEnum):
     normalized = "normalized"
     sgd = "sgd"
@@ -231,6 +236,10 @@ class AlgoConfig:
     # Sehnke et al.'s PGPE implementation.
     xi: float = 0.1
     window: Optional[int] = None  # iterations of records reused (K); None keeps all
+    # fixed: every record of the window | max_ess: per trial and step, the newest K ≤ window
+    # iterations whose weights have the largest ESS (pgpe_rl.estimators.max_ess_window; IW-PGPE
+    # with the sampler proposal, baseline optimal or none; beyond the thesis, docs/winning.md)
+    reuse_window: ReuseWindow = ReuseWindow.fixed
     shaping: Shaping = Shaping.none  # fitness shaping of the returns (beyond the thesis)
     natural: bool = False  # natural gradient of p(θ|ρ): (τ², τ²/2) per coordinate
     # How the REINFORCE family updates (M, σ): gradient (the loss module + optimizer: REINFORCE,
@@ -510,6 +519,16 @@ def _validate_algo(c: DictConfig) -> None:
         _fail("algo.window", a.window, "must be ≥ 1 or null (keep all)")
     if a.baseline == "moving" and a.weighting != "none":
         _fail("algo.baseline", a.baseline, f"the moving average is on-policy; it needs algo.weighting=none, not {a.weighting}")
+    if a.reuse_window != "fixed":
+        needs = {"algo.family": (a.family, "pgpe"), "algo.weighting": (a.weighting, "importance"),
+                 "algo.proposal": (a.proposal, "sampler"), "algo.symmetric": (a.symmetric, False),
+                 "algo.self_normalize": (a.self_normalize, False), "algo.leave_one_out": (a.leave_one_out, False),
+                 "algo.shaping": (a.shaping, "none")}
+        bad = [f"{k}={v} (needs {want})" for k, (v, want) in needs.items() if v != want]
+        if a.baseline not in ("optimal", "none"):
+            bad.append(f"algo.baseline={a.baseline} (needs optimal or none)")
+        if bad:
+            _fail("algo.reuse_window", a.reuse_window, "the max-ESS window is an option of IW-PGPE: " + "; ".join(bad))
     if a.proposal != "sampler" and (a.weighting != "importance" or a.family != "pgpe"):
         _fail("algo.proposal", a.proposal, f"needs algo.weighting=importance and algo.family=pgpe; got {a.weighting}, {a.family}")
     if (a.truncation is not None or a.self_normalize) and a.weighting != "importance":

@@ -229,7 +229,7 @@ class _Run:
             self.loss = PGPELoss(
                 self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
                 self_normalize=a.self_normalize, xi=a.xi, leave_one_out=a.leave_one_out, shaping=a.shaping, natural=a.natural,
-                proposal=str(a.proposal),
+                proposal=str(a.proposal), reuse_window=str(a.reuse_window),
             )
             tensors = [self.params.eta, self.params.tau]
             self.store = EpisodeStore(a.window, theta_dim=d, **store)

@@ -28,6 +28,7 @@ from pgpe_rl.estimators.bounds import (
 )
 from pgpe_rl.estimators.importance import (
     effective_sample_size,
+    max_ess_window,
     iw_pgpe_gradient,
     iw_pgpe_ob_gradient,
     log_importance_weights,
@@ -95,6 +96,7 @@ __all__ = [
     "centered_ranks",
     "clamp_tau",
     "effective_sample_size",
+    "max_ess_window",
     "enac_gradient",
     "enac_regression",
     "excess_variance",

@@ -14,6 +14,7 @@ import torch
 from pgpe_rl.estimators._checks import (
     check_finite,
     check_hyper_params,
+    check_log_weights,
     check_per_sample,
     check_samples,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "truncate_log_weights",
     "self_normalize_log_weights",
     "effective_sample_size",
+    "max_ess_window",
     "log_importance_weight_range",
     "iw_pgpe_gradient",
     "iw_pgpe_ob_gradient",
@@ -148,6 +150,34 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
     return torch.exp(
         2.0 * torch.logsumexp(log_weights, -1) - torch.logsumexp(2.0 * log_weights, -1)
     )
+
+
+def max_ess_window(log_weights: torch.Tensor, iteration: torch.Tensor) -> torch.Tensor:
+    """The reuse window sized by effective sample size (beyond the thesis; issue 13): per trial,
+    the records of the newest K iterations of those given, K maximising Kish's ESS of their
+    weights, (Σ w)²/Σ w² (:func:`effective_sample_size`); the smallest such K on a tie.
+
+    An old iteration whose records weigh little at the current ρ adds to the ESS; one that holds
+    a few large weights (a stale sampler the search has moved away from) lowers it, and is left
+    out together with every older one. With weights truncated at c (§4.3.3) no record outweighs
+    the others by more than c/min w, so K is then mostly the whole window.
+
+    Args:
+        log_weights: ``[*B, N]`` log wₙ after any truncation; −inf allowed, NaN and +inf not.
+        iteration: ``[*B, N]`` or ``[N]`` integer iteration of each record (any order).
+
+    Returns:
+        ``[*B, N]`` bool: the records kept (always the newest iteration's).
+    """
+    check_log_weights(log_weights, log_weights.shape[:-1], log_weights.shape[-1])
+    iteration = iteration.expand_as(log_weights)
+    w = (log_weights - log_weights.amax(-1, keepdim=True)).exp()  # ≤ 1, one of them 1 per trial
+    its = torch.unique(iteration)  # ascending
+    masks = torch.stack([iteration >= t for t in its.flip(0)])  # [K, *B, N]: the newest k = 1, 2, … iterations
+    wk = w * masks
+    ess = wk.sum(-1).square() / wk.square().sum(-1).clamp_min(torch.finfo(w.dtype).tiny)  # [K, *B]
+    best = ess.argmax(0)  # the first maximum: the smallest K
+    return torch.take_along_dim(masks, best[None, ..., None], 0)[0]
 
 
 def log_importance_weight_range(

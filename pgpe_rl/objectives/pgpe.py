@@ -28,7 +28,7 @@ from pgpe_rl.estimators import (
 )
 from pgpe_rl.estimators._fused import fused_applicable, fused_iw_pgpe_ob
 from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
-from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS
+from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS, max_ess_window
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_per_record
 
 __all__ = ["PGPELoss", "EstimatorSurrogate", "PGPEEstimate"]
@@ -118,6 +118,7 @@ def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
 Baseline = Literal["none", "moving", "optimal", "optimal_per_coordinate"]
 Weighting = Literal["none", "naive", "importance"]
 Proposal = Literal["sampler", "mixture"]
+ReuseWindow = Literal["fixed", "max_ess"]
 Shaping = Literal["none", "centered_rank"]
 
 
@@ -185,6 +186,15 @@ class PGPELoss(SampleReuseLoss):
             mixture of samplers (the balance heuristic of multiple importance sampling; not in the
             thesis: :func:`pgpe_rl.estimators.mixture_log_prob`, from the records'
             ``sampler_eta``/``sampler_tau``, grouped by ``iteration``).
+        reuse_window: ``"fixed"``: every record passed in is used (the store's window, the
+            thesis); ``"max_ess"``: per trial, only the records of the newest K iterations, K
+            maximising the ESS of their (truncated) weights at ρ
+            (:func:`pgpe_rl.estimators.max_ess_window`, from the records' ``iteration``); the
+            estimate is then the one on those records, 1/n_K Σ over them (not in the thesis).
+            For IW-PGPE(-OB) with ``proposal="sampler"``, without ``symmetric``,
+            ``self_normalize`` or ``leave_one_out``; it takes the composition, not the fused
+            kernel: the dropped records enter as log w = −inf and the kept ones' weights carry
+            the factor N/n_K, which leaves b* unchanged (it is invariant to a common factor).
 
     The moving-average state (one value per trial) is the buffer ``moving_baseline``; each
     forward call is one update of it.
@@ -220,6 +230,7 @@ class PGPELoss(SampleReuseLoss):
         shaping: Shaping = "none",
         natural: bool = False,
         proposal: Proposal = "sampler",
+        reuse_window: ReuseWindow = "fixed",
     ) -> None:
         if shaping not in ("none", "centered_rank"):
             raise ValueError(f"shaping must be 'none' or 'centered_rank'; got {shaping!r}")
@@ -227,6 +238,16 @@ class PGPELoss(SampleReuseLoss):
             raise ValueError(f"proposal must be 'sampler' or 'mixture'; got {proposal!r}")
         if proposal == "mixture" and weighting != "importance":
             raise ValueError(f"proposal='mixture' weighs records by importance: it needs weighting='importance', not {weighting!r}")
+        if reuse_window not in ("fixed", "max_ess"):
+            raise ValueError(f"reuse_window must be 'fixed' or 'max_ess'; got {reuse_window!r}")
+        if reuse_window == "max_ess":
+            unsupported = {"weighting='importance'": weighting == "importance", "proposal='sampler'": proposal == "sampler",
+                           "baseline 'optimal' or 'none'": baseline in ("optimal", "none"), "symmetric=False": not symmetric,
+                           "self_normalize=False": not self_normalize, "leave_one_out=False": not leave_one_out,
+                           "shaping='none'": shaping == "none"}
+            missing = [k for k, ok in unsupported.items() if not ok]
+            if missing:
+                raise ValueError(f"reuse_window='max_ess' needs {', '.join(missing)}")
         super().__init__(
             hyper_policy.batch_shape, hyper_policy.eta, baseline=baseline, weighting=weighting, truncation=truncation,
             self_normalize=self_normalize, xi=xi, leave_one_out=leave_one_out,
@@ -236,6 +257,7 @@ class PGPELoss(SampleReuseLoss):
         self.shaping = shaping
         self.natural = bool(natural)
         self.proposal = proposal
+        self.reuse_window = reuse_window
 
     def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
@@ -244,6 +266,8 @@ class PGPELoss(SampleReuseLoss):
                 keys += [self.tensor_keys.sampler_eta, self.tensor_keys.sampler_tau]
             else:
                 keys.append(self.tensor_keys.sample_log_prob)
+        if self.reuse_window == "max_ess":
+            keys.append(self.tensor_keys.iteration)
         return keys
 
     def _mixture_log_prob(self, td: TensorDictBase, theta: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -270,8 +294,9 @@ class PGPELoss(SampleReuseLoss):
             c_eta, c_tau = c_eta * n_eta.unsqueeze(-2), c_tau * n_tau.unsqueeze(-2)
         return used, unscale(c_eta, s_eta), unscale(c_tau, s_tau), b, log_w, truncated
 
-    def _scaled_coefficients(self, theta, returns, log_q, eta, tau):
-        """The coefficients as exp(scale) ĉ (:func:`scaled_advantage_coefficients`)."""
+    def _scaled_coefficients(self, theta, returns, log_q, eta, tau, iteration=None):
+        """The coefficients as exp(scale) ĉ (:func:`scaled_advantage_coefficients`); with
+        ``iteration`` (``reuse_window="max_ess"``) on the max-ESS window of each trial."""
         kind = self.baseline_type
         if self.symmetric and self.weighting == "none":
             plus, r_plus, r_minus = symmetric_split(theta, returns, eta, tau)
@@ -287,8 +312,17 @@ class PGPELoss(SampleReuseLoss):
             c_eta, c_tau = symmetric_coefficients(r_plus, r_minus, b)
             return plus, c_eta, c_tau, None, None, b, None, None
         log_w = truncated = None
+        log_w_est = None  # the log-weights the estimate uses, where they differ from log_w
         if self.weighting == "importance":
             log_w, truncated = self._post_process(log_importance_weights(theta, eta, tau, log_q))
+            if iteration is not None:
+                keep = max_ess_window(log_w, iteration)
+                log_w = log_w.masked_fill(~keep, -math.inf)
+                if truncated is not None:
+                    truncated = truncated & keep
+                # the kept weights × N/n_K: (1/N) Σ over the window is then 1/n_K Σ over the kept
+                n_keep = keep.sum(-1, keepdim=True).to(log_w.dtype)
+                log_w_est = log_w + (math.log(log_w.shape[-1]) - n_keep.log())
         if kind == "none":
             b = 0.0
         elif kind == "moving":
@@ -299,7 +333,7 @@ class PGPELoss(SampleReuseLoss):
             b = pgpe_optimal_baseline_blockwise(theta, returns, eta, tau, log_w, self.leave_one_out)
         else:
             b = pgpe_optimal_baseline(theta, returns, eta, tau, log_w, self.leave_one_out)
-        c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, b, log_w)
+        c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, b, log_w if log_w_est is None else log_w_est)
         return theta, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated
 
     def _fused_applies(self, theta: torch.Tensor) -> bool:
@@ -309,11 +343,15 @@ class PGPELoss(SampleReuseLoss):
             and theta.shape[-2] * theta.shape[-1] >= _FUSED_MIN_ELEMENTS
         )
 
-    def estimate(self, theta, returns, log_q, eta, tau) -> PGPEEstimate:
+    def estimate(self, theta, returns, log_q, eta, tau, iteration=None) -> PGPEEstimate:
         """The estimate at ρ = (eta, tau) (detached), once: the fused kernel where it applies
-        (class docstring), the composition otherwise. Updates the moving-average state."""
+        (class docstring), the composition otherwise. Updates the moving-average state. With
+        ``iteration`` (``[*B, n]`` or ``[n]``; ``reuse_window="max_ess"``) on each trial's
+        max-ESS window, by the composition."""
         if self.shaping == "centered_rank":
             returns = centered_ranks(returns)
+        if iteration is not None:
+            return self._composed(theta, returns, log_q, eta, tau, iteration)
         if self._fused_applies(theta) and fused_applicable(theta, returns, eta, tau, log_q):
             out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, self.truncation, details=True)
             if out is not None and out.finite:
@@ -336,8 +374,9 @@ class PGPELoss(SampleReuseLoss):
             c_eta = c_tau = c_bar.expand_as(tau)
         return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess)
 
-    def _composed(self, theta, returns, log_q, eta, tau) -> PGPEEstimate:
-        used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(theta, returns, log_q, eta, tau)
+    def _composed(self, theta, returns, log_q, eta, tau, iteration=None) -> PGPEEstimate:
+        used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(
+            theta, returns, log_q, eta, tau, iteration)
         if self.natural:
             n_eta, n_tau = natural_gradient_scale(tau)
             c_eta, c_tau = c_eta * n_eta.unsqueeze(-2), c_tau * n_tau.unsqueeze(-2)
@@ -377,9 +416,12 @@ class PGPELoss(SampleReuseLoss):
             log_q = self._mixture_log_prob(td, theta, batch)
         elif self.weighting == "importance":
             log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
+        iteration = None
+        if self.reuse_window == "max_ess":
+            iteration = read_per_record(td, keys.iteration, batch, (), "iteration", None)
         eta_d, tau_d = eta.detach(), tau.detach()
         with torch.no_grad():
-            est = self.estimate(theta, returns, log_q, eta_d, tau_d)
+            est = self.estimate(theta, returns, log_q, eta_d, tau_d, iteration)
         loss = EstimatorSurrogate.apply(eta, tau, eta_d, tau_d, est)
         g = est.grad
         grad_norm = torch.linalg.vector_norm(torch.cat((g.eta, g.tau), -1), dim=-1)  # ‖∇ρĴ‖ over both blocks

@@ -182,3 +182,32 @@ def test_the_mixture_density_is_the_count_weighted_mean_of_the_samplers(gen):
         mixture_log_prob(theta, s_eta, s_tau, groups[:4])
     with pytest.raises(ValueError, match="sampler_eta and sampler_tau must have theta's shape"):
         mixture_log_prob(theta, eta_p, tau_p)
+
+
+def test_max_ess_window_keeps_the_suffix_of_largest_ess():
+    """Per trial the newest K iterations whose weights have the largest Kish ESS (the library's
+    effective_sample_size on exactly those records), the smallest such K on a tie; the newest
+    iteration is always in; iterations in any order of the records."""
+    import math
+
+    from pgpe_rl.estimators import effective_sample_size, max_ess_window
+
+    g = torch.Generator().manual_seed(5)
+    its = torch.arange(6).repeat_interleave(4)  # 6 iterations of 4 records, oldest first
+    log_w = torch.randn(7, its.numel(), generator=g, dtype=torch.float64) * 1.5
+    log_w[0, :4] += 6.0  # one trial whose oldest iteration carries huge weights: dropped
+    log_w[1, 19] += 12.0  # one record of the second-newest iteration holds all the weight: K = 1
+    log_w[2] = 0.0
+    log_w[2, :4] = -math.inf  # equal weights, the oldest iteration weightless: a tie, K = 5
+    inside = max_ess_window(log_w, its)
+    for b in range(7):
+        ess = [float(effective_sample_size(log_w[b, its > 5 - k])) for k in range(1, 7)]
+        k = int(inside[b].sum()) // 4
+        assert torch.equal(inside[b], its > 5 - k), b  # a suffix of whole iterations
+        assert ess[k - 1] == max(ess) and all(e < ess[k - 1] for e in ess[: k - 1]), (b, k, ess)
+    assert not bool(inside[0, :4].any())
+    assert int(inside[1].sum()) == 4 and int(inside[2].sum()) == 20
+    perm = torch.randperm(its.numel(), generator=g)  # the records in another order: the same choice
+    assert torch.equal(max_ess_window(log_w[:, perm], its[perm]), inside[:, perm])
+    with pytest.raises(ValueError, match="log_weights"):
+        max_ess_window(torch.full((2, 24), math.nan, dtype=torch.float64), its)

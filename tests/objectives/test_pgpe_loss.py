@@ -525,3 +525,75 @@ def test_mixture_proposal_weighs_each_record_against_the_window_of_samplers(gen)
     assert not torch.allclose(grads["mixture"], grads["sampler"])
     with pytest.raises(KeyError, match="sampler_eta"):
         PGPELoss(hp, weighting="importance", proposal="mixture")(td.exclude("sampler_eta"))
+
+
+def _drifting_window(seed: int, trials: int, iters: int, per_iter: int, d: int):
+    """A window of ``iters`` iterations per trial, each drawn from its own ρ′ (older ones farther
+    from the current ρ and wider), oldest first, with the iteration and log q of each record."""
+    g = torch.Generator().manual_seed(seed)
+    eta = torch.randn(trials, d, generator=g, dtype=D64)
+    tau = 0.5 + torch.rand(trials, d, generator=g, dtype=D64)
+    thetas, log_qs = [], []
+    for k in range(iters):
+        age = iters - 1 - k
+        eta_k = eta + 0.4 * age * tau * torch.randn(trials, d, generator=g, dtype=D64)
+        tau_k = tau * (1.0 + 0.3 * age * torch.rand(trials, d, generator=g, dtype=D64))
+        th = eta_k[:, None] + tau_k[:, None] * torch.randn(trials, per_iter, d, generator=g, dtype=D64)
+        thetas.append(th)
+        log_qs.append(hyper_log_prob(th, eta_k, tau_k))
+    theta, log_q = torch.cat(thetas, 1), torch.cat(log_qs, 1)
+    returns = -(theta - 0.5).square().sum(-1) + 0.3 * torch.randn(theta.shape[:-1], generator=g, dtype=D64)
+    iteration = torch.arange(iters).repeat_interleave(per_iter).expand(trials, -1).clone()
+    # the search has moved since the newest draw, and narrowed
+    eta = eta + 0.6 * tau * torch.randn(trials, d, generator=g, dtype=D64)
+    tau = 0.6 * tau
+    records = TensorDict({"theta": theta, "return": returns, "sample_log_prob": log_q, "iteration": iteration},
+                         batch_size=[trials, iters * per_iter])
+    return eta, tau, records
+
+
+@pytest.mark.parametrize("truncation", [None, 2.0])
+@pytest.mark.parametrize("baseline", ["optimal", "none"])
+def test_max_ess_window_is_the_estimate_on_each_trials_kept_records(truncation, baseline):
+    """reuse_window='max_ess': per trial, −∇ρ loss, b* and the ESS are those of PGPELoss on that
+    trial's newest K iterations alone (the K of max_ess_window), trials choosing different K."""
+    from pgpe_rl.estimators import max_ess_window
+
+    eta, tau, records = _drifting_window(16, trials=6, iters=5, per_iter=4, d=3)
+    hp = GaussianHyperPolicy(eta.clone(), tau.clone())
+    loss = PGPELoss(hp, baseline=baseline, weighting="importance", truncation=truncation, reuse_window="max_ess")
+    out = loss(records)
+    out["loss_pgpe"].backward()
+    log_w, _ = truncate_log_weights(log_importance_weights(records["theta"], eta, tau, records["sample_log_prob"]), truncation)
+    keep = max_ess_window(log_w, records["iteration"])
+    kept = keep.sum(-1).tolist()
+    assert len(set(kept)) > 1 and min(kept) < keep.shape[-1], kept  # the rule bites, differently per trial
+    for b in range(eta.shape[0]):
+        sub = records[b][keep[b]]
+        hp_b = GaussianHyperPolicy(eta[b].clone(), tau[b].clone())
+        ref = PGPELoss(hp_b, baseline=baseline, weighting="importance", truncation=truncation)(sub)
+        ref["loss_pgpe"].backward()
+        torch.testing.assert_close(hp.eta.grad[b], hp_b.eta.grad, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(hp.tau.grad[b], hp_b.tau.grad, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(out["baseline"][b], ref["baseline"], rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(out["ess"][b], ref["ess"], rtol=1e-10, atol=1e-12)
+    fixed = PGPELoss(GaussianHyperPolicy(eta.clone(), tau.clone()), baseline=baseline, weighting="importance",
+                     truncation=truncation)(records)
+    assert not torch.allclose(fixed["ess"], out["ess"])  # and it is not the fixed window
+
+
+def test_max_ess_window_needs_what_it_supports():
+    hp = GaussianHyperPolicy(torch.zeros(2), torch.ones(2))
+    for kwargs, text in [({"weighting": "naive"}, "weighting='importance'"),
+                         ({"weighting": "importance", "symmetric": True}, "symmetric=False"),
+                         ({"weighting": "importance", "baseline": "moving"}, "baseline 'optimal' or 'none'"),
+                         ({"weighting": "importance", "proposal": "mixture"}, "proposal='sampler'"),
+                         ({"weighting": "importance", "shaping": "centered_rank"}, "shaping='none'")]:
+        with pytest.raises(ValueError, match=text):
+            PGPELoss(hp, reuse_window="max_ess", **kwargs)
+    with pytest.raises(ValueError, match="reuse_window must be"):
+        PGPELoss(hp, weighting="importance", reuse_window="ess")
+    loss = PGPELoss(hp, weighting="importance", reuse_window="max_ess")
+    records = TensorDict({"theta": torch.zeros(3, 2), "return": torch.zeros(3), "sample_log_prob": torch.zeros(3)}, batch_size=[3])
+    with pytest.raises(KeyError, match="iteration"):
+        loss(records)

@@ -34,6 +34,7 @@ BAD_CHOICES = [
     ("algo.shaping=rank", "algo.shaping", "none, centered_rank"),
     ("algo.update_rule=newton", "algo.update_rule", "gradient, natural, em"),
     ("algo.reward_transform=square", "algo.reward_transform", "shift, exp, none"),
+    ("algo.reuse_window=ess", "algo.reuse_window", "fixed, max_ess"),
     ("env.name=nowhere", "env.name", "toy, cartpole, mountain_car, reach_2dof, reach_4dof, reach_9dof, gym"),
     ("env.features=rbf", "env.features", "auto, identity, identity_bias, cartpole_kernels, mountain_car_kernels"),
     ("env.dtype=float16", "env.dtype", "float32, float64"),
@@ -231,6 +232,12 @@ def test_multirun_over_seeds(tmp_path):
      r"algo\.restart\.fresh_eta=True: applies to restarts: set algo\.restart\.patience too"),
     (["algo=iw_pgpe_ob", "algo.restart.keep_best=true"], r"algo\.restart\.keep_best=True: applies to restarts"),
     (["algo=iw_pgpe_ob", "algo.restart.ties_are_progress=true"], r"algo\.restart\.ties_are_progress=True: applies to restarts"),
+    (["algo=pgpe_ob", "algo.reuse_window=max_ess"], r"algo\.reuse_window='max_ess': .*algo\.weighting=none \(needs importance\)"),
+    (["algo=iw_reinforce_ob", "algo.reuse_window=max_ess"], r"algo\.reuse_window='max_ess': .*algo\.family=reinforce \(needs pgpe\)"),
+    (["algo=iw_pgpe_ob_plus", "algo.reuse_window=max_ess", "algo.baseline=optimal_per_coordinate"],
+     r"algo\.reuse_window='max_ess': .*algo\.baseline=optimal_per_coordinate \(needs optimal or none\)"),
+    (["algo=iw_pgpe_ob_plus", "algo.reuse_window=max_ess", "algo.proposal=mixture"],
+     r"algo\.reuse_window='max_ess': .*algo\.proposal=mixture \(needs sampler\)"),
 ])
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):
