@@ -119,7 +119,8 @@ MOUNTAIN_CAR_THRESHOLD = _goal_by_step(25) - 1e-9
 #: ``original``: 0.53 at the posture closest to the target (gravity sags the hand 2.5 cm off),
 #: 1.91 raised 0.05 rad against the sag (0.3 cm off), −0.66 and −0.83 with the hand 5.5 and
 #: 5.2 cm away, −1.9 at 8 cm, −2.7 to −3.4 at 13 cm, −5.0 at 24 cm; θ ~ N(0, I) scores −8.4
-#: (median) and −2.3 (99th percentile of 2000), and 0.3 % of those θ reach −0.5.
+#: (median) and −2.3 (99th percentile of 2000), and 0.3 % of those θ reach −0.5. The first step,
+#: the same for every Θ, costs 3.85 whatever the policy.
 #: ``balanced`` (decided by the rule before any comparison was run on it): 4.23 closest (2.6 cm),
 #: 5.74 raised (0.3 cm), 3.20 and 2.92 at 5.5 and 5.3 cm, 1.90 at 8 cm, 0.46 to 1.07 at 13 cm,
 #: −0.97 at 24 cm; θ ~ N(0, I): −0.61 (median), 4.35 (99th percentile), and 3.5 % of those θ
