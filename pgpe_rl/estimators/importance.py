@@ -172,12 +172,14 @@ def max_ess_window(log_weights: torch.Tensor, iteration: torch.Tensor) -> torch.
     check_log_weights(log_weights, log_weights.shape[:-1], log_weights.shape[-1])
     iteration = iteration.expand_as(log_weights)
     w = (log_weights - log_weights.amax(-1, keepdim=True)).exp()  # ≤ 1, one of them 1 per trial
-    its = torch.unique(iteration)  # ascending
-    masks = torch.stack([iteration >= t for t in its.flip(0)])  # [K, *B, N]: the newest k = 1, 2, … iterations
-    wk = w * masks
-    ess = wk.sum(-1).square() / wk.square().sum(-1).clamp_min(torch.finfo(w.dtype).tiny)  # [K, *B]
-    best = ess.argmax(0)  # the first maximum: the smallest K
-    return torch.take_along_dim(masks, best[None, ..., None], 0)[0]
+    its, where = torch.unique(iteration, return_inverse=True)  # ascending
+    age = its.numel() - 1 - where  # 0: the newest iteration
+    sums = w.new_zeros((*w.shape[:-1], its.numel()))
+    s1 = sums.scatter_add(-1, age, w).cumsum(-1)  # Σ w over the newest k = 1, 2, … iterations
+    s2 = sums.scatter_add(-1, age, w * w).cumsum(-1)
+    ess = s1.square() / s2.clamp_min(torch.finfo(w.dtype).tiny)  # [*B, K]
+    best = ess.argmax(-1, keepdim=True)  # the first maximum: the smallest K
+    return iteration >= its.flip(0)[best]  # from the oldest iteration kept on
 
 
 def log_importance_weight_range(
