@@ -179,9 +179,11 @@ class SampleReuseLoss(RecordKeysLoss):
             log_w = self_normalize_log_weights(log_w)
         return log_w, truncated
 
-    def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor, ess=None):
+    def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor, ess=None,
+                n_kept=None):
         """The output TensorDict: the loss and the diagnostics (``ess`` where the estimator
-        computed it already)."""
+        computed it already; ``n_kept`` [*B]: the records each trial's estimate used, where that
+        is fewer than those passed, the denominator of ``frac_truncated``)."""
         from tensordict import TensorDict
 
         from pgpe_rl.estimators import effective_sample_size
@@ -198,7 +200,8 @@ class SampleReuseLoss(RecordKeysLoss):
                 if truncated is None:  # no truncation
                     frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
                 else:
-                    frac = truncated.sum(-1, dtype=like.dtype).div_(truncated.shape[-1])
+                    frac = truncated.sum(-1, dtype=like.dtype)
+                    frac = frac.div_(truncated.shape[-1]) if n_kept is None else frac / n_kept.to(like.dtype)
         return TensorDict(
             {
                 self._LOSS_KEY: loss,

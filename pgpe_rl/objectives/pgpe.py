@@ -195,6 +195,8 @@ class PGPELoss(SampleReuseLoss):
             ``self_normalize`` or ``leave_one_out``; it takes the composition, not the fused
             kernel: the dropped records enter as log w = −inf and the kept ones' weights carry
             the factor N/n_K, which leaves b* unchanged (it is invariant to a common factor).
+            The diagnostics ``ess``, ``max_log_weight`` and ``frac_truncated`` are then those
+            of the kept records; ``n_records`` counts the records passed in.
 
     The moving-average state (one value per trial) is the buffer ``moving_baseline``; each
     forward call is one update of it.
@@ -425,4 +427,7 @@ class PGPELoss(SampleReuseLoss):
         loss = EstimatorSurrogate.apply(eta, tau, eta_d, tau_d, est)
         g = est.grad
         grad_norm = torch.linalg.vector_norm(torch.cat((g.eta, g.tau), -1), dim=-1)  # ‖∇ρĴ‖ over both blocks
-        return self._output(loss, est.baseline, est.log_weights, est.truncated, grad_norm, est.n_used, batch, eta, est.ess)
+        # max_ess: the dropped records carry log w = −inf; frac_truncated counts over the kept ones
+        n_kept = None if iteration is None else est.log_weights.isfinite().sum(-1)
+        return self._output(loss, est.baseline, est.log_weights, est.truncated, grad_norm, est.n_used, batch, eta, est.ess,
+                            n_kept)

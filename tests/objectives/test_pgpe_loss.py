@@ -577,6 +577,10 @@ def test_max_ess_window_is_the_estimate_on_each_trials_kept_records(truncation, 
         torch.testing.assert_close(hp.tau.grad[b], hp_b.tau.grad, rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(out["baseline"][b], ref["baseline"], rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(out["ess"][b], ref["ess"], rtol=1e-10, atol=1e-12)
+        for key in ("max_log_weight", "frac_truncated"):  # the diagnostics, too, are the kept records'
+            torch.testing.assert_close(out[key][b], ref[key], rtol=1e-10, atol=1e-12)
+    if truncation is not None:
+        assert bool((out["frac_truncated"] > 0).any())  # the fraction is tested where something is capped
     fixed = PGPELoss(GaussianHyperPolicy(eta.clone(), tau.clone()), baseline=baseline, weighting="importance",
                      truncation=truncation)(records)
     assert not torch.allclose(fixed["ess"], out["ess"])  # and it is not the fixed window
