@@ -285,17 +285,6 @@ class PGPELoss(SampleReuseLoss):
         return mixture_log_prob(theta, s_eta, s_tau, groups)
 
     # -- the estimator, without gradient -------------------------------------------------
-    def coefficients(self, theta, returns, log_q, eta, tau):
-        """(samples used, c_eta, c_tau, baseline, log_weights, truncated mask) — no gradient; the
-        coefficients in linear space (±inf where they overflow)."""
-        if self.shaping == "centered_rank":
-            returns = centered_ranks(returns)
-        used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(theta, returns, log_q, eta, tau)
-        if self.natural:
-            n_eta, n_tau = natural_gradient_scale(tau)
-            c_eta, c_tau = c_eta * n_eta.unsqueeze(-2), c_tau * n_tau.unsqueeze(-2)
-        return used, unscale(c_eta, s_eta), unscale(c_tau, s_tau), b, log_w, truncated
-
     def _scaled_coefficients(self, theta, returns, log_q, eta, tau, iteration=None):
         """The coefficients as exp(scale) ĉ (:func:`scaled_advantage_coefficients`); with
         ``iteration`` (``reuse_window="max_ess"``) on the max-ESS window of each trial."""
