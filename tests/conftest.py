@@ -14,6 +14,16 @@ import pytest
 import torch
 
 
+@pytest.fixture(params=["torch", "numba"])
+def fused_backend(request, monkeypatch):
+    """The form of the fused kernel's one pass over chunked records (``_fused.BACKEND``): a test
+    module that uses this fixture runs every case under the torch ops and the compiled loop."""
+    from pgpe_rl.estimators import _fused
+
+    monkeypatch.setattr(_fused, "BACKEND", request.param)
+    return request.param
+
+
 @pytest.fixture
 def gen():
     """A fresh, fixed-seed CPU generator per test."""

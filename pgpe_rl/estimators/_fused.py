@@ -21,6 +21,11 @@ an exactly zero gradient, and so that Σ w R′ x and b′ Σ w x do not cancel 
 of the returns. Records that fit one chunk are done on whole tensors with the coefficients
 w (R − b) formed directly (:func:`_whole`: fewer ops, which is what counts at that size).
 
+The pass itself runs as a compiled loop (:mod:`pgpe_rl.estimators._fused_numba`, numba) for
+CPU float32/float64 records: it reads each row of θ once and does the row's arithmetic while it
+is in L1, 4–6× faster than the torch ops over chunks at d = 10³ (``benchmarks/estimator.py``);
+the torch ops stay for other devices and dtypes (``backend``), and the tests run both.
+
 Log space: each chunk's weights are exp(log w − mₖ) with mₖ its largest log-weight, the chunk
 sums are combined with exp(mₖ − m), m the overall largest, and exp(m)/N is applied last, so no
 weight is formed outside [0, 1].
@@ -48,6 +53,7 @@ from typing import NamedTuple
 
 import torch
 
+from pgpe_rl.estimators import _fused_numba
 from pgpe_rl.estimators.baselines import unscale as _unscale
 
 __all__ = ["fused_iw_pgpe_ob", "fused_applicable", "robust_ob_coefficients", "FusedResult", "DEFAULT_CHUNK_BYTES"]
@@ -68,6 +74,10 @@ _TILE_WIDTH = 256
 # dtype's log-range, as baselines._may_overflow) exp(m) times returns and scores may overflow.
 # Either way the robust coefficients and a second pass take over.
 _DOMINANT = 0.5
+
+# Which form runs the one pass over chunked records where the caller does not say (see
+# fused_iw_pgpe_ob): "auto", "torch" or "numba". The tests run every chunked case under both.
+BACKEND = "auto"
 
 
 def _big_log_weight(dtype: torch.dtype) -> float:
@@ -180,11 +190,16 @@ def fused_iw_pgpe_ob(
     truncation: float | None = None,
     chunk_elements: int | None = None,
     details: bool = False,
+    backend: str | None = None,
 ) -> FusedResult | None:
     """One pass of IW-PGPE-OB (Thm 4.2; truncated, §4.3.3, with ``truncation=c``).
 
     Inputs must satisfy :func:`fused_applicable`. ``chunk_elements`` is the size of one chunk
-    buffer (all trials together); ``None`` means ``DEFAULT_CHUNK_BYTES`` of the dtype.
+    buffer (all trials together); ``None`` means ``DEFAULT_CHUNK_BYTES`` of the dtype. Records
+    that fit one chunk are done on whole tensors; more take the one pass, which ``backend``
+    runs: ``"auto"`` the compiled loop (:mod:`pgpe_rl.estimators._fused_numba`) for CPU float32
+    and float64 records and torch ops otherwise, ``"torch"`` torch ops, ``"numba"`` the compiled
+    loop (an error where it does not apply); ``None``, the module's ``BACKEND`` (``"auto"``).
     ``details=False`` leaves ``truncated``, ``mean_coef`` and ``ess`` of the result ``None`` (what
     the loss module needs beyond the estimate).
 
@@ -200,9 +215,16 @@ def fused_iw_pgpe_ob(
         chunk_elements = DEFAULT_CHUNK_BYTES // theta.element_size()
     if not chunk_elements >= 1:
         raise ValueError(f"chunk_elements must be ≥ 1; got {chunk_elements!r}")
+    backend = BACKEND if backend is None else backend
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"backend must be 'auto', 'torch' or 'numba'; got {backend!r}")
     if theta.numel() <= chunk_elements:
         return _whole(theta, returns, eta, tau, sample_log_prob, log_c, details)
-    return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements, details)
+    compiled = _fused_numba.available(theta)
+    if backend == "numba" and not compiled:
+        raise ValueError(f"backend='numba' takes CPU float32/float64 records; got {theta.dtype} on {theta.device}")
+    return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements, details,
+                    compiled and backend != "torch")
 
 
 def _whole(
@@ -354,8 +376,11 @@ def _chunked(
     log_c: float | None,
     chunk_elements: int,
     details: bool,
+    compiled: bool = False,
 ) -> FusedResult | None:
-    """One pass over chunks of records, as in the module docstring."""
+    """One pass over chunks of records, as in the module docstring; with ``compiled`` the pass
+    is :func:`pgpe_rl.estimators._fused_numba.chunk_pass` (its chunks are its own, of
+    ``CHUNK_ROWS`` rows per trial), otherwise torch ops over chunks of ``chunk_elements``."""
     batch, (n, d) = eta.shape[:-1], theta.shape[-2:]
     dt, dev = theta.dtype, theta.device
     th = theta.reshape(-1, n, d)
@@ -391,8 +416,12 @@ def _chunked(
     # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
     acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
     bufs = (torch.empty(nb, rows, d, dtype=dt, device=dev), torch.empty(nb, rows, d, dtype=dt, device=dev))
+    if compiled:
+        chunk_max, acc = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], a, r_centred, log_c, log_w,
+                                                 sq_norm, truncated)
+        n_chunks = chunk_max.shape[0]
     v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
-    for j, (s, z, y) in enumerate(_chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
+    for j, (s, z, y) in enumerate(() if compiled else _chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
         c = z.shape[1]
         sl = slice(s, s + c)
         v = v_buf if c == rows else torch.empty(nb, 2, c, dtype=dt, device=dev)

@@ -19,6 +19,9 @@ from pgpe_rl.estimators import (
 )
 from pgpe_rl.estimators._fused import fused_iw_pgpe_ob
 
+# every case under both forms of the one pass over chunked records (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("fused_backend")
+
 D64 = torch.float64
 
 
@@ -309,3 +312,34 @@ def test_non_contiguous_records(gen):
     theta_t = theta.transpose(-1, -2).contiguous().transpose(-1, -2)  # same values, column-major
     for chunk in (None, 1000):
         _assert_same(iw_pgpe_ob_gradient(theta_t, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk), ref)
+
+
+def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen):
+    """Its chunks are independent and each is one serial call: 1, 2 and 3 threads agree exactly
+    (several trials, several chunks each, a short last chunk)."""
+    theta, returns, eta, tau, log_q = _reuse(gen, 1100, 17, (3,), dtype=torch.float32)
+    threads = torch.get_num_threads()
+    outs = []
+    try:
+        for k in (1, 2, 3):
+            torch.set_num_threads(k)
+            outs.append(fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba"))
+    finally:
+        torch.set_num_threads(threads)
+    for out in outs[1:]:
+        for a, b in zip(out, outs[0]):
+            if isinstance(a, torch.Tensor):
+                assert torch.equal(a, b)
+
+
+def test_the_backend_is_checked(gen):
+    theta, returns, eta, tau, log_q = _reuse(gen, 300, 20, dtype=torch.float32)
+    with pytest.raises(ValueError, match="backend must be"):
+        fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 97, backend="fast")
+    args16 = [x.to(torch.bfloat16) for x in (theta, returns, eta, tau, log_q)]
+    with pytest.raises(ValueError, match="backend='numba' takes CPU float32/float64 records; got torch.bfloat16"):
+        fused_iw_pgpe_ob(*args16, 2.0, 97, backend="numba")
+    # "auto" takes torch ops where the compiled loop does not apply, and agrees with them
+    auto = fused_iw_pgpe_ob(*args16, 2.0, 97, backend="auto")
+    ref = fused_iw_pgpe_ob(*args16, 2.0, 97, backend="torch")
+    assert torch.equal(auto.grad_eta, ref.grad_eta) and torch.equal(auto.grad_tau, ref.grad_tau)

@@ -27,6 +27,9 @@ from pgpe_rl.estimators import (
 from pgpe_rl.estimators._fused import fused_applicable, fused_iw_pgpe_ob
 from tests.estimators.test_fused import _decimal_reference, _reuse
 
+# every case under both forms of the one pass over chunked records (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("fused_backend")
+
 D64 = torch.float64
 
 

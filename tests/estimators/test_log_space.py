@@ -37,6 +37,9 @@ from pgpe_rl.estimators import (
 from pgpe_rl.estimators._fused import fused_iw_pgpe_ob
 from pgpe_rl.objectives import PGPELoss
 
+# every case under both forms of the one pass over chunked records (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("fused_backend")
+
 D64 = torch.float64
 LOG_W = [1e3, 1e6]
 DTYPES = [torch.float32, torch.float64]

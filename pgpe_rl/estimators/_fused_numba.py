@@ -1,0 +1,175 @@
+"""The one pass of :mod:`pgpe_rl.estimators._fused` as a compiled loop (numba), for CPU tensors.
+
+The torch form of the pass (``_fused._chunked``) runs ~8 torch ops per chunk of records, each a
+pass over the chunk in cache; at (N, d) = (10⁵, 10³) that is compute- and cache-bound at ~2 GB/s
+per thread. This loop reads each θ row once from memory and does all of it while the row is in
+L1: z = (θ − η)/τ, y = z² − 1, the row sums Σ y and Σ (y + y²)/τ², the log-weight and its
+truncation, and then, four rows at a time, the per-chunk sums (ŵ R′, ŵ)ᵀ [z | y] of the module
+docstring of ``_fused`` (ŵ = exp(log w − m), m the largest log-weight of the chunk so far: the
+sums are rescaled when it rises, so that each chunk's sums leave the loop scaled by its own
+largest log-weight, as the torch pass's do).
+
+The outputs are those of the torch pass (log w, the truncation mask, the row sums of ‖f‖², the
+chunk maxima and the chunk sums), and ``_fused._chunked`` does everything after the pass in
+torch as before. Chunks are independent, so splitting them over threads (each a serial, GIL-free
+call) gives the same numbers for any thread count. Floating-point semantics are IEEE except that
+sums may be reassociated (``fastmath={"reassoc", "contract"}``: vectorised reductions and fused
+multiply-adds), so NaN and ±inf propagate as in torch, which the caller's input check relies on.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+
+__all__ = ["available", "chunk_pass", "CHUNK_ROWS"]
+
+# Rows per chunk: each chunk writes 4 d-vectors of sums, 4/CHUNK_ROWS of the bytes it reads.
+CHUNK_ROWS = 256
+
+_FLAGS = {"reassoc", "contract"}
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+_KERNEL = None
+
+
+def _kernel():
+    """``_pass`` compiled (numba is imported on first use: ~0.4 s that no other path pays; the
+    machine code is cached on disk next to this file, or in numba's user cache)."""
+    global _KERNEL
+    if _KERNEL is None:
+        import numba
+
+        _KERNEL = numba.njit(nogil=True, cache=True, fastmath=_FLAGS)(_pass)
+    return _KERNEL
+
+
+def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc):
+    """Chunks q0..q1 of the flat (trial, chunk) index (the loop :func:`chunk_pass` describes)."""
+    nb, n, d = th.shape
+    n_chunks = cmax.shape[0]
+    one = th.dtype.type(1.0)
+    half = th.dtype.type(0.5)
+    zb = np.empty((4, d), th.dtype)
+    w = np.zeros(4, th.dtype)
+    wr = np.zeros(4, th.dtype)
+    for q in range(q0, q1):
+        t = q // n_chunks
+        c = q - t * n_chunks
+        s0 = c * rows
+        s1 = min(n, s0 + rows)
+        m = -np.inf
+        acc_c = acc[c, t]
+        acc_c[:, :] = 0.0
+        i = s0
+        while i < s1:
+            nr = min(4, s1 - i)
+            mb = -np.inf
+            for r in range(nr):
+                s_y = th.dtype.type(0.0)
+                s_q = th.dtype.type(0.0)
+                for j in range(d):
+                    z = (th[t, i + r, j] - eta[t, j]) * tinv[t, j]
+                    zb[r, j] = z
+                    y = z * z - one
+                    s_y += y
+                    s_q += (y + y * y) * tinv2[t, j]
+                lw = a[t, i + r] - half * s_y
+                if clip:
+                    trunc[t, i + r] = lw > log_c
+                    if lw > log_c:
+                        lw = log_c
+                log_w[t, i + r] = lw
+                sq[t, i + r] = s_q
+                if lw > mb:
+                    mb = lw
+            if mb > m:  # the chunk's largest log-weight rose: rescale its sums to the new one
+                if m > -np.inf:
+                    f = math.exp(m - mb)
+                    for k in range(2):
+                        for j in range(2 * d):
+                            acc_c[k, j] *= f
+                m = mb
+            for r in range(4):
+                if r < nr and m > -np.inf:
+                    w[r] = math.exp(log_w[t, i + r] - m)
+                    wr[r] = w[r] * rc[t, i + r]
+                else:
+                    w[r] = 0.0
+                    wr[r] = 0.0
+            for r in range(nr, 4):
+                for j in range(d):
+                    zb[r, j] = 0.0
+            w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+            v0, v1, v2, v3 = wr[0], wr[1], wr[2], wr[3]
+            for j in range(d):
+                z0, z1, z2, z3 = zb[0, j], zb[1, j], zb[2, j], zb[3, j]
+                y0, y1, y2, y3 = z0 * z0 - one, z1 * z1 - one, z2 * z2 - one, z3 * z3 - one
+                acc_c[0, j] += v0 * z0 + v1 * z1 + v2 * z2 + v3 * z3
+                acc_c[0, d + j] += v0 * y0 + v1 * y1 + v2 * y2 + v3 * y3
+                acc_c[1, j] += w0 * z0 + w1 * z1 + w2 * z2 + w3 * z3
+                acc_c[1, d + j] += w0 * y0 + w1 * y1 + w2 * y2 + w3 * y3
+            i += nr
+        cmax[c, t, 0] = m
+
+
+def available(theta: torch.Tensor) -> bool:
+    """Whether the compiled pass takes these records: numba installed, CPU, float32 or float64."""
+    return _HAVE_NUMBA and theta.device.type == "cpu" and theta.dtype in (torch.float32, torch.float64)
+
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None or _POOL._max_workers != workers:
+        if _POOL is not None:
+            _POOL.shutdown(wait=False)
+        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="pgpe_rl_fused")
+    return _POOL
+
+
+def _reset_pool_after_fork() -> None:
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_pool_after_fork)
+
+
+def chunk_pass(th, eta, tinv, tinv2, a, r_centred, log_c, log_w, sq_norm, truncated, rows: int = CHUNK_ROWS):
+    """The pass over ``th`` [nb, n, d] (C-contiguous): fills ``log_w`` (truncated at ``log_c``
+    unless it is None), ``sq_norm`` [nb, n] (the row sums Σ (y + y²)/τ², before + Σ 1/τ²) and
+    ``truncated`` [nb, n] (the mask; None: not wanted), and returns
+    ``(chunk_max [n_chunks, nb, 1], acc [n_chunks, nb, 2, 2d])`` as ``_fused._chunked`` uses them.
+    ``eta``, ``tinv``, ``tinv2`` are [nb, d]; ``a``, ``r_centred`` [nb, n]. Runs on
+    ``torch.get_num_threads()`` threads."""
+    nb, n, d = th.shape
+    dt = th.dtype
+    n_chunks = -(-n // rows)
+    chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt)
+    acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt)
+    clip = log_c is not None
+    trunc = truncated if truncated is not None else torch.empty(nb, n, dtype=torch.bool)
+    args = [x.numpy() for x in (th, eta.contiguous(), tinv.contiguous(), tinv2.contiguous(), a.contiguous(),
+                                r_centred.contiguous())]
+    np_dt = args[0].dtype
+    c = np_dt.type(log_c if clip else 0.0)
+    outs = [x.numpy() for x in (log_w, sq_norm, trunc, chunk_max, acc)]
+    total = nb * n_chunks
+    workers = max(1, min(torch.get_num_threads(), total))
+    kernel = _kernel()
+    if workers == 1:
+        kernel(*args, c, clip, rows, 0, total, *outs)
+    else:
+        bounds = [total * k // workers for k in range(workers + 1)]
+        futures = [_pool(workers).submit(kernel, *args, c, clip, rows, lo, hi, *outs) for lo, hi in zip(bounds, bounds[1:])]
+        for f in futures:
+            f.result()
+    return chunk_max, acc
