@@ -233,12 +233,15 @@ class _Run:
             )
             tensors = [self.params.eta, self.params.tau]
             self.store = EpisodeStore(a.window, theta_dim=d, **store)
+            # what the loss and the options read of the window (not the trajectories it may hold)
+            self.window_keys = list(dict.fromkeys([*self.loss.in_keys, "return", "iteration"]))
         else:
             mu0 = eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
             self.params = LinearGaussianPolicyParams(mu0, tau0, sigma_floor=x.tau_floor)
             self.loss = _reinforce_update(a, self.params)
             tensors = [self.params.mu, self.params.sigma]
             self.store = EpisodeStore(a.window, **store)
+            self.window_keys = None  # the REINFORCE family reads the trajectories: all of it
         # One optimizer over (location, scale), as the thesis steps ρ jointly; with
         # algo.optim.tau_lr the scale gets its own plain ascent step (as evotorch's PGPE does for
         # its stdev). RWR and R³ have none: their updater replaces (M, σ) in closed form.
@@ -336,7 +339,7 @@ class _Run:
         are switched on; returns the episodes and the diagnostics of the update."""
         batch = self.collect(it)  # θ ~ p(θ|ρ), one episode each
         self.store.add(batch.records)
-        window = self.store.read()  # the records the loss reuses (the last algo.window iterations)
+        window = self.store.read(self.window_keys)  # the records the loss reuses (the last algo.window iterations)
         out = self.update(window)
         for option in self.options:
             out.update(option.after_step(self, batch.records, window, out))

@@ -40,7 +40,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -397,11 +397,20 @@ class EpisodeStore(TensorDictReplayBuffer):
     def _rows(self) -> TensorDictBase:
         return self._storage.get(self._writer.window_index())
 
-    def read(self) -> TensorDict:
-        """The whole window, ``[*B, n]``, oldest record first (a copy)."""
+    def read(self, keys: Sequence[NestedKey] | None = None) -> TensorDict:
+        """The whole window, ``[*B, n]``, oldest record first (a copy); with ``keys``, of those
+        entries only (what a loss reads: the trajectories are then not copied). A key the records
+        lack raises ``KeyError`` naming it."""
         if len(self) == 0:
             raise ValueError("the store is empty")
-        return self._rows().movedim(0, -1).contiguous()
+        if keys is None:
+            return self._rows().movedim(0, -1).contiguous()
+        index = self._writer.window_index()
+        data = self._storage._storage  # the storage's TensorDict (capacity rows): a view, no copy
+        missing = [k for k in keys if k not in data.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"the store's records have no entry {missing[0]!r} (they hold {sorted(map(str, data.keys()))})")
+        return data.select(*keys)[index].movedim(0, -1).contiguous()
 
     def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs: Any) -> Any:
         """M records of the window, ``[*B, M]``, uniformly without replacement, oldest first (each

@@ -384,6 +384,24 @@ def test_getitem_reads_the_window_oldest_first_and_setitem_is_refused():
         store[0] = records(9, n=1)[0]
 
 
+def test_read_of_some_keys_is_the_read_of_those_entries_and_copies_no_other(tmp_path):
+    """read(keys): the window's entries of ``keys`` only, oldest first, after wrap-around and with
+    trial dims, from either storage; nested keys too; a missing key named."""
+    for memmap_dir in (None, str(tmp_path)):
+        store = EpisodeStore(window=2, memmap_dir=memmap_dir)
+        for it in range(5):  # wraps around
+            r = records(it, n=3, batch=(2,))
+            r["trajectory"] = TensorDict({"obs": r["return"].unsqueeze(-1).expand(2, 3, 7).clone()}, batch_size=[2, 3])
+            store.add(r)
+        full = store.read()
+        some = store.read(["theta", "return", ("trajectory", "obs")])
+        assert_equal(some, full.select("theta", "return", ("trajectory", "obs")))
+        assert set(store.read(["return", "iteration"]).keys()) == {"return", "iteration"}
+        assert some["return"].data_ptr() != full["return"].data_ptr()  # a copy, as read() is
+        with pytest.raises(KeyError, match="sample_log_pro'"):
+            store.read(["theta", "sample_log_pro"])
+
+
 def test_a_torchrl_collector_writes_into_the_store():
     from tensordict.nn import TensorDictModuleBase
     from torchrl.collectors import Collector
