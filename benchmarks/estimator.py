@@ -19,7 +19,15 @@ run:
   vector-matrix products, constants hoisted out of the call; no checks;
 * ``bare_chunked``: the same arithmetic in one pass over chunks of 2¹⁷ elements (z and y stay in
   cache), accumulating Σ wR [z|y] and Σ w [z|y] per chunk and applying b at the end
-  (Σ w (R − b) x = Σ w R x − b Σ w x), short rows tiled for the broadcast ops; no checks.
+  (Σ w (R − b) x = Σ w R x − b Σ w x), short rows tiled for the broadcast ops; no checks;
+* ``floor``: for scale, the floor under any loss module's call: a TorchRL ``LossModule`` that
+  reads the three entries and computes nothing, its loss an ``autograd.Function`` handing back a
+  stored gradient, plus ``backward()`` (``floor/bare``: how much of the 1.5× budget that alone
+  takes).
+
+The ``loss`` and ``ours`` rows of the records larger than one chunk run the fused pass as the
+compiled loop of :mod:`pgpe_rl.estimators._fused_numba` (CPU, float32/float64), as
+``pgpe-train`` does.
 
 It prints the times (median of ``--repeats`` interleaved rounds, each timing the mean over
 ≥ 50 ms of calls for the small shapes), loss / min(bare) and ours / min(bare) (the median over
@@ -191,6 +199,49 @@ def loss_call(theta, returns, eta, tau, log_q) -> Callable[[], Grad]:
     return call
 
 
+def floor_call(theta, returns, eta, tau, log_q) -> Callable[[], None]:
+    """The floor under any loss module's call, for scale: a TorchRL ``LossModule`` that reads the
+    three record entries and does no arithmetic, its loss an ``autograd.Function`` whose backward
+    hands back a stored gradient, returned in a one-entry TensorDict, then ``backward()``."""
+    from tensordict import TensorDict
+    from tensordict.nn import dispatch
+    from torchrl.objectives import LossModule
+
+    class _Stored(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, e, t, g_eta, g_tau):
+            ctx.g = (g_eta, g_tau)
+            return e.new_zeros(())
+
+        @staticmethod
+        def backward(ctx, grad_output):
+            return -grad_output * ctx.g[0], -grad_output * ctx.g[1], None, None
+
+    class _Empty(LossModule):
+        in_keys = ["theta", "return", "sample_log_prob"]
+        out_keys = ["loss_pgpe"]
+
+        def __init__(self):
+            super().__init__()
+            self.eta, self.tau = torch.nn.Parameter(eta.clone()), torch.nn.Parameter(tau.clone())
+            self.g = (torch.zeros_like(eta), torch.zeros_like(tau))
+
+        @dispatch
+        def forward(self, tensordict):
+            for key in self.in_keys:
+                tensordict.get(key)
+            return TensorDict({"loss_pgpe": _Stored.apply(self.eta, self.tau, *self.g)}, batch_size=[])
+
+    module = _Empty()
+    records = TensorDict({"theta": theta, "return": returns, "sample_log_prob": log_q}, batch_size=[theta.shape[0]])
+
+    def call() -> None:
+        module.eta.grad = module.tau.grad = None
+        module(records)["loss_pgpe"].backward()
+
+    return call
+
+
 def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object]:
     """Median (wall, CPU) seconds of each variant; relative error of each against ``composed``
     (against ``bare_direct`` where the composition is only timed once, outside this function)."""
@@ -214,6 +265,8 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
         variants["composed"] = composed
     ref = composed() if time_composed else variants["bare_direct"]()
     errors = {name: _rel_err(fn(), ref) for name, fn in variants.items()}  # also the warm-up
+    variants["floor"] = floor_call(theta, returns, eta, tau, log_q)  # computes nothing: no error
+    variants["floor"]()
     min_seconds = 0.05 if m * d < 10**6 else 0.0
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
     for rep in range(repeats):
@@ -226,7 +279,8 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
     # shared machine slows every variant of a round alike)
     bare = [tuple(min(a[k], b[k]) for k in (0, 1)) for a, b in zip(times["bare_direct"], times["bare_chunked"])]
     ratios = {
-        name: tuple(statistics.median(t[k] / b[k] for t, b in zip(times[name], bare)) for k in (0, 1)) for name in ("loss", "ours")
+        name: tuple(statistics.median(t[k] / b[k] for t, b in zip(times[name], bare)) for k in (0, 1))
+        for name in ("loss", "ours", "floor")
     }
     nbytes = (theta.numel() + returns.numel() + log_q.numel()) * theta.element_size()
     return {"times": med, "ratios": ratios, "errors": errors, "bytes": nbytes}
@@ -240,6 +294,7 @@ def table(threads: int, args) -> None:
         f"median of {args.repeats} interleaved timings"
     )
     print(f"streaming read rate (x.sum() over 400 MB): wall {stream[0] / 1e9:.2f} GB/s, CPU {stream[1] / 1e9:.2f} GB/s")
+    print("floor/bare: a loss module that reads the records and computes nothing, with backward (floor_call)")
     rows = []
     for shape in args.shapes:
         m, d = (int(x) for x in shape.lower().split("x"))
@@ -256,7 +311,8 @@ def table(threads: int, args) -> None:
         print(f"\n{clock}")
         print(
             f"{'M':>8}{'d':>6}{'loss ms':>10}{'ours ms':>10}{'direct ms':>11}{'chunked ms':>12}{'composed ms':>13}"
-            f"{'loss/bare':>11}{'ours/bare':>11}{'GB/s':>7}{'% stream':>10}" + (f"{'max rel err':>13}" if k == 0 else "")
+            f"{'loss/bare':>11}{'ours/bare':>11}{'floor/bare':>12}{'GB/s':>7}{'% stream':>10}"
+            + (f"{'max rel err':>13}" if k == 0 else "")
         )
         for m, d, r in rows:
             t = {name: v[k] for name, v in r["times"].items()}
@@ -265,7 +321,8 @@ def table(threads: int, args) -> None:
             print(
                 f"{m:>8}{d:>6}{t['loss'] * 1e3:>10.3f}{t['ours'] * 1e3:>10.3f}{t['bare_direct'] * 1e3:>11.3f}"
                 f"{t['bare_chunked'] * 1e3:>12.3f}{t['composed'] * 1e3:>13.1f}{r['ratios']['loss'][k]:>11.2f}"
-                f"{r['ratios']['ours'][k]:>11.2f}{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%" + (f"{err:>13.1e}" if k == 0 else "")
+                f"{r['ratios']['ours'][k]:>11.2f}{r['ratios']['floor'][k]:>12.2f}{bw / 1e9:>7.2f}{100 * bw / stream[k]:>9.1f}%"
+                + (f"{err:>13.1e}" if k == 0 else "")
             )
 
 

@@ -87,3 +87,17 @@ def test_peers_reach_task_runs_the_model_pgpe_train_runs():
         key = task.with_reach_model(model).grid_key
         assert peers.EVOTORCH_LRS[key] and peers.MUSHROOM_EPS[key]
 
+
+
+def test_estimator_benchmark_runs_its_table(tmp_path):
+    """benchmarks/estimator.py end to end on two small shapes (one of them past one chunk, so its
+    loss and ``ours`` rows run the compiled pass): every column printed, the relative errors
+    against the composition small (the timings are the script's own business)."""
+    p = subprocess.run([sys.executable, os.path.join(REPO, "benchmarks", "estimator.py"), "--repeats", "1", "--threads", "1",
+                        "--shapes", "300x12", "2000x100"], cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    wall = p.stdout.split("wall-clock")[1].split("CPU time")[0]
+    rows = [line.split() for line in wall.strip().splitlines()[1:]]
+    assert [r[:2] for r in rows] == [["300", "12"], ["2000", "100"]]
+    assert all(len(r) == 13 for r in rows), rows  # M d loss ours direct chunked composed 3 ratios GB/s %stream err
+    assert all(float(r[-1]) < 1e-4 for r in rows), rows  # max rel err of loss, ours and the bare forms
