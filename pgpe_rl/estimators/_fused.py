@@ -23,8 +23,11 @@ w (R − b) formed directly (:func:`_whole`: fewer ops, which is what counts at 
 
 The pass itself runs as a compiled loop (:mod:`pgpe_rl.estimators._fused_numba`, numba) for
 CPU float32/float64 records: it reads each row of θ once and does the row's arithmetic while it
-is in L1, 4–6× faster than the torch ops over chunks at d = 10³ (``benchmarks/estimator.py``);
-the torch ops stay for other devices and dtypes (``backend``), and the tests run both.
+is in L1, 4–6× faster than the torch ops over chunks at d = 10³ (``benchmarks/estimator.py``).
+It also returns per-chunk sums from which b* (Σ u R′ / Σ u with u = ‖f‖² w², the softmax above
+unnormalised), its largest softmax weight, the ESS and the mean coefficient follow without
+another pass over the per-record scalars. The torch ops stay for other devices and dtypes
+(``backend``), and the tests run both.
 
 Log space: each chunk's weights are exp(log w − mₖ) with mₖ its largest log-weight, the chunk
 sums are combined with exp(mₖ − m), m the overall largest, and exp(m)/N is applied last, so no
@@ -416,57 +419,71 @@ def _chunked(
     # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
     acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
     bufs = (torch.empty(nb, rows, d, dtype=dt, device=dev), torch.empty(nb, rows, d, dtype=dt, device=dev))
-    if compiled:
-        chunk_max, acc = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], a, r_centred, log_c, log_w,
-                                                 sq_norm, truncated)
-        n_chunks = chunk_max.shape[0]
-    v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
-    for j, (s, z, y) in enumerate(() if compiled else _chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
-        c = z.shape[1]
-        sl = slice(s, s + c)
-        v = v_buf if c == rows else torch.empty(nb, 2, c, dtype=dt, device=dev)
-        sy_j, lw_j, sq_j, m_j, acc_j = sum_y[:, sl], log_w[:, sl], sq_norm[:, sl], chunk_max[j], acc[j]
-        y_flat = y.view(nb * c, d)
-        if single:
-            torch.mv(y_flat, ones_d, out=sy_j[0])
-        else:
-            sy_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
-        torch.add(a[:, sl], sy_j, alpha=-0.5, out=lw_j)
-        if log_c is not None:
-            if truncated is not None:
-                torch.gt(lw_j, log_c, out=truncated[:, sl])
-            lw_j.clamp_(max=log_c)
-        torch.amax(lw_j, -1, keepdim=True, out=m_j)
-        r_w, w = v.unbind(1)
-        torch.sub(lw_j, m_j, out=w).exp_()  # ŵ = exp(log w − mⱼ) ∈ [0, 1]
-        torch.mul(w, r_centred[:, sl], out=r_w)  # ŵ R′, R′ = R − R₀
-        torch.bmm(v, z, out=acc_j[:, :, :d])
-        torch.bmm(v, y, out=acc_j[:, :, d:])
-        y.addcmul_(y, y)  # y + y², for ‖f‖² = Σ (y + y² + 1)/τ²
-        if single:
-            torch.mv(y_flat, tinv2.view(d), out=sq_j[0])
-        else:
-            y.mul_(tinv2)
-            sq_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
-    sq_norm.add_(tinv2.sum(-1))
-    # Thm 4.2: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² as the softmax-weighted mean of R around R₀ (as
-    # weighted_mean_log_space; its all −inf fallback cannot arise here: finite inputs give finite
-    # log w and ‖f‖² ≥ ¾ Σ 1/τ² > 0, and anything else fails the final check)
-    logits = torch.add(sq_norm.log_(), log_w, alpha=2.0)
-    s = torch.softmax(logits, -1)
-    b_centred = (s * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
-    if n_chunks == 1:
-        m_all, sums = chunk_max[0], acc[0]  # exp(m₀ − m) = 1
-    else:
+    logits = w_stats = None
+    if compiled:  # the pass and the per-chunk sums behind b*, the ESS and the mean coefficient
+        chunk_max, acc, stats = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], a, r_centred, log_c,
+                                                        log_w, sq_norm, truncated)
         m_all = chunk_max.amax(0)  # [nb, 1]
-        sums = (acc * torch.exp(chunk_max - m_all).unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
+        f = torch.exp(chunk_max - m_all)  # exp(mⱼ − m): [n_chunks, nb, 1]
+        f2 = f.square()
+        sums = (acc * f.unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
+        s_w, s_w2, s_wr = ((stats[..., k : k + 1] * fk).sum(0) for k, fk in ((0, f), (1, f2), (2, f)))  # [nb, 1]
+        s_u, s_ur = ((stats[..., k : k + 1] * f2).sum(0) for k in (3, 4))
+        # Thm 4.2: b* − R₀ = Σ u R′ / Σ u, u = ‖f‖² w² (the softmax weights of the torch form)
+        b_centred = s_ur / s_u
+        s_top = (stats[..., 5:6] * f2).amax(0) / s_u
+        w_stats = (s_w[:, 0], s_w2[:, 0], s_wr[:, 0])
+    else:
+        v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
+        for j, (s, z, y) in enumerate(_chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
+            c = z.shape[1]
+            sl = slice(s, s + c)
+            v = v_buf if c == rows else torch.empty(nb, 2, c, dtype=dt, device=dev)
+            sy_j, lw_j, sq_j, m_j, acc_j = sum_y[:, sl], log_w[:, sl], sq_norm[:, sl], chunk_max[j], acc[j]
+            y_flat = y.view(nb * c, d)
+            if single:
+                torch.mv(y_flat, ones_d, out=sy_j[0])
+            else:
+                sy_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
+            torch.add(a[:, sl], sy_j, alpha=-0.5, out=lw_j)
+            if log_c is not None:
+                if truncated is not None:
+                    torch.gt(lw_j, log_c, out=truncated[:, sl])
+                lw_j.clamp_(max=log_c)
+            torch.amax(lw_j, -1, keepdim=True, out=m_j)
+            r_w, w = v.unbind(1)
+            torch.sub(lw_j, m_j, out=w).exp_()  # ŵ = exp(log w − mⱼ) ∈ [0, 1]
+            torch.mul(w, r_centred[:, sl], out=r_w)  # ŵ R′, R′ = R − R₀
+            torch.bmm(v, z, out=acc_j[:, :, :d])
+            torch.bmm(v, y, out=acc_j[:, :, d:])
+            y.addcmul_(y, y)  # y + y², for ‖f‖² = Σ (y + y² + 1)/τ²
+            if single:
+                torch.mv(y_flat, tinv2.view(d), out=sq_j[0])
+            else:
+                y.mul_(tinv2)
+                sq_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
+        sq_norm.add_(tinv2.sum(-1))
+        # Thm 4.2: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² as the softmax-weighted mean of R around R₀ (as
+        # weighted_mean_log_space; its all −inf fallback cannot arise here: finite inputs give finite
+        # log w and ‖f‖² ≥ ¾ Σ 1/τ² > 0, and anything else fails the final check)
+        logits = torch.add(sq_norm.log_(), log_w, alpha=2.0)
+        s = torch.softmax(logits, -1)
+        s_top = s.amax(-1, keepdim=True)
+        b_centred = (s * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
+        if n_chunks == 1:
+            m_all, sums = chunk_max[0], acc[0]  # exp(m₀ − m) = 1
+        else:
+            m_all = chunk_max.amax(0)  # [nb, 1]
+            sums = (acc * torch.exp(chunk_max - m_all).unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
     # every bad input makes this non-finite (module docstring); a holds log q before truncation
     check = log_w.sum() + a.sum() + b_centred.sum()
-    ok_in, m_max, s_max = torch.stack((check, m_all.amax(), s.amax())).tolist()
+    ok_in, m_max, s_max = torch.stack((check, m_all.amax(), s_top.amax())).tolist()
     if not math.isfinite(ok_in):
         return None
     finite, mean_coef, ess = True, None, None
-    if details:
+    if details and w_stats is not None:
+        ess = w_stats[0].square() / w_stats[1]  # (Σ ŵ)² / Σ ŵ²
+    elif details:
         w_hat = (log_w - m_all).exp_()
         ess = _ess(w_hat)
     if m_max <= _big_log_weight(dt) and s_max <= _DOMINANT:
@@ -477,9 +494,12 @@ def _chunked(
         g_tau = g[:, d:] * tinv[:, 0]
         b = b_centred[:, 0] + r[:, 0]
         if details:  # 1/N Σ w (R − b) = exp(m)/N (Σ ŵ R′ − b′ Σ ŵ), from the per-record scalars
-            mean_coef = torch.addcmul(_rowdot(w_hat, r_centred), b_centred[:, 0], w_hat.sum(-1), value=-1.0)
+            s_wr, s_w = (w_stats[2], w_stats[0]) if w_stats is not None else (_rowdot(w_hat, r_centred), w_hat.sum(-1))
+            mean_coef = torch.addcmul(s_wr, b_centred[:, 0], s_w, value=-1.0)
             mean_coef.mul_(torch.exp(scale[:, 0]))
     else:  # a dominant record (module docstring): robust coefficients, a second pass over θ
+        if logits is None:  # the compiled pass leaves ‖f‖² whole
+            logits = torch.add(sq_norm.log(), log_w, alpha=2.0)
         c_hat, scale, b = robust_ob_coefficients(log_w, logits, r)
         scale = scale - math.log(n)
         g = torch.zeros(nb, 1, 2 * d, dtype=dt, device=dev)

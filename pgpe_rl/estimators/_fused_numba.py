@@ -48,7 +48,7 @@ def _kernel():
     return _KERNEL
 
 
-def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc):
+def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc, stats):
     """Chunks q0..q1 of the flat (trial, chunk) index (the loop :func:`chunk_pass` describes)."""
     nb, n, d = th.shape
     n_chunks = cmax.shape[0]
@@ -65,6 +65,8 @@ def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, tru
         m = -np.inf
         acc_c = acc[c, t]
         acc_c[:, :] = 0.0
+        # Σ ŵ, Σ ŵ², Σ ŵ R′, Σ u, Σ u R′, max u with u = ‖f‖² ŵ² (b*'s softmax weights, unnormalised)
+        s_w = s_w2 = s_wr = s_u = s_ur = u_max = th.dtype.type(0.0)
         i = s0
         while i < s1:
             nr = min(4, s1 - i)
@@ -84,7 +86,7 @@ def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, tru
                     if lw > log_c:
                         lw = log_c
                 log_w[t, i + r] = lw
-                sq[t, i + r] = s_q
+                sq[t, i + r] = s_q + tsum[t]
                 if lw > mb:
                     mb = lw
             if mb > m:  # the chunk's largest log-weight rose: rescale its sums to the new one
@@ -93,6 +95,13 @@ def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, tru
                     for k in range(2):
                         for j in range(2 * d):
                             acc_c[k, j] *= f
+                    f2 = f * f
+                    s_w *= f
+                    s_wr *= f
+                    s_w2 *= f2
+                    s_u *= f2
+                    s_ur *= f2
+                    u_max *= f2
                 m = mb
             for r in range(4):
                 if r < nr and m > -np.inf:
@@ -101,6 +110,15 @@ def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, tru
                 else:
                     w[r] = 0.0
                     wr[r] = 0.0
+            for r in range(nr):
+                u = sq[t, i + r] * w[r] * w[r]
+                s_w += w[r]
+                s_w2 += w[r] * w[r]
+                s_wr += wr[r]
+                s_u += u
+                s_ur += u * rc[t, i + r]
+                if u > u_max:
+                    u_max = u
             for r in range(nr, 4):
                 for j in range(d):
                     zb[r, j] = 0.0
@@ -115,6 +133,8 @@ def _pass(th, eta, tinv, tinv2, a, rc, log_c, clip, rows, q0, q1, log_w, sq, tru
                 acc_c[1, d + j] += w0 * y0 + w1 * y1 + w2 * y2 + w3 * y3
             i += nr
         cmax[c, t, 0] = m
+        st = stats[c, t]
+        st[0], st[1], st[2], st[3], st[4], st[5] = s_w, s_w2, s_wr, s_u, s_ur, u_max
 
 
 def available(theta: torch.Tensor) -> bool:
@@ -145,23 +165,27 @@ if hasattr(os, "register_at_fork"):
 
 def chunk_pass(th, eta, tinv, tinv2, a, r_centred, log_c, log_w, sq_norm, truncated, rows: int = CHUNK_ROWS):
     """The pass over ``th`` [nb, n, d] (C-contiguous): fills ``log_w`` (truncated at ``log_c``
-    unless it is None), ``sq_norm`` [nb, n] (the row sums Σ (y + y²)/τ², before + Σ 1/τ²) and
-    ``truncated`` [nb, n] (the mask; None: not wanted), and returns
-    ``(chunk_max [n_chunks, nb, 1], acc [n_chunks, nb, 2, 2d])`` as ``_fused._chunked`` uses them.
-    ``eta``, ``tinv``, ``tinv2`` are [nb, d]; ``a``, ``r_centred`` [nb, n]. Runs on
-    ``torch.get_num_threads()`` threads."""
+    unless it is None), ``sq_norm`` [nb, n] (‖f‖² = Σ (y + y² + 1)/τ²) and ``truncated`` [nb, n]
+    (the mask; None: not wanted), and returns ``(chunk_max [n_chunks, nb, 1], acc [n_chunks, nb,
+    2, 2d], stats [n_chunks, nb, 6])``: ``chunk_max`` and ``acc`` as ``_fused._chunked`` uses them,
+    and per chunk, with ŵ = exp(log w − chunk_max) and u = ‖f‖² ŵ², the sums Σ ŵ, Σ ŵ², Σ ŵ R′,
+    Σ u, Σ u R′ and max u (the ESS, the mean coefficient and b* = R₀ + Σ u R′ / Σ u with its
+    largest softmax weight, without another pass over the records). ``eta``, ``tinv``, ``tinv2``
+    are [nb, d]; ``a``, ``r_centred`` [nb, n]. Runs on ``torch.get_num_threads()`` threads."""
     nb, n, d = th.shape
     dt = th.dtype
     n_chunks = -(-n // rows)
     chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt)
     acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt)
+    stats = torch.empty(n_chunks, nb, 6, dtype=dt)
     clip = log_c is not None
     trunc = truncated if truncated is not None else torch.empty(nb, n, dtype=torch.bool)
-    args = [x.numpy() for x in (th, eta.contiguous(), tinv.contiguous(), tinv2.contiguous(), a.contiguous(),
+    tinv2 = tinv2.contiguous()
+    args = [x.numpy() for x in (th, eta.contiguous(), tinv.contiguous(), tinv2, tinv2.sum(-1), a.contiguous(),
                                 r_centred.contiguous())]
     np_dt = args[0].dtype
     c = np_dt.type(log_c if clip else 0.0)
-    outs = [x.numpy() for x in (log_w, sq_norm, trunc, chunk_max, acc)]
+    outs = [x.numpy() for x in (log_w, sq_norm, trunc, chunk_max, acc, stats)]
     total = nb * n_chunks
     workers = max(1, min(torch.get_num_threads(), total))
     kernel = _kernel()
@@ -172,4 +196,4 @@ def chunk_pass(th, eta, tinv, tinv2, a, r_centred, log_c, log_w, sq_norm, trunca
         futures = [_pool(workers).submit(kernel, *args, c, clip, rows, lo, hi, *outs) for lo, hi in zip(bounds, bounds[1:])]
         for f in futures:
             f.result()
-    return chunk_max, acc
+    return chunk_max, acc, stats

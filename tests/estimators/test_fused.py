@@ -343,3 +343,35 @@ def test_the_backend_is_checked(gen):
     auto = fused_iw_pgpe_ob(*args16, 2.0, 97, backend="auto")
     ref = fused_iw_pgpe_ob(*args16, 2.0, 97, backend="torch")
     assert torch.equal(auto.grad_eta, ref.grad_eta) and torch.equal(auto.grad_tau, ref.grad_tau)
+
+
+def test_the_compiled_pass_chunk_sums_are_those_of_its_per_record_outputs(gen):
+    """chunk_pass's per-chunk maxima and sums, rescaled as the chunk's largest log-weight rises
+    (records sorted by log-weight, so it rises all along), equal the sums formed in torch from
+    its per-record outputs: ŵ = exp(log w − mⱼ), u = ‖f‖² ŵ², (ŵR′, ŵ)ᵀ[z | y]."""
+    from pgpe_rl.estimators import _fused_numba
+
+    theta, returns, eta, tau, log_q = _reuse(gen, 700, 9, (2,))
+    order = log_importance_weights(theta, eta, tau, log_q).argsort(-1)
+    theta = theta.gather(-2, order.unsqueeze(-1).expand_as(theta)).contiguous()
+    returns, log_q = returns.gather(-1, order), log_q.gather(-1, order)
+    tinv = tau.reciprocal()
+    a = -(tau.log().sum(-1, keepdim=True) + 9 * (0.5 + 0.5 * math.log(2 * math.pi))) - log_q
+    rc = returns - returns[:, :1]
+    log_w, sq = torch.empty_like(returns), torch.empty_like(returns)
+    cmax, acc, stats = _fused_numba.chunk_pass(theta, eta, tinv, tinv.square(), a, rc, math.log(2.0), log_w, sq, None, rows=96)
+    z = (theta - eta.unsqueeze(-2)) * tinv.unsqueeze(-2)
+    y = z.square() - 1
+    torch.testing.assert_close(sq, (y + y.square() + 1).mul(tinv.square().unsqueeze(-2)).sum(-1), rtol=1e-12, atol=0)
+    for c, s0 in enumerate(range(0, 700, 96)):
+        sl = slice(s0, s0 + 96)
+        m = log_w[:, sl].amax(-1)
+        w = (log_w[:, sl] - m.unsqueeze(-1)).exp()
+        u = sq[:, sl] * w.square()
+        want = torch.stack((w.sum(-1), w.square().sum(-1), (w * rc[:, sl]).sum(-1), u.sum(-1), (u * rc[:, sl]).sum(-1),
+                            u.amax(-1)), -1)
+        torch.testing.assert_close(cmax[c, :, 0], m, rtol=0, atol=0)
+        torch.testing.assert_close(stats[c], want, rtol=1e-12, atol=0)
+        zy = torch.cat((z[:, sl], y[:, sl]), -1)
+        torch.testing.assert_close(acc[c, :, 0], ((w * rc[:, sl]).unsqueeze(-1) * zy).sum(-2), rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(acc[c, :, 1], (w.unsqueeze(-1) * zy).sum(-2), rtol=1e-12, atol=1e-14)
