@@ -9,9 +9,10 @@ docstring of ``_fused`` (ŵ = exp(log w − m), m the largest log-weight of the 
 sums are rescaled when it rises, so that each chunk's sums leave the loop scaled by its own
 largest log-weight, as the torch pass's do).
 
-The outputs are those of the torch pass (log w, the truncation mask, the row sums of ‖f‖², the
-chunk maxima and the chunk sums), and ``_fused._chunked`` does everything after the pass in
-torch as before. Chunks are independent, so splitting them over threads (each a serial, GIL-free
+The outputs are those of the torch pass (log w, the truncation mask, ‖f‖², the chunk maxima and
+the chunk sums) and, per chunk, the sums behind b*, its largest softmax weight, the ESS and the
+mean coefficient (:func:`chunk_pass`); ``_fused._chunked`` combines the chunks, checks the inputs
+and takes the dominant-record fallback in torch, as before. Chunks are independent, so splitting them over threads (each a serial, GIL-free
 call) gives the same numbers for any thread count. Floating-point semantics are IEEE except that
 sums may be reassociated (``fastmath={"reassoc", "contract"}``: vectorised reductions and fused
 multiply-adds), so NaN and ±inf propagate as in torch, which the caller's input check relies on.
