@@ -411,29 +411,19 @@ def _chunked(
         tinv_t = tinv.expand(nb, k, d).reshape(nb, 1, k * d)
     single = nb == 1
     ones_d = torch.ones(d, dtype=dt, device=dev)
-    sum_y = torch.empty(nb, n, dtype=dt, device=dev)
     sq_norm = torch.empty(nb, n, dtype=dt, device=dev)
     log_w = torch.empty(nb, n, dtype=dt, device=dev)
     truncated = None if log_c is None or not details else torch.empty(nb, n, dtype=torch.bool, device=dev)
-    chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt, device=dev)
-    # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
-    acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
     bufs = (torch.empty(nb, rows, d, dtype=dt, device=dev), torch.empty(nb, rows, d, dtype=dt, device=dev))
-    logits = w_stats = None
+    logits = stats = None
     if compiled:  # the pass and the per-chunk sums behind b*, the ESS and the mean coefficient
         chunk_max, acc, stats = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], a, r_centred, log_c,
                                                         log_w, sq_norm, truncated)
-        m_all = chunk_max.amax(0)  # [nb, 1]
-        f = torch.exp(chunk_max - m_all)  # exp(mⱼ − m): [n_chunks, nb, 1]
-        f2 = f.square()
-        sums = (acc * f.unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
-        s_w, s_w2, s_wr = ((stats[..., k : k + 1] * fk).sum(0) for k, fk in ((0, f), (1, f2), (2, f)))  # [nb, 1]
-        s_u, s_ur = ((stats[..., k : k + 1] * f2).sum(0) for k in (3, 4))
-        # Thm 4.2: b* − R₀ = Σ u R′ / Σ u, u = ‖f‖² w² (the softmax weights of the torch form)
-        b_centred = s_ur / s_u
-        s_top = (stats[..., 5:6] * f2).amax(0) / s_u
-        w_stats = (s_w[:, 0], s_w2[:, 0], s_wr[:, 0])
     else:
+        sum_y = torch.empty(nb, n, dtype=dt, device=dev)
+        chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt, device=dev)
+        # acc[j, t] = [Σ ŵR′ z | Σ ŵR′ y ; Σ ŵ z | Σ ŵ y] over chunk j of trial t (ŵ, R′ below)
+        acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt, device=dev)
         v_buf = torch.empty(nb, 2, rows, dtype=dt, device=dev)
         for j, (s, z, y) in enumerate(_chunks(th, rows, k, eta, tinv, eta_t, tinv_t, bufs)):
             c = z.shape[1]
@@ -462,6 +452,19 @@ def _chunked(
             else:
                 y.mul_(tinv2)
                 sq_j.copy_(torch.mv(y_flat, ones_d).view(nb, c))
+    m_all = chunk_max.amax(0)  # [nb, 1]
+    f = torch.exp(chunk_max - m_all)  # exp(mⱼ − m): [n_chunks, nb, 1]
+    sums = (acc * f.unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
+    w_stats = None
+    if stats is not None:
+        f2 = f.square()
+        s_w, s_w2, s_wr = ((stats[..., k : k + 1] * fk).sum(0) for k, fk in ((0, f), (1, f2), (2, f)))  # [nb, 1]
+        s_u, s_ur = ((stats[..., k : k + 1] * f2).sum(0) for k in (3, 4))
+        # Thm 4.2: b* − R₀ = Σ u R′ / Σ u, u = ‖f‖² w² (the softmax weights of the torch form)
+        b_centred = s_ur / s_u
+        s_top = (stats[..., 5:6] * f2).amax(0) / s_u
+        w_stats = (s_w[:, 0], s_w2[:, 0], s_wr[:, 0])
+    else:
         sq_norm.add_(tinv2.sum(-1))
         # Thm 4.2: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² as the softmax-weighted mean of R around R₀ (as
         # weighted_mean_log_space; its all −inf fallback cannot arise here: finite inputs give finite
@@ -470,11 +473,6 @@ def _chunked(
         s = torch.softmax(logits, -1)
         s_top = s.amax(-1, keepdim=True)
         b_centred = (s * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
-        if n_chunks == 1:
-            m_all, sums = chunk_max[0], acc[0]  # exp(m₀ − m) = 1
-        else:
-            m_all = chunk_max.amax(0)  # [nb, 1]
-            sums = (acc * torch.exp(chunk_max - m_all).unsqueeze(-1)).sum(0)  # [nb, 2, 2d]
     # every bad input makes this non-finite (module docstring); a holds log q before truncation
     check = log_w.sum() + a.sum() + b_centred.sum()
     ok_in, m_max, s_max = torch.stack((check, m_all.amax(), s_top.amax())).tolist()
