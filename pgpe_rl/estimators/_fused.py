@@ -51,6 +51,7 @@ autograd), the caller runs the composition instead, which raises its documented 
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -83,6 +84,7 @@ _DOMINANT = 0.5
 BACKEND = "auto"
 
 
+@functools.cache
 def _big_log_weight(dtype: torch.dtype) -> float:
     return 0.25 * math.log(torch.finfo(dtype).max)
 
@@ -98,6 +100,9 @@ class FusedResult(NamedTuple):
     mean_coef: torch.Tensor | None  # 1/N Σₙ wₙ (Rₙ − b*) [*B]; None without details
     finite: bool = True  # False where the estimate itself overflows (±inf, no NaN)
     ess: torch.Tensor | None = None  # (Σ w)² / Σ w² [*B]; None without details
+    # from the compiled whole-records pass with details only (None elsewhere), for the loss module:
+    value: torch.Tensor | None = None  # −Σ τ Ĝτ − 2 c̄ (Σ log τ + d log √(2πe)) [*B]
+    diagnostics: dict | None = None  # ess, max_log_weight, max_weight, frac_truncated, grad_norm [*B]
 
 
 def _rowdot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -221,13 +226,42 @@ def fused_iw_pgpe_ob(
     backend = BACKEND if backend is None else backend
     if backend not in ("auto", "torch", "numba"):
         raise ValueError(f"backend must be 'auto', 'torch' or 'numba'; got {backend!r}")
-    if theta.numel() <= chunk_elements:
-        return _whole(theta, returns, eta, tau, sample_log_prob, log_c, details)
     compiled = _fused_numba.available(theta)
     if backend == "numba" and not compiled:
         raise ValueError(f"backend='numba' takes CPU float32/float64 records; got {theta.dtype} on {theta.device}")
+    if theta.numel() <= chunk_elements:
+        if compiled and backend != "torch":
+            out = _whole_compiled(theta, returns, eta, tau, sample_log_prob, log_c, details)
+            if out is not False:
+                return out
+        return _whole(theta, returns, eta, tau, sample_log_prob, log_c, details)
     return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements, details,
                     compiled and backend != "torch")
+
+
+def _whole_compiled(
+    theta: torch.Tensor,
+    returns: torch.Tensor,
+    eta: torch.Tensor,
+    tau: torch.Tensor,
+    sample_log_prob: torch.Tensor,
+    log_c: float | None,
+    details: bool,
+) -> FusedResult | None | bool:
+    """:func:`_whole` as one compiled call (:func:`pgpe_rl.estimators._fused_numba.whole_pass`:
+    the ~40 torch ops of the whole-tensor form cost more than its arithmetic at this size).
+    ``False`` where a record dominates b* or m is large (module docstring): then :func:`_whole`
+    takes the robust coefficients; ``None`` where an input is not finite."""
+    ok, m_max, s_max, log_w, truncated, g_eta, g_tau, fields = _fused_numba.whole_pass(
+        theta, eta, tau, sample_log_prob, returns, log_c, details)
+    if not ok:
+        return None
+    if m_max > _big_log_weight(theta.dtype) or s_max > _DOMINANT:
+        return False
+    if not details:
+        return FusedResult(g_eta, g_tau, fields["baseline"], log_w, None, None)
+    return FusedResult(g_eta, g_tau, fields["baseline"], log_w, truncated, fields["mean_coef"], True, fields["ess"],
+                       fields["value"], fields)
 
 
 def _whole(

@@ -28,25 +28,27 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-__all__ = ["available", "chunk_pass", "CHUNK_ROWS"]
+__all__ = ["available", "chunk_pass", "whole_pass", "CHUNK_ROWS", "WHOLE_FIELDS"]
 
 # Rows per chunk: each chunk writes 4 d-vectors of sums, 4/CHUNK_ROWS of the bytes it reads.
 CHUNK_ROWS = 256
 
 _FLAGS = {"reassoc", "contract"}
 _HAVE_NUMBA = importlib.util.find_spec("numba") is not None
-_KERNEL = None
+_KERNELS: dict = {}
 
 
-def _kernel():
-    """``_pass`` compiled (numba is imported on first use: ~0.4 s that no other path pays; the
-    machine code is cached on disk next to this file, or in numba's user cache)."""
-    global _KERNEL
-    if _KERNEL is None:
+def _kernel(fn=None):
+    """``fn`` (``_pass`` by default) compiled (numba is imported on first use: ~0.4 s that no
+    other path pays; the machine code is cached on disk next to this file, or in numba's user
+    cache)."""
+    fn = _pass if fn is None else fn
+    k = _KERNELS.get(fn.__name__)
+    if k is None:
         import numba
 
-        _KERNEL = numba.njit(nogil=True, cache=True, fastmath=_FLAGS)(_pass)
-    return _KERNEL
+        k = _KERNELS[fn.__name__] = numba.njit(nogil=True, cache=True, fastmath=_FLAGS, error_model="numpy")(fn)
+    return k
 
 
 def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc, stats):
@@ -138,6 +140,154 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
         st[0], st[1], st[2], st[3], st[4], st[5] = s_w, s_w2, s_wr, s_u, s_ur, u_max
 
 
+# The per-trial scalars of :func:`whole_pass`, in this order.
+WHOLE_FIELDS = ("baseline", "max_log_weight", "top_share", "check", "mean_coef", "ess", "frac_truncated", "value",
+                "grad_norm", "max_weight")
+
+
+def _whole(th, eta, tau, log_q, ret, log_c, clip, mask, out, trunc):
+    """Every trial of records that fit in cache, in two passes over θ (the second for the
+    coefficients wₙ (Rₙ − b*), formed directly once b* is known), as :func:`whole_pass` says.
+    ``out`` [nb, n + 2d + len(WHOLE_FIELDS)]: log w, then (∇η Ĵ | ∇τ Ĵ), then the fields.
+    Returns (Σ of the checks, the largest m, the largest share) over the trials."""
+    nb, n, d = th.shape
+    dt = th.dtype.type
+    one = dt(1.0)
+    half = dt(0.5)
+    sq = np.empty(n, th.dtype)
+    wb = np.empty(n, th.dtype)
+    tinv = np.empty(d, th.dtype)
+    tinv2 = np.empty(d, th.dtype)
+    const = dt(d * (0.5 + 0.5 * math.log(2.0 * math.pi)))
+    chk_all = dt(0.0)
+    m_all = dt(-np.inf)
+    top_all = dt(0.0)
+    for t in range(nb):
+        log_tau = dt(0.0)
+        tsum = dt(0.0)
+        for j in range(d):
+            tinv[j] = one / tau[t, j]
+            tinv2[j] = tinv[j] * tinv[j]
+            tsum += tinv2[j]
+            log_tau += np.log(tau[t, j])
+        c_log = log_tau + const  # Σ log τ + d (½ + ½ log 2π): NaN or −inf where some τ ≤ 0
+        ot = out[t]
+        # pass 1: log w (truncated), ‖f‖² = Σ (y + y² + 1)/τ², the check (untruncated log w)
+        m = dt(-np.inf)
+        chk = dt(0.0)
+        n_tr = 0
+        for i in range(n):
+            s_y = dt(0.0)
+            s_q = dt(0.0)
+            for j in range(d):
+                z = (th[t, i, j] - eta[t, j]) * tinv[j]
+                y = z * z - one
+                s_y += y
+                s_q += (y + y * y) * tinv2[j]
+            lw = -c_log - log_q[t, i] - half * s_y
+            chk += lw
+            if clip:
+                tr = lw > log_c
+                if mask:
+                    trunc[t, i] = tr
+                if tr:
+                    lw = log_c
+                    n_tr += 1
+            ot[i] = lw
+            sq[i] = s_q + tsum
+            if lw > m:
+                m = lw
+        # b* (Thm 4.2) around R₀: Σ u R′ / Σ u with u = ‖f‖² ŵ², ŵ = exp(log w − m); the ESS
+        r0 = ret[t, 0]
+        s_w = s_w2 = s_wr = s_u = s_ur = u_max = dt(0.0)
+        for i in range(n):
+            w = math.exp(ot[i] - m)
+            wb[i] = w
+            rc = ret[t, i] - r0
+            u = sq[i] * w * w
+            s_w += w
+            s_w2 += w * w
+            s_wr += w * rc
+            s_u += u
+            s_ur += u * rc
+            if u > u_max:
+                u_max = u
+        bc = s_ur / s_u
+        chk += bc
+        # pass 2: Σ ŵ (R′ − b′) [z | y], then × exp(m)/N and 1/τ
+        for j in range(n, n + 2 * d):
+            ot[j] = 0.0
+        for i in range(n):
+            c = wb[i] * (ret[t, i] - r0 - bc)
+            for j in range(d):
+                z = (th[t, i, j] - eta[t, j]) * tinv[j]
+                ot[n + j] += c * z
+                ot[n + d + j] += c * (z * z - one)
+        e_m = math.exp(m)
+        scale = e_m / n
+        tg = dt(0.0)
+        g2 = dt(0.0)
+        for j in range(n, n + d):
+            ot[j + d] *= scale
+            tg += ot[j + d]  # Σ τ Ĝτ
+            ot[j] *= scale * tinv[j - n]
+            ot[j + d] *= tinv[j - n]
+            g2 += ot[j] * ot[j] + ot[j + d] * ot[j + d]
+        mean_coef = (s_wr - bc * s_w) * scale
+        k = n + 2 * d
+        top = u_max / s_u
+        ot[k] = bc + r0
+        ot[k + 1] = m
+        ot[k + 2] = top
+        ot[k + 3] = chk
+        ot[k + 4] = mean_coef
+        ot[k + 5] = s_w * s_w / s_w2
+        ot[k + 6] = n_tr / n
+        ot[k + 7] = -(tg + 2.0 * mean_coef * c_log)  # the surrogate's value at ρ (PGPELoss)
+        ot[k + 8] = math.sqrt(g2)
+        ot[k + 9] = e_m
+        chk_all += chk
+        m_all = max(m_all, m)
+        top_all = max(top_all, top)
+    return chk_all, m_all, top_all
+
+
+def whole_pass(th, eta, tau, log_q, returns, log_c, mask: bool = False):
+    """IW-PGPE-OB (Thm 4.2) on records ``th`` [*B, n, d] small enough to stay in cache, in one
+    compiled call (reshaped on the numpy side: at this size each torch op costs more than the
+    arithmetic). ``eta``, ``tau`` [*B, d]; ``log_q``, ``returns`` [*B, n]; all C-contiguous CPU
+    tensors of th's dtype. Truncation at ``log_c`` unless it is None.
+
+    Returns ``(ok, m, top, log_w [*B, n], truncated [*B, n] (bool, with ``mask`` and ``log_c``;
+    else None), g_eta [*B, d], g_tau [*B, d], fields)``: ``ok`` whether every input is finite
+    (the check of ``_fused``'s module docstring), ``m`` and ``top`` the largest log-weight and
+    the largest softmax weight of b* over the trials (the gradient is exact only where m ≤ ¼ of
+    the dtype's log-range and top ≤ ½; elsewhere the caller takes the robust coefficients), and
+    ``fields`` a dict of [*B] tensors named by ``WHOLE_FIELDS``: b*, m, top, the check,
+    1/N Σ wₙ (Rₙ − b*), Kish's ESS, the fraction of truncated weights, −Σ τ Ĝτ − 2 c̄ (Σ log τ +
+    d log √(2πe)) (the surrogate's value, :class:`pgpe_rl.objectives.pgpe.EstimatorSurrogate`),
+    ‖∇ρ Ĵ‖ and exp(m)."""
+    batch, (n, d) = th.shape[:-2], th.shape[-2:]
+    th_np = th.numpy()
+    nb = th_np.size // (n * d)
+    dt = th_np.dtype
+    out = np.empty((nb, n + 2 * d + len(WHOLE_FIELDS)), dt)
+    trunc = np.empty((nb, n), np.bool_) if mask else _NO_MASK
+    clip = log_c is not None
+    chk, m, top = _kernel(_whole)(
+        th_np.reshape(nb, n, d), eta.numpy().reshape(nb, d), tau.numpy().reshape(nb, d), log_q.numpy().reshape(nb, n),
+        returns.numpy().reshape(nb, n), dt.type(log_c if clip else 0.0), clip, mask, out, trunc)
+    out = out.reshape(*batch, -1)
+    k = n + 2 * d
+    fields = {name: torch.from_numpy(out[..., k + i]) for i, name in enumerate(WHOLE_FIELDS)}
+    return (math.isfinite(chk), float(m), float(top), torch.from_numpy(out[..., :n]),
+            torch.from_numpy(trunc.reshape(*batch, n)) if mask and clip else None,
+            torch.from_numpy(out[..., n : n + d]), torch.from_numpy(out[..., n + d : k]), fields)
+
+
+_NO_MASK = np.empty((0, 0), np.bool_)  # never written (no mask wanted)
+
+
 def available(theta: torch.Tensor) -> bool:
     """Whether the compiled pass takes these records: numba installed, CPU, float32 or float64."""
     return _HAVE_NUMBA and theta.device.type == "cpu" and theta.dtype in (torch.float32, torch.float64)
@@ -193,8 +343,11 @@ def chunk_pass(th, eta, tinv, tinv2, a, r_centred, log_c, log_w, sq_norm, trunca
     if workers == 1:
         kernel(*args, c, clip, rows, 0, total, *outs)
     else:
+        # the calling thread runs the first share itself: workers − 1 helper threads
         bounds = [total * k // workers for k in range(workers + 1)]
-        futures = [_pool(workers).submit(kernel, *args, c, clip, rows, lo, hi, *outs) for lo, hi in zip(bounds, bounds[1:])]
+        pool = _pool(workers - 1)
+        futures = [pool.submit(kernel, *args, c, clip, rows, lo, hi, *outs) for lo, hi in zip(bounds[1:-1], bounds[2:])]
+        kernel(*args, c, clip, rows, bounds[0], bounds[1], *outs)
         for f in futures:
             f.result()
     return chunk_max, acc, stats

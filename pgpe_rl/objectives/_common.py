@@ -87,6 +87,8 @@ def summarize_baseline(b, batch: torch.Size, like: torch.Tensor) -> torch.Tensor
     mean over samples/coordinates (and over both blocks for a per-block baseline)."""
     if isinstance(b, tuple):
         return 0.5 * (summarize_baseline(b[0], batch, like) + summarize_baseline(b[1], batch, like))
+    if isinstance(b, torch.Tensor) and b.shape == batch and b.dtype == like.dtype and b.device == like.device:
+        return b  # one per trial already (a fresh tensor of the estimator's)
     b = torch.as_tensor(b, dtype=like.dtype, device=like.device)
     if b.ndim == 0:
         return b.expand(batch).clone()
@@ -180,14 +182,30 @@ class SampleReuseLoss(RecordKeysLoss):
         return log_w, truncated
 
     def _output(self, loss, b, log_w, truncated, grad_norm, n_used: int, batch: torch.Size, like: torch.Tensor, ess=None,
-                n_kept=None):
+                n_kept=None, diagnostics=None):
         """The output TensorDict: the loss and the diagnostics (``ess`` where the estimator
         computed it already; ``n_kept`` [*B]: the records each trial's estimate used, where that
-        is fewer than those passed, the denominator of ``frac_truncated``)."""
+        is fewer than those passed, the denominator of ``frac_truncated``; ``diagnostics``: a
+        mapping with the entries ``ess``, ``max_log_weight``, ``max_weight`` and
+        ``frac_truncated`` where the estimator computed them all, which are then used as they are)."""
         from tensordict import TensorDict
 
         from pgpe_rl.estimators import effective_sample_size
 
+        if diagnostics is not None:
+            return TensorDict(
+                {
+                    self._LOSS_KEY: loss,
+                    "baseline": summarize_baseline(b, batch, like),
+                    "ess": diagnostics["ess"],
+                    "max_log_weight": diagnostics["max_log_weight"],
+                    "max_weight": diagnostics["max_weight"],
+                    "frac_truncated": diagnostics["frac_truncated"],
+                    "grad_norm": grad_norm,
+                    "n_records": torch.tensor(n_used),
+                },
+                batch_size=torch.Size([]),
+            )
         with torch.no_grad():
             if log_w is None:
                 ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)

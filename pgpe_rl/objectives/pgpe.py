@@ -55,6 +55,9 @@ class PGPEEstimate(NamedTuple):
     n_used: int
     ess: torch.Tensor | None = None
     value_log_scale: torch.Tensor | None = None  # S = exp(this) · value where S overflows; [*B]
+    # the output's ess, max_log_weight, max_weight, frac_truncated and grad_norm [*B] where the
+    # estimator computed them already (the compiled whole-records pass)
+    diagnostics: dict | None = None
 
 
 class EstimatorSurrogate(torch.autograd.Function):
@@ -86,7 +89,7 @@ class EstimatorSurrogate(torch.autograd.Function):
         if ctx.same:
             scale = estimate.value_log_scale
             if scale is None:
-                return -value.sum()
+                return value.neg() if value.ndim == 0 else value.sum().neg_()
             top = scale.amax()  # trials on one scale: ±inf, never +inf − inf
             return -unscale((value * (scale - top).exp()).sum(), top)
         if estimate.value_log_scale is not None:
@@ -360,10 +363,13 @@ class PGPELoss(SampleReuseLoss):
             g_eta, g_tau, c_eta, c_tau = g_eta * n_eta, g_tau * n_tau, c_bar * n_eta, c_bar * n_tau
             value = ((n_eta + n_tau) * per_coord).sum(-1)
         else:  # the same, summed over the d coordinates and both blocks: −Σ τ Ĝτ − 2 c̄ Σ (½ + log τ + ½ log 2π)
-            c_log = tau.log().sum(-1).add_(tau.shape[-1] * (0.5 + _LOG_SQRT_2PI))
-            value = torch.addcmul((tau * g_tau).sum(-1), out.mean_coef, c_log, value=2.0).neg_()
+            value = out.value  # computed by the compiled whole-records pass
+            if value is None:
+                c_log = tau.log().sum(-1).add_(tau.shape[-1] * (0.5 + _LOG_SQRT_2PI))
+                value = torch.addcmul((tau * g_tau).sum(-1), out.mean_coef, c_log, value=2.0).neg_()
             c_eta = c_tau = c_bar.expand_as(tau)
-        return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess)
+        return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess,
+                            None, None if self.natural else out.diagnostics)
 
     def _composed(self, theta, returns, log_q, eta, tau, iteration=None) -> PGPEEstimate:
         used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(
@@ -414,6 +420,9 @@ class PGPELoss(SampleReuseLoss):
         with torch.no_grad():
             est = self.estimate(theta, returns, log_q, eta_d, tau_d, iteration)
         loss = EstimatorSurrogate.apply(eta, tau, eta_d, tau_d, est)
+        diag = est.diagnostics
+        if diag is not None:
+            return self._output(loss, est.baseline, None, None, diag["grad_norm"], est.n_used, batch, eta, diagnostics=diag)
         g = est.grad
         grad_norm = torch.linalg.vector_norm(torch.cat((g.eta, g.tau), -1), dim=-1)  # ‖∇ρĴ‖ over both blocks
         # max_ess: the dropped records carry log w = −inf; frac_truncated counts over the kept ones

@@ -96,6 +96,34 @@ def test_untruncated_iw_pgpe_ob_is_the_limit_without_the_stale_record(gen, dtype
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", ["share", "dominant", "beyond range", "exp(m) overflows"])
+@pytest.mark.parametrize("odd_trial", [0, 1])
+@pytest.mark.parametrize("chunk", [None, 300])
+def test_one_odd_trial_leaves_every_trial_exact(gen, dtype, case, odd_trial, chunk):
+    """Three trials, one of them (not the last) odd, the others ordinary. The fused estimate of
+    every trial is the float64 composition's: the checks for a dominant record and for a large
+    log-weight look at every trial. The odd trial's stale record K has log w = 10 (b*'s share
+    1 − 10⁻⁶: the one-pass coefficients lose the others' share in float32), 30 (share 1 − 10⁻²⁰)
+    or 10³ (beyond the dtype's range); or every record of it has log w ≈ 100 with returns ×
+    10⁻¹⁰, so that exp(m) overflows float32 while the estimate does not."""
+    recs = list(_records(gen, 200, 5, (3,), 0.0))  # record K at log w = 0, an ordinary weight
+    theta, eta, tau, log_q = recs[0], recs[2], recs[3], recs[4]
+    if case == "exp(m) overflows":
+        log_q[odd_trial] -= 100.0
+        recs[1] = recs[1].clone()
+        recs[1][odd_trial] *= 1e-10
+    else:
+        log_w = {"share": 10.0, "dominant": 30.0, "beyond range": 1e3}[case]
+        log_q[odd_trial, K] = hyper_log_prob(theta[odd_trial, K], eta[odd_trial], tau[odd_trial]) - log_w
+    ref, ref_b = iw_pgpe_ob_gradient(*recs, method="composed")
+    g, b = iw_pgpe_ob_gradient(*_cast(recs, dtype), method="fused", chunk_elements=chunk)
+    for t in range(3):
+        _close(g.eta[t], ref.eta[t], TOL[dtype])
+        _close(g.tau[t], ref.tau[t], TOL[dtype])
+    torch.testing.assert_close(b.double(), ref_b, rtol=0, atol=TOL[dtype] * ref_b.abs().max().item())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("log_w", LOG_W)
 @pytest.mark.parametrize("method,chunk", [("composed", None), ("fused", None), ("fused", 300)])
 def test_truncated_iw_pgpe_ob_is_the_float64_composition(gen, dtype, log_w, method, chunk):

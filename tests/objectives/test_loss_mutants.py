@@ -38,6 +38,10 @@ from pgpe_rl.objectives.pgpe import EstimatorSurrogate
 
 from ._gaussian_records import gaussian_policy, gaussian_records
 
+# every case under both forms of the fused kernel (the whole-records and chunked passes in torch
+# ops and compiled): the loss module's outputs come from whichever runs
+pytestmark = pytest.mark.usefixtures("fused_backend")
+
 D64 = torch.float64
 BATCHES = [(), (2,), (2, 3)]
 N, D = 7, 4  # n ≠ d, and neither is a trial dim: a wrong dim is a wrong shape or a wrong number

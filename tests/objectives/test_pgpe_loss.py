@@ -29,6 +29,10 @@ from pgpe_rl.estimators import (
 from pgpe_rl.objectives import PGPELoss
 from pgpe_rl.optim import NormalizedGradientAscent
 
+# every case under both forms of the fused kernel (the whole-records and chunked passes in torch
+# ops and compiled): the loss module's outputs come from whichever runs
+pytestmark = pytest.mark.usefixtures("fused_backend")
+
 D64 = torch.float64
 B, P, D, ITERS = (2,), 3, 4, 3
 
@@ -393,6 +397,7 @@ def test_the_fused_path_is_the_composed_estimate_within_rounding(gen, fused_call
     torch.testing.assert_close(out["baseline"], b, rtol=1e-12, atol=0)
     torch.testing.assert_close(out["ess"], effective_sample_size(lw), rtol=1e-12, atol=0)
     torch.testing.assert_close(out["max_log_weight"], lw.amax(-1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out["max_weight"], lw.amax(-1).exp(), rtol=1e-12, atol=0)
     assert torch.equal(out["frac_truncated"], mask.to(D64).mean(-1))
     torch.testing.assert_close(out["grad_norm"], torch.sqrt(g_eta.square().sum(-1) + g_tau.square().sum(-1)), rtol=1e-12, atol=0)
     assert out["n_records"].item() == theta.shape[-2]
