@@ -19,7 +19,10 @@ per-record scalars log w and ‖f‖²; b* is then the softmax-weighted mean of 
 Returns are centred, R′ = R − R₀ (the first record's), so that all-equal returns give b = R₀ and
 an exactly zero gradient, and so that Σ w R′ x and b′ Σ w x do not cancel a large common offset
 of the returns. Records that fit one chunk are done on whole tensors with the coefficients
-w (R − b) formed directly (:func:`_whole`: fewer ops, which is what counts at that size).
+w (R − b) formed directly (:func:`_whole`), for CPU float32/float64 records as one compiled call
+(:func:`pgpe_rl.estimators._fused_numba.whole_pass`, two passes over θ while it is in cache),
+which also returns the loss module's diagnostics: at that size each torch op costs more than
+the arithmetic.
 
 The pass itself runs as a compiled loop (:mod:`pgpe_rl.estimators._fused_numba`, numba) for
 CPU float32/float64 records: it reads each row of θ once and does the row's arithmetic while it
@@ -27,7 +30,7 @@ is in L1, 4–6× faster than the torch ops over chunks at d = 10³ (``benchmark
 It also returns per-chunk sums from which b* (Σ u R′ / Σ u with u = ‖f‖² w², the softmax above
 unnormalised), its largest softmax weight, the ESS and the mean coefficient follow without
 another pass over the per-record scalars. The torch ops stay for other devices and dtypes
-(``backend``), and the tests run both.
+(``backend``, which chooses for the whole-records form too), and the tests run both.
 
 Log space: each chunk's weights are exp(log w − mₖ) with mₖ its largest log-weight, the chunk
 sums are combined with exp(mₖ − m), m the overall largest, and exp(m)/N is applied last, so no
@@ -204,12 +207,13 @@ def fused_iw_pgpe_ob(
 
     Inputs must satisfy :func:`fused_applicable`. ``chunk_elements`` is the size of one chunk
     buffer (all trials together); ``None`` means ``DEFAULT_CHUNK_BYTES`` of the dtype. Records
-    that fit one chunk are done on whole tensors; more take the one pass, which ``backend``
-    runs: ``"auto"`` the compiled loop (:mod:`pgpe_rl.estimators._fused_numba`) for CPU float32
-    and float64 records and torch ops otherwise, ``"torch"`` torch ops, ``"numba"`` the compiled
-    loop (an error where it does not apply); ``None``, the module's ``BACKEND`` (``"auto"``).
-    ``details=False`` leaves ``truncated``, ``mean_coef`` and ``ess`` of the result ``None`` (what
-    the loss module needs beyond the estimate).
+    that fit one chunk are done on whole tensors; more take the one pass. ``backend`` chooses the
+    form of either: ``"auto"`` compiled (:mod:`pgpe_rl.estimators._fused_numba`) for CPU float32
+    and float64 records and torch ops otherwise, ``"torch"`` torch ops, ``"numba"`` compiled (an
+    error where it does not apply); ``None``, the module's ``BACKEND`` (``"auto"``).
+    ``details=False`` leaves ``truncated``, ``mean_coef``, ``ess``, ``value`` and ``diagnostics``
+    of the result ``None`` (what the loss module needs beyond the estimate; the last two come
+    from the compiled whole-records call only).
 
     Returns:
         :class:`FusedResult` (its first four: ``grad_eta [*B, d], grad_tau [*B, d],

@@ -1,4 +1,11 @@
-"""The one pass of :mod:`pgpe_rl.estimators._fused` as a compiled loop (numba), for CPU tensors.
+"""The passes of :mod:`pgpe_rl.estimators._fused` as compiled loops (numba), for CPU tensors.
+
+Two kernels: :func:`chunk_pass`, the one pass over records larger than a chunk (below), and
+:func:`whole_pass`, records that fit in cache, as one call that also computes b*, the gradient
+and the loss module's diagnostics (at that size the ~40 torch ops of ``_fused._whole`` cost
+more than the arithmetic; θ is read twice, the second time from cache, for the coefficients
+wₙ (Rₙ − b*) formed directly). Division follows numpy's IEEE semantics (``error_model="numpy"``:
+1/0 = inf, never an exception), as torch does.
 
 The torch form of the pass (``_fused._chunked``) runs ~8 torch ops per chunk of records, each a
 pass over the chunk in cache; at (N, d) = (10⁵, 10³) that is compute- and cache-bound at ~2 GB/s

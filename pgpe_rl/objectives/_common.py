@@ -202,7 +202,7 @@ class SampleReuseLoss(RecordKeysLoss):
                     "max_weight": diagnostics["max_weight"],
                     "frac_truncated": diagnostics["frac_truncated"],
                     "grad_norm": grad_norm,
-                    "n_records": torch.tensor(n_used),
+                    "n_records": torch.scalar_tensor(n_used, dtype=torch.int64),
                 },
                 batch_size=torch.Size([]),
             )
@@ -229,7 +229,7 @@ class SampleReuseLoss(RecordKeysLoss):
                 "max_weight": max_lw.exp(),
                 "frac_truncated": frac,
                 "grad_norm": grad_norm,
-                "n_records": torch.tensor(n_used),
+                "n_records": torch.scalar_tensor(n_used, dtype=torch.int64),
             },
             batch_size=torch.Size([]),
         )
