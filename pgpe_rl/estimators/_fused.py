@@ -103,8 +103,8 @@ class FusedResult(NamedTuple):
     mean_coef: torch.Tensor | None  # 1/N Σₙ wₙ (Rₙ − b*) [*B]; None without details
     finite: bool = True  # False where the estimate itself overflows (±inf, no NaN)
     ess: torch.Tensor | None = None  # (Σ w)² / Σ w² [*B]; None without details
-    # from the compiled whole-records pass with details only (None elsewhere), for the loss module:
-    value: torch.Tensor | None = None  # −Σ τ Ĝτ − 2 c̄ (Σ log τ + d log √(2πe)) [*B]
+    # from the compiled passes with details only (None elsewhere), for the loss module:
+    value: torch.Tensor | None = None  # −Σ τ Ĝτ − 2 c̄ (Σ log τ + d log √(2πe)) [*B]; whole records only
     diagnostics: dict | None = None  # ess, max_log_weight, max_weight, frac_truncated, grad_norm [*B]
 
 
@@ -434,9 +434,13 @@ def _chunked(
     tinv = tau.reciprocal()
     tinv2 = tinv.square()
     # log w = a − ½ Σᵢ y with a = −Σ log τ − d (½ + ½ log 2π) − log q; Σ log τ is NaN or −inf
-    # where some τ ≤ 0, which the final check catches
-    a = torch.sub(tau.log().sum(-1).add_(d * (0.5 + _LOG_SQRT_2PI)).neg_(), sample_log_prob.reshape(nb, n))
-    r_centred = r - r[:, :1]
+    # where some τ ≤ 0, which the final check catches (the compiled pass forms a and R′ itself)
+    c_log = tau.log().sum(-1).add_(d * (0.5 + _LOG_SQRT_2PI))  # [nb, 1]
+    log_q = sample_log_prob.reshape(nb, n)
+    a = r_centred = None
+    if not compiled:
+        a = torch.sub(c_log.neg(), log_q)
+        r_centred = r - r[:, :1]
 
     rows = max(1, chunk_elements // (nb * d))
     # tile short rows (see _TILE_WIDTH) only where the chunks are long enough to gain from it
@@ -455,8 +459,8 @@ def _chunked(
     bufs = (torch.empty(nb, rows, d, dtype=dt, device=dev), torch.empty(nb, rows, d, dtype=dt, device=dev))
     logits = stats = None
     if compiled:  # the pass and the per-chunk sums behind b*, the ESS and the mean coefficient
-        chunk_max, acc, stats = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], a, r_centred, log_c,
-                                                        log_w, sq_norm, truncated)
+        chunk_max, acc, stats = _fused_numba.chunk_pass(th, eta[:, 0], tinv[:, 0], tinv2[:, 0], c_log[:, 0], log_q, r,
+                                                        log_c, log_w, sq_norm, truncated)
     else:
         sum_y = torch.empty(nb, n, dtype=dt, device=dev)
         chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt, device=dev)
@@ -502,6 +506,9 @@ def _chunked(
         b_centred = s_ur / s_u
         s_top = (stats[..., 5:6] * f2).amax(0) / s_u
         w_stats = (s_w[:, 0], s_w2[:, 0], s_wr[:, 0])
+        n_truncated = stats[..., 6].sum(0)  # [nb]
+        # every bad input makes the untruncated log-weights' sum or b* non-finite (module docstring)
+        check = stats[..., 7].sum() + b_centred.sum()
     else:
         sq_norm.add_(tinv2.sum(-1))
         # Thm 4.2: b* = Σ R w² ‖f‖² / Σ w² ‖f‖² as the softmax-weighted mean of R around R₀ (as
@@ -511,8 +518,8 @@ def _chunked(
         s = torch.softmax(logits, -1)
         s_top = s.amax(-1, keepdim=True)
         b_centred = (s * r_centred).sum(-1, keepdim=True)  # b − R₀, [nb, 1]
-    # every bad input makes this non-finite (module docstring); a holds log q before truncation
-    check = log_w.sum() + a.sum() + b_centred.sum()
+        # every bad input makes this non-finite (module docstring); a holds log q before truncation
+        check = log_w.sum() + a.sum() + b_centred.sum()
     ok_in, m_max, s_max = torch.stack((check, m_all.amax(), s_top.amax())).tolist()
     if not math.isfinite(ok_in):
         return None
@@ -549,11 +556,18 @@ def _chunked(
         mean_coef = _unscale(c_hat.sum(-1, keepdim=True), scale)[:, 0]
         finite = _all_finite(g_eta, g_tau, mean_coef)
         mean_coef = mean_coef if details else None
+    g_eta, g_tau = g_eta.reshape(*batch, d), g_tau.reshape(*batch, d)
+    diagnostics = None
+    if details and stats is not None:  # the loss module's, from the pass's per-chunk outputs
+        max_lw = m_all.reshape(batch)
+        diagnostics = {"ess": ess.reshape(batch), "max_log_weight": max_lw, "max_weight": max_lw.exp(),
+                       "frac_truncated": n_truncated.reshape(batch) / n,
+                       "grad_norm": torch.linalg.vector_norm(torch.cat((g_eta, g_tau), -1), dim=-1)}
     return FusedResult(
-        g_eta.reshape(*batch, d), g_tau.reshape(*batch, d), b.reshape(batch), log_w.reshape(*batch, n),
+        g_eta, g_tau, b.reshape(batch), log_w.reshape(*batch, n),
         None if truncated is None else truncated.reshape(*batch, n),
         None if mean_coef is None else mean_coef.reshape(batch), finite,
-        None if ess is None else ess.reshape(batch),
+        None if ess is None else ess.reshape(batch), None, diagnostics,
     )
 
 

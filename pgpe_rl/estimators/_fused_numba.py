@@ -58,7 +58,7 @@ def _kernel(fn=None):
     return k
 
 
-def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc, stats):
+def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc, stats):
     """Chunks q0..q1 of the flat (trial, chunk) index (the loop :func:`chunk_pass` describes)."""
     nb, n, d = th.shape
     n_chunks = cmax.shape[0]
@@ -77,6 +77,10 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
         acc_c[:, :] = 0.0
         # Σ ŵ, Σ ŵ², Σ ŵ R′, Σ u, Σ u R′, max u with u = ‖f‖² ŵ² (b*'s softmax weights, unnormalised)
         s_w = s_w2 = s_wr = s_u = s_ur = u_max = th.dtype.type(0.0)
+        chk = th.dtype.type(0.0)  # Σ of the untruncated log-weights: the input check
+        n_tr = 0
+        neg_c = -c_log[t]
+        r0 = ret[t, 0]
         i = s0
         while i < s1:
             nr = min(4, s1 - i)
@@ -90,11 +94,13 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
                     y = z * z - one
                     s_y += y
                     s_q += (y + y * y) * tinv2[t, j]
-                lw = a[t, i + r] - half * s_y
+                lw = (neg_c - log_q[t, i + r]) - half * s_y  # log w = a − ½ Σ y, a = −c_log − log q
+                chk += lw
                 if clip:
                     trunc[t, i + r] = lw > log_c
                     if lw > log_c:
                         lw = log_c
+                        n_tr += 1
                 log_w[t, i + r] = lw
                 sq[t, i + r] = s_q + tsum[t]
                 if lw > mb:
@@ -116,7 +122,7 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
             for r in range(4):
                 if r < nr and m > -np.inf:
                     w[r] = math.exp(log_w[t, i + r] - m)
-                    wr[r] = w[r] * rc[t, i + r]
+                    wr[r] = w[r] * (ret[t, i + r] - r0)
                 else:
                     w[r] = 0.0
                     wr[r] = 0.0
@@ -126,7 +132,7 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
                 s_w2 += w[r] * w[r]
                 s_wr += wr[r]
                 s_u += u
-                s_ur += u * rc[t, i + r]
+                s_ur += u * (ret[t, i + r] - r0)
                 if u > u_max:
                     u_max = u
             for r in range(nr, 4):
@@ -144,7 +150,7 @@ def _pass(th, eta, tinv, tinv2, tsum, a, rc, log_c, clip, rows, q0, q1, log_w, s
             i += nr
         cmax[c, t, 0] = m
         st = stats[c, t]
-        st[0], st[1], st[2], st[3], st[4], st[5] = s_w, s_w2, s_wr, s_u, s_ur, u_max
+        st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7] = s_w, s_w2, s_wr, s_u, s_ur, u_max, n_tr, chk
 
 
 # The per-trial scalars of :func:`whole_pass`, in this order.
@@ -321,26 +327,30 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_reset_pool_after_fork)
 
 
-def chunk_pass(th, eta, tinv, tinv2, a, r_centred, log_c, log_w, sq_norm, truncated, rows: int = CHUNK_ROWS):
+def chunk_pass(th, eta, tinv, tinv2, c_log, log_q, returns, log_c, log_w, sq_norm, truncated, rows: int = CHUNK_ROWS):
     """The pass over ``th`` [nb, n, d] (C-contiguous): fills ``log_w`` (truncated at ``log_c``
     unless it is None), ``sq_norm`` [nb, n] (‖f‖² = Σ (y + y² + 1)/τ²) and ``truncated`` [nb, n]
     (the mask; None: not wanted), and returns ``(chunk_max [n_chunks, nb, 1], acc [n_chunks, nb,
-    2, 2d], stats [n_chunks, nb, 6])``: ``chunk_max`` and ``acc`` as ``_fused._chunked`` uses them,
-    and per chunk, with ŵ = exp(log w − chunk_max) and u = ‖f‖² ŵ², the sums Σ ŵ, Σ ŵ², Σ ŵ R′,
-    Σ u, Σ u R′ and max u (the ESS, the mean coefficient and b* = R₀ + Σ u R′ / Σ u with its
-    largest softmax weight, without another pass over the records). ``eta``, ``tinv``, ``tinv2``
-    are [nb, d]; ``a``, ``r_centred`` [nb, n]. Runs on ``torch.get_num_threads()`` threads."""
+    2, 2d], stats [n_chunks, nb, 8])``: ``chunk_max`` and ``acc`` as ``_fused._chunked`` uses them,
+    and per chunk, with ŵ = exp(log w − chunk_max), R′ = R − R₀ and u = ‖f‖² ŵ², the sums Σ ŵ,
+    Σ ŵ², Σ ŵ R′, Σ u, Σ u R′, max u (the ESS, the mean coefficient and b* = R₀ + Σ u R′ / Σ u
+    with its largest softmax weight, without another pass over the records), the number of
+    truncated weights, and the sum of the untruncated log-weights (finite iff every input is, as
+    ``_fused``'s module docstring says). log w = a − ½ Σ y with a = −``c_log`` − log q, formed in
+    the loop as the torch pass forms it. ``eta``, ``tinv``, ``tinv2`` are [nb, d], ``c_log``
+    (Σ log τ + d (½ + ½ log 2π)) [nb], ``log_q``, ``returns`` [nb, n]. Runs on
+    ``torch.get_num_threads()`` threads."""
     nb, n, d = th.shape
     dt = th.dtype
     n_chunks = -(-n // rows)
     chunk_max = torch.empty(n_chunks, nb, 1, dtype=dt)
     acc = torch.empty(n_chunks, nb, 2, 2 * d, dtype=dt)
-    stats = torch.empty(n_chunks, nb, 6, dtype=dt)
+    stats = torch.empty(n_chunks, nb, 8, dtype=dt)
     clip = log_c is not None
     trunc = truncated if truncated is not None else torch.empty(nb, n, dtype=torch.bool)
     tinv2 = tinv2.contiguous()
-    args = [x.numpy() for x in (th, eta.contiguous(), tinv.contiguous(), tinv2, tinv2.sum(-1), a.contiguous(),
-                                r_centred.contiguous())]
+    args = [x.numpy() for x in (th, eta.contiguous(), tinv.contiguous(), tinv2, tinv2.sum(-1), c_log.contiguous(),
+                                log_q.contiguous(), returns.contiguous())]
     np_dt = args[0].dtype
     c = np_dt.type(log_c if clip else 0.0)
     outs = [x.numpy() for x in (log_w, sq_norm, trunc, chunk_max, acc, stats)]

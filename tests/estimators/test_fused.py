@@ -348,7 +348,8 @@ def test_the_backend_is_checked(gen):
 def test_the_compiled_pass_chunk_sums_are_those_of_its_per_record_outputs(gen):
     """chunk_pass's per-chunk maxima and sums, rescaled as the chunk's largest log-weight rises
     (records sorted by log-weight, so it rises all along), equal the sums formed in torch from
-    its per-record outputs: ŵ = exp(log w − mⱼ), u = ‖f‖² ŵ², (ŵR′, ŵ)ᵀ[z | y]."""
+    its per-record outputs: ŵ = exp(log w − mⱼ), u = ‖f‖² ŵ², (ŵR′, ŵ)ᵀ[z | y], the count of
+    truncated weights and the sum of the untruncated log-weights (the input check)."""
     from pgpe_rl.estimators import _fused_numba
 
     theta, returns, eta, tau, log_q = _reuse(gen, 700, 9, (2,))
@@ -356,10 +357,14 @@ def test_the_compiled_pass_chunk_sums_are_those_of_its_per_record_outputs(gen):
     theta = theta.gather(-2, order.unsqueeze(-1).expand_as(theta)).contiguous()
     returns, log_q = returns.gather(-1, order), log_q.gather(-1, order)
     tinv = tau.reciprocal()
-    a = -(tau.log().sum(-1, keepdim=True) + 9 * (0.5 + 0.5 * math.log(2 * math.pi))) - log_q
+    c_log = tau.log().sum(-1) + 9 * (0.5 + 0.5 * math.log(2 * math.pi))
     rc = returns - returns[:, :1]
-    log_w, sq = torch.empty_like(returns), torch.empty_like(returns)
-    cmax, acc, stats = _fused_numba.chunk_pass(theta, eta, tinv, tinv.square(), a, rc, math.log(2.0), log_w, sq, None, rows=96)
+    log_w, sq, mask = torch.empty_like(returns), torch.empty_like(returns), torch.empty(returns.shape, dtype=torch.bool)
+    cmax, acc, stats = _fused_numba.chunk_pass(theta, eta, tinv, tinv.square(), c_log, log_q, returns, math.log(2.0),
+                                               log_w, sq, mask, rows=96)
+    untruncated = log_importance_weights(theta, eta, tau, log_q)
+    torch.testing.assert_close(log_w, untruncated.clamp(max=math.log(2.0)), rtol=1e-12, atol=1e-12)
+    assert torch.equal(mask, log_w == math.log(2.0)) and mask.any() and not mask.all()
     z = (theta - eta.unsqueeze(-2)) * tinv.unsqueeze(-2)
     y = z.square() - 1
     torch.testing.assert_close(sq, (y + y.square() + 1).mul(tinv.square().unsqueeze(-2)).sum(-1), rtol=1e-12, atol=0)
@@ -369,7 +374,7 @@ def test_the_compiled_pass_chunk_sums_are_those_of_its_per_record_outputs(gen):
         w = (log_w[:, sl] - m.unsqueeze(-1)).exp()
         u = sq[:, sl] * w.square()
         want = torch.stack((w.sum(-1), w.square().sum(-1), (w * rc[:, sl]).sum(-1), u.sum(-1), (u * rc[:, sl]).sum(-1),
-                            u.amax(-1)), -1)
+                            u.amax(-1), mask[:, sl].sum(-1).to(w.dtype), untruncated[:, sl].sum(-1)), -1)
         torch.testing.assert_close(cmax[c, :, 0], m, rtol=0, atol=0)
         torch.testing.assert_close(stats[c], want, rtol=1e-12, atol=0)
         zy = torch.cat((z[:, sl], y[:, sl]), -1)
