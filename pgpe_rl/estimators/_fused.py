@@ -234,7 +234,7 @@ def fused_iw_pgpe_ob(
     if backend == "numba" and not compiled:
         raise ValueError(f"backend='numba' takes CPU float32/float64 records; got {theta.dtype} on {theta.device}")
     if theta.numel() <= chunk_elements:
-        if compiled and backend != "torch":
+        if compiled and backend != "torch" and theta.numel() > 0:  # d = 0: the torch form's empty gradient
             out = _whole_compiled(theta, returns, eta, tau, sample_log_prob, log_c, details)
             if out is not False:
                 return out

@@ -56,7 +56,7 @@ class PGPEEstimate(NamedTuple):
     ess: torch.Tensor | None = None
     value_log_scale: torch.Tensor | None = None  # S = exp(this) · value where S overflows; [*B]
     # the output's ess, max_log_weight, max_weight, frac_truncated and grad_norm [*B] where the
-    # estimator computed them already (the compiled whole-records pass)
+    # estimator computed them already (the compiled forms of the fused kernel)
     diagnostics: dict | None = None
 
 

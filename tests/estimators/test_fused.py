@@ -380,3 +380,17 @@ def test_the_compiled_pass_chunk_sums_are_those_of_its_per_record_outputs(gen):
         zy = torch.cat((z[:, sl], y[:, sl]), -1)
         torch.testing.assert_close(acc[c, :, 0], ((w * rc[:, sl]).unsqueeze(-1) * zy).sum(-2), rtol=1e-12, atol=1e-14)
         torch.testing.assert_close(acc[c, :, 1], (w.unsqueeze(-1) * zy).sum(-2), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("truncation", [None, 2.0])
+def test_zero_dimensional_theta_gives_the_composition_empty_gradient(truncation):
+    """d = 0 (a policy without parameters): the fused kernel, in either form, returns the empty
+    gradient and the baseline of the composition (the compiled call is not made for no data)."""
+    gen = torch.Generator().manual_seed(0)
+    theta, eta, tau = torch.zeros(5, 0, dtype=D64), torch.zeros(0, dtype=D64), torch.ones(0, dtype=D64)
+    returns, log_q = torch.randn(5, generator=gen, dtype=D64), torch.randn(5, generator=gen, dtype=D64)
+    g, b = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, truncation, method="fused")
+    ref, ref_b = iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, truncation, method="composed")
+    assert g.eta.shape == g.tau.shape == (0,)
+    torch.testing.assert_close(b, ref_b, rtol=1e-12, atol=0)
+
