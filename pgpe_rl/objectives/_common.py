@@ -192,42 +192,30 @@ class SampleReuseLoss(RecordKeysLoss):
 
         from pgpe_rl.estimators import effective_sample_size
 
-        if diagnostics is not None:
-            return TensorDict(
-                {
-                    self._LOSS_KEY: loss,
-                    "baseline": summarize_baseline(b, batch, like),
-                    "ess": diagnostics["ess"],
-                    "max_log_weight": diagnostics["max_log_weight"],
-                    "max_weight": diagnostics["max_weight"],
-                    "frac_truncated": diagnostics["frac_truncated"],
-                    "grad_norm": grad_norm,
-                    "n_records": torch.scalar_tensor(n_used, dtype=torch.int64),
-                },
-                batch_size=torch.Size([]),
-            )
-        with torch.no_grad():
-            if log_w is None:
-                ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)
-                max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
-                frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
-            else:
-                if ess is None:
-                    ess = effective_sample_size(log_w)
-                max_lw = log_w.amax(-1)
-                if truncated is None:  # no truncation
+        if diagnostics is None:
+            with torch.no_grad():
+                if log_w is None:
+                    ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)
+                    max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
                     frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
                 else:
-                    frac = truncated.sum(-1, dtype=like.dtype)
-                    frac = frac.div_(truncated.shape[-1]) if n_kept is None else frac / n_kept.to(like.dtype)
+                    if ess is None:
+                        ess = effective_sample_size(log_w)
+                    max_lw = log_w.amax(-1)
+                    if truncated is None:  # no truncation
+                        frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
+                    else:
+                        frac = truncated.sum(-1, dtype=like.dtype)
+                        frac = frac.div_(truncated.shape[-1]) if n_kept is None else frac / n_kept.to(like.dtype)
+            diagnostics = {"ess": ess, "max_log_weight": max_lw, "max_weight": max_lw.exp(), "frac_truncated": frac}
         return TensorDict(
             {
                 self._LOSS_KEY: loss,
                 "baseline": summarize_baseline(b, batch, like),
-                "ess": ess,
-                "max_log_weight": max_lw,
-                "max_weight": max_lw.exp(),
-                "frac_truncated": frac,
+                "ess": diagnostics["ess"],
+                "max_log_weight": diagnostics["max_log_weight"],
+                "max_weight": diagnostics["max_weight"],
+                "frac_truncated": diagnostics["frac_truncated"],
                 "grad_norm": grad_norm,
                 "n_records": torch.scalar_tensor(n_used, dtype=torch.int64),
             },
