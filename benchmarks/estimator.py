@@ -179,8 +179,10 @@ def _rel_err(g: Grad, ref: Grad) -> float:
 
 
 def loss_call(theta, returns, eta, tau, log_q) -> Callable[[], Grad]:
-    """The loss module's call on a TensorDict of records, with backward into ρ: returns −∇ρ loss
-    (the estimate) and the logged baseline."""
+    """The loss module's call on a TensorDict of records, with backward into ρ: returns ∇ρ loss
+    as ``backward()`` left it in ``.grad`` (minus the estimate: :func:`_negated` for the error)
+    and the logged baseline. What is timed is what a training step does, the call and
+    ``backward()``, nothing after."""
     from tensordict import TensorDict
 
     from pgpe_rl.distributions import GaussianHyperPolicy
@@ -194,7 +196,17 @@ def loss_call(theta, returns, eta, tau, log_q) -> Callable[[], Grad]:
         hp.eta.grad = hp.tau.grad = None
         out = loss(records)
         out["loss_pgpe"].backward()
-        return -hp.eta.grad, -hp.tau.grad, out["baseline"]
+        return hp.eta.grad, hp.tau.grad, out["baseline"]
+
+    return call
+
+
+def _negated(fn: Callable[[], Grad]) -> Callable[[], Grad]:
+    """``fn`` with its two gradients negated (the loss's ∇ρ loss as the estimate −∇ρ loss)."""
+
+    def call() -> Grad:
+        g_eta, g_tau, b = fn()
+        return -g_eta, -g_tau, b
 
     return call
 
@@ -264,7 +276,7 @@ def bench(m: int, d: int, repeats: int, time_composed: bool) -> dict[str, object
     if time_composed:
         variants["composed"] = composed
     ref = composed() if time_composed else variants["bare_direct"]()
-    errors = {name: _rel_err(fn(), ref) for name, fn in variants.items()}  # also the warm-up
+    errors = {name: _rel_err((_negated(fn) if name == "loss" else fn)(), ref) for name, fn in variants.items()}  # also the warm-up
     variants["floor"] = floor_call(theta, returns, eta, tau, log_q)  # computes nothing: no error
     variants["floor"]()
     min_seconds = 0.05 if m * d < 10**6 else 0.0

@@ -87,6 +87,9 @@ _DOMINANT = 0.5
 BACKEND = "auto"
 
 
+_COMPILED_DTYPES = (torch.float32, torch.float64)
+
+
 @functools.cache
 def _big_log_weight(dtype: torch.dtype) -> float:
     return 0.25 * math.log(torch.finfo(dtype).max)
@@ -241,6 +244,36 @@ def fused_iw_pgpe_ob(
         return _whole(theta, returns, eta, tau, sample_log_prob, log_c, details)
     return _chunked(theta, returns, eta, tau, sample_log_prob, log_c, chunk_elements, details,
                     compiled and backend != "torch")
+
+
+def compiled_whole(theta, returns, eta, tau, sample_log_prob, truncation: float | None) -> FusedResult | None:
+    """:func:`fused_iw_pgpe_ob` with ``details=True`` for :class:`pgpe_rl.objectives.PGPELoss`,
+    as the compiled whole-records call, without the log-weights and the truncation mask (the
+    result's ``log_weights`` and ``truncated`` are None; the loss module's diagnostics are in
+    ``diagnostics``). Where a record dominates b*, the robust coefficients (:func:`_whole`), as
+    there. ``None`` where the call does not apply (the module's backend is ``"torch"``; θ and η
+    are not CPU float32/float64; θ is more than one chunk; a record entry requires grad) or an
+    input is not finite: the caller then takes the general path.
+
+    The loss module has checked the shapes and the dtype of :func:`fused_applicable` and
+    ``truncation`` (> 0 or None) already. They are not checked again: at 10³ records each check
+    costs about what the arithmetic of ten records does."""
+    if BACKEND == "torch" or not 0 < theta.numel() * theta.element_size() <= DEFAULT_CHUNK_BYTES:
+        return None
+    if not (_fused_numba.HAVE_NUMBA and theta.is_cpu and eta.is_cpu and theta.dtype in _COMPILED_DTYPES):
+        return None
+    if theta.requires_grad or returns.requires_grad or sample_log_prob.requires_grad:  # as fused_applicable
+        return None
+    log_c = None if truncation is None or truncation == math.inf else math.log(truncation)
+    ok, m_max, s_max, _, _, g_eta, g_tau, fields = _fused_numba.whole_pass(
+        theta, eta, tau, sample_log_prob, returns, log_c, True, False)
+    if not ok:
+        return None
+    if m_max > _big_log_weight(theta.dtype) or s_max > _DOMINANT:  # the robust coefficients, as fused_iw_pgpe_ob
+        with torch.no_grad():
+            return _whole(theta, returns, eta, tau, sample_log_prob, log_c, True)
+    return FusedResult(g_eta, g_tau, fields["baseline"], None, None, fields["mean_coef"], True, fields["ess"], fields["value"],
+                       fields)
 
 
 def _whole_compiled(

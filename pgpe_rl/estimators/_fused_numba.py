@@ -41,7 +41,7 @@ __all__ = ["available", "chunk_pass", "whole_pass", "CHUNK_ROWS", "WHOLE_FIELDS"
 CHUNK_ROWS = 256
 
 _FLAGS = {"reassoc", "contract"}
-_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 _KERNELS: dict = {}
 
 
@@ -265,45 +265,51 @@ def _whole(th, eta, tau, log_q, ret, log_c, clip, mask, out, trunc):
     return chk_all, m_all, top_all
 
 
-def whole_pass(th, eta, tau, log_q, returns, log_c, mask: bool = False):
+def whole_pass(th, eta, tau, log_q, returns, log_c, details: bool = False, weights: bool = True):
     """IW-PGPE-OB (Thm 4.2) on records ``th`` [*B, n, d] small enough to stay in cache, in one
     compiled call (reshaped on the numpy side: at this size each torch op costs more than the
     arithmetic). ``eta``, ``tau`` [*B, d]; ``log_q``, ``returns`` [*B, n]; all C-contiguous CPU
     tensors of th's dtype. Truncation at ``log_c`` unless it is None.
 
-    Returns ``(ok, m, top, log_w [*B, n], truncated [*B, n] (bool, with ``mask`` and ``log_c``;
-    else None), g_eta [*B, d], g_tau [*B, d], fields)``: ``ok`` whether every input is finite
-    (the check of ``_fused``'s module docstring), ``m`` and ``top`` the largest log-weight and
-    the largest softmax weight of b* over the trials (the gradient is exact only where m ≤ ¼ of
-    the dtype's log-range and top ≤ ½; elsewhere the caller takes the robust coefficients), and
-    ``fields`` a dict of [*B] tensors named by ``WHOLE_FIELDS``: b*, m, top, the check,
-    1/N Σ wₙ (Rₙ − b*), Kish's ESS, the fraction of truncated weights, −Σ τ Ĝτ − 2 c̄ (Σ log τ +
-    d log √(2πe)) (the surrogate's value, :class:`pgpe_rl.objectives.pgpe.EstimatorSurrogate`),
-    ‖∇ρ Ĵ‖ and exp(m)."""
-    batch, (n, d) = th.shape[:-2], th.shape[-2:]
+    Returns ``(ok, m, top, log_w [*B, n] (None without ``weights``), truncated [*B, n] (bool,
+    with ``details``, ``weights`` and ``log_c``; else None), g_eta [*B, d], g_tau [*B, d],
+    fields)``: ``ok`` whether every input is finite (the check of ``_fused``'s module
+    docstring), ``m`` and ``top`` the largest log-weight and the largest softmax weight of b*
+    over the trials (the gradient is exact only where m ≤ ¼ of the dtype's log-range and top ≤ ½;
+    elsewhere the caller takes the robust coefficients), and ``fields`` a dict of [*B] tensors
+    named by ``WHOLE_FIELDS`` but for top and the check (the numbers above), b* alone without
+    ``details``: b*, m, 1/N Σ wₙ (Rₙ − b*), Kish's ESS, the fraction of truncated weights,
+    −Σ τ Ĝτ − 2 c̄ (Σ log τ + d log √(2πe)) (the surrogate's value,
+    :class:`pgpe_rl.objectives.pgpe.EstimatorSurrogate`), ‖∇ρ Ĵ‖ and exp(m)."""
+    shape = th.shape
+    batch, n, d = shape[:-2], shape[-2], shape[-1]
     th_np = th.numpy()
     nb = th_np.size // (n * d)
     dt = th_np.dtype
-    out = np.empty((nb, n + 2 * d + len(WHOLE_FIELDS)), dt)
-    trunc = np.empty((nb, n), np.bool_) if mask else _NO_MASK
+    k = n + 2 * d
+    out = np.empty((nb, k + len(WHOLE_FIELDS)), dt)
     clip = log_c is not None
+    mask = details and weights and clip
+    trunc = np.empty((nb, n), np.bool_) if mask else _NO_MASK
     chk, m, top = _kernel(_whole)(
         th_np.reshape(nb, n, d), eta.numpy().reshape(nb, d), tau.numpy().reshape(nb, d), log_q.numpy().reshape(nb, n),
         returns.numpy().reshape(nb, n), dt.type(log_c if clip else 0.0), clip, mask, out, trunc)
+    # each tensor handed over costs ~1 µs, about what the kernel spends on 60 records: only those asked for
     out = out.reshape(*batch, -1)
-    k = n + 2 * d
-    fields = {name: torch.from_numpy(out[..., k + i]) for i, name in enumerate(WHOLE_FIELDS)}
-    return (math.isfinite(chk), float(m), float(top), torch.from_numpy(out[..., :n]),
-            torch.from_numpy(trunc.reshape(*batch, n)) if mask and clip else None,
-            torch.from_numpy(out[..., n : n + d]), torch.from_numpy(out[..., n + d : k]), fields)
+    tensor = torch.from_numpy
+    fields = {name: tensor(out[..., k + i]) for i, name in (_FIELDS_TAKEN if details else _FIELDS_TAKEN[:1])}
+    return (math.isfinite(chk), float(m), float(top), tensor(out[..., :n]) if weights else None,
+            tensor(trunc.reshape(*batch, n)) if mask else None, tensor(out[..., n : n + d]), tensor(out[..., n + d : k]), fields)
 
 
+# the fields handed over as tensors, b* first (the check and the largest share are returned as numbers)
+_FIELDS_TAKEN = tuple((i, name) for i, name in enumerate(WHOLE_FIELDS) if name not in ("check", "top_share"))
 _NO_MASK = np.empty((0, 0), np.bool_)  # never written (no mask wanted)
 
 
 def available(theta: torch.Tensor) -> bool:
     """Whether the compiled pass takes these records: numba installed, CPU, float32 or float64."""
-    return _HAVE_NUMBA and theta.device.type == "cpu" and theta.dtype in (torch.float32, torch.float64)
+    return HAVE_NUMBA and theta.device.type == "cpu" and theta.dtype in (torch.float32, torch.float64)
 
 
 _POOL: ThreadPoolExecutor | None = None

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
+
+from pgpe_rl.estimators import effective_sample_size
 
 __all__ = [
     "RecordKeysLoss",
@@ -13,6 +15,7 @@ __all__ = [
     "check_reuse_options",
     "check_record_batch",
     "read_per_record",
+    "read_entry",
     "read_gaussian_records",
     "newest_iteration",
     "summarize_baseline",
@@ -51,14 +54,23 @@ def read_per_record(
     """``td[key]`` checked to be ``[*B, n, *event_shape]`` (a trailing singleton is accepted for
     per-record scalars, as TorchRL writes rewards ``[..., 1]``), cast to ``dtype`` if given
     (floating and integer entries alike)."""
-    n = check_record_batch(td, batch)
+    expected = (*batch, check_record_batch(td, batch), *event_shape)
+    return read_entry(td, key, expected, name, dtype, scalar=event_shape == ())
+
+
+def read_entry(
+    td: TensorDictBase, key: NestedKey, expected: tuple[int, ...], name: str, dtype: torch.dtype | None = None,
+    scalar: bool = False,
+) -> torch.Tensor:
+    """:func:`read_per_record` with the batch checked already (several entries, one check):
+    ``td[key]`` of shape ``expected`` = ``(*B, n, *event_shape)``, ``scalar`` where the event
+    shape is ``()`` (the trailing singleton is then accepted), cast as there."""
     x = td.get(key, None)
     if x is None:
         raise KeyError(f"records have no entry {key!r} ({name}); present: {sorted(map(str, td.keys(True, True)))}")
-    expected = (*batch, n, *event_shape)
-    if event_shape == () and tuple(x.shape) == (*expected, 1):
+    if scalar and x.shape == (*expected, 1):
         x = x.squeeze(-1)
-    if tuple(x.shape) != expected:
+    if x.shape != expected:
         raise ValueError(f"records entry {key!r} ({name}) must have shape {list(expected)}; got {list(x.shape)}")
     if dtype is not None and x.dtype != dtype and not x.is_complex() and x.dtype != torch.bool:
         x = x.to(dtype)  # integer returns too: an int64 baseline would be truncated (b* −7.63 → −7)
@@ -188,30 +200,16 @@ class SampleReuseLoss(RecordKeysLoss):
         is fewer than those passed, the denominator of ``frac_truncated``; ``diagnostics``: a
         mapping with the entries ``ess``, ``max_log_weight``, ``max_weight`` and
         ``frac_truncated`` where the estimator computed them all, which are then used as they are)."""
-        from tensordict import TensorDict
-
-        from pgpe_rl.estimators import effective_sample_size
-
         if diagnostics is None:
-            with torch.no_grad():
-                if log_w is None:
-                    ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)
-                    max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
-                    frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
-                else:
-                    if ess is None:
-                        ess = effective_sample_size(log_w)
-                    max_lw = log_w.amax(-1)
-                    if truncated is None:  # no truncation
-                        frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
-                    else:
-                        frac = truncated.sum(-1, dtype=like.dtype)
-                        frac = frac.div_(truncated.shape[-1]) if n_kept is None else frac / n_kept.to(like.dtype)
-            diagnostics = {"ess": ess, "max_log_weight": max_lw, "max_weight": max_lw.exp(), "frac_truncated": frac}
+            diagnostics = self._diagnostics(log_w, truncated, n_used, batch, like, ess, n_kept)
+        return self._output_of(loss, summarize_baseline(b, batch, like), diagnostics, grad_norm, n_used)
+
+    def _output_of(self, loss, baseline: torch.Tensor, diagnostics, grad_norm: torch.Tensor, n_used: int) -> TensorDict:
+        """The output TensorDict of :meth:`_output` from its entries (``baseline`` [*B])."""
         return TensorDict(
             {
                 self._LOSS_KEY: loss,
-                "baseline": summarize_baseline(b, batch, like),
+                "baseline": baseline,
                 "ess": diagnostics["ess"],
                 "max_log_weight": diagnostics["max_log_weight"],
                 "max_weight": diagnostics["max_weight"],
@@ -221,6 +219,26 @@ class SampleReuseLoss(RecordKeysLoss):
             },
             batch_size=torch.Size([]),
         )
+
+    @staticmethod
+    @torch.no_grad()
+    def _diagnostics(log_w, truncated, n_used: int, batch: torch.Size, like: torch.Tensor, ess, n_kept) -> dict:
+        """``ess``, ``max_log_weight``, ``max_weight`` and ``frac_truncated`` from the
+        log-weights (as :meth:`_output` says)."""
+        if log_w is None:
+            ess = torch.full(batch, float(n_used), dtype=like.dtype, device=like.device)
+            max_lw = torch.zeros(batch, dtype=like.dtype, device=like.device)
+            frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
+        else:
+            if ess is None:
+                ess = effective_sample_size(log_w)
+            max_lw = log_w.amax(-1)
+            if truncated is None:  # no truncation
+                frac = torch.zeros(batch, dtype=like.dtype, device=like.device)
+            else:
+                frac = truncated.sum(-1, dtype=like.dtype)
+                frac = frac.div_(truncated.shape[-1]) if n_kept is None else frac / n_kept.to(like.dtype)
+        return {"ess": ess, "max_log_weight": max_lw, "max_weight": max_lw.exp(), "frac_truncated": frac}
 
 
 def read_gaussian_records(

@@ -26,10 +26,10 @@ from pgpe_rl.estimators import (
     symmetric_optimal_baseline,
     symmetric_split,
 )
-from pgpe_rl.estimators._fused import fused_applicable, fused_iw_pgpe_ob
+from pgpe_rl.estimators._fused import compiled_whole, fused_applicable, fused_iw_pgpe_ob
 from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
 from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS, max_ess_window
-from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_per_record
+from pgpe_rl.objectives._common import SampleReuseLoss, check_record_batch, newest_iteration, read_entry, read_per_record
 
 __all__ = ["PGPELoss", "EstimatorSurrogate", "PGPEEstimate"]
 
@@ -40,8 +40,10 @@ class PGPEEstimate(NamedTuple):
     """One estimate with what the loss and its diagnostics need (no gradient; ``[*B, ...]``).
 
     ``grad`` is the estimate Ĝ (natural-scaled where asked); ``mean_coef_eta``/``_tau`` are
-    1/N Σₙ c_{n,i} per coordinate of each block and ``value`` the surrogate S at ρ (per trial;
-    S = exp(value_log_scale) · value where the weights overflow), from which
+    1/N Σₙ c_{n,i} per coordinate of each block (``[*B, d]``, or ``[*B]`` where one value holds
+    for every coordinate, as with the fused kernel's scalar coefficients) and ``value`` the
+    surrogate S at ρ (per trial; S = exp(value_log_scale) · value where the weights overflow),
+    from which
     :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (see there).
     """
 
@@ -84,7 +86,7 @@ class EstimatorSurrogate(torch.autograd.Function):
     @staticmethod
     def forward(ctx, eta, tau, eta0, tau0, estimate):
         g, value = estimate.grad, estimate.value
-        ctx.same = _same_tensor(eta, eta0) and _same_tensor(tau, tau0)
+        ctx.same = eta0 is None or (_same_tensor(eta, eta0) and _same_tensor(tau, tau0))
         ctx.estimate = estimate
         if ctx.same:
             scale = estimate.value_log_scale
@@ -94,7 +96,7 @@ class EstimatorSurrogate(torch.autograd.Function):
             return -unscale((value * (scale - top).exp()).sum(), top)
         if estimate.value_log_scale is not None:
             value = unscale(value, estimate.value_log_scale)
-        c_eta, c_tau = estimate.mean_coef_eta, estimate.mean_coef_tau
+        c_eta, c_tau = _per_coordinate(estimate.mean_coef_eta, g.eta), _per_coordinate(estimate.mean_coef_tau, g.tau)
         ctx.save_for_backward(eta, tau, eta0, tau0)
         delta = eta - eta0
         s_eta = delta * g.eta - delta.square() * c_eta / (2.0 * tau0.square())
@@ -105,13 +107,19 @@ class EstimatorSurrogate(torch.autograd.Function):
     def backward(ctx, grad_output):
         g = ctx.estimate.grad
         if ctx.same:
-            return -grad_output * g.eta, -grad_output * g.tau, None, None, None
-        c_eta, c_tau = ctx.estimate.mean_coef_eta, ctx.estimate.mean_coef_tau
+            neg = grad_output.neg()
+            return g.eta * neg, g.tau * neg, None, None, None
+        c_eta, c_tau = _per_coordinate(ctx.estimate.mean_coef_eta, g.eta), _per_coordinate(ctx.estimate.mean_coef_tau, g.tau)
         eta, tau, eta0, tau0 = ctx.saved_tensors
         delta = eta - eta0
         d_eta = torch.where(delta == 0, g.eta, g.eta - delta * c_eta / tau0.square())
         d_tau = torch.where(tau == tau0, g.tau, g.tau * (tau0 / tau) ** 3 + c_tau * (tau0.square() - tau.square()) / tau**3)
         return -grad_output * d_eta, -grad_output * d_tau, None, None, None
+
+
+def _per_coordinate(c: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """c̄ [*B, d], or [*B] (one for every coordinate) as [*B, 1], to broadcast against ``like``."""
+    return c.unsqueeze(-1) if c.ndim < like.ndim else c
 
 
 def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -330,11 +338,11 @@ class PGPELoss(SampleReuseLoss):
         c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, b, log_w if log_w_est is None else log_w_est)
         return theta, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated
 
-    def _fused_applies(self, theta: torch.Tensor) -> bool:
+    def _fused_applies(self, n: int, d: int) -> bool:
+        """Whether the options and n records of d dims per trial take the fused kernel."""
         return (
             self.weighting == "importance" and self.baseline_type == "optimal" and not self.symmetric
-            and not self.leave_one_out and not self.self_normalize
-            and theta.shape[-2] * theta.shape[-1] >= _FUSED_MIN_ELEMENTS
+            and not self.leave_one_out and not self.self_normalize and n * d >= _FUSED_MIN_ELEMENTS
         )
 
     def estimate(self, theta, returns, log_q, eta, tau, iteration=None) -> PGPEEstimate:
@@ -346,7 +354,7 @@ class PGPELoss(SampleReuseLoss):
             returns = centered_ranks(returns)
         if iteration is not None:
             return self._composed(theta, returns, log_q, eta, tau, iteration)
-        if self._fused_applies(theta) and fused_applicable(theta, returns, eta, tau, log_q):
+        if self._fused_applies(*theta.shape[-2:]) and fused_applicable(theta, returns, eta, tau, log_q):
             out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, self.truncation, details=True)
             if out is not None and out.finite:
                 return self._from_fused(out, tau, theta.shape[-2])
@@ -355,21 +363,25 @@ class PGPELoss(SampleReuseLoss):
     def _from_fused(self, out, tau, n: int) -> PGPEEstimate:
         # scalar coefficients cₙ: both blocks' surrogate per coordinate is
         # 1/N Σₙ cₙ log N(θₙᵢ; ηᵢ, τᵢ) = −½ (τᵢ Ĝτᵢ + c̄) − c̄ (log τᵢ + ½ log 2π)
-        c_bar = out.mean_coef.unsqueeze(-1)
         g_eta, g_tau = out.grad_eta, out.grad_tau
         if self.natural:
+            c_bar = out.mean_coef.unsqueeze(-1)
             per_coord = torch.addcmul(c_bar, tau, g_tau).mul_(-0.5).sub_(c_bar * (tau.log() + _LOG_SQRT_2PI))
             n_eta, n_tau = natural_gradient_scale(tau)
             g_eta, g_tau, c_eta, c_tau = g_eta * n_eta, g_tau * n_tau, c_bar * n_eta, c_bar * n_tau
             value = ((n_eta + n_tau) * per_coord).sum(-1)
+            diagnostics = out.diagnostics
+            if diagnostics is not None:  # those of the weights hold; ‖∇ρĴ‖ is the natural-scaled one's
+                diagnostics = {**diagnostics, "grad_norm": torch.linalg.vector_norm(torch.cat((g_eta, g_tau), -1), dim=-1)}
         else:  # the same, summed over the d coordinates and both blocks: −Σ τ Ĝτ − 2 c̄ Σ (½ + log τ + ½ log 2π)
             value = out.value  # computed by the compiled whole-records pass
             if value is None:
                 c_log = tau.log().sum(-1).add_(tau.shape[-1] * (0.5 + _LOG_SQRT_2PI))
                 value = torch.addcmul((tau * g_tau).sum(-1), out.mean_coef, c_log, value=2.0).neg_()
-            c_eta = c_tau = c_bar.expand_as(tau)
+            c_eta = c_tau = out.mean_coef  # [*B]: one c̄ for every coordinate (EstimatorSurrogate)
+            diagnostics = out.diagnostics
         return PGPEEstimate(RhoGradient(g_eta, g_tau), c_eta, c_tau, value, out.baseline, out.log_weights, out.truncated, n, out.ess,
-                            None, None if self.natural else out.diagnostics)
+                            None, diagnostics)
 
     def _composed(self, theta, returns, log_q, eta, tau, iteration=None) -> PGPEEstimate:
         used, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated = self._scaled_coefficients(
@@ -401,28 +413,37 @@ class PGPELoss(SampleReuseLoss):
         hp = self.hyper_policy
         keys = self.tensor_keys
         eta, tau = hp.eta, hp.tau
-        batch = eta.shape[:-1]  # the trial dims *B
+        shape = eta.shape
+        batch, d = shape[:-1], shape[-1]  # the trial dims *B and the parameters' d
         td = tensordict
         if self.weighting == "none":
             td = newest_iteration(td, keys.iteration, batch)
-        dt = eta.dtype
-        theta = read_per_record(td, keys.theta, batch, (eta.shape[-1],), "theta", dt)
-        returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+        dt, n = eta.dtype, check_record_batch(td, batch)
+        per_record = (*batch, n)
+        theta = read_entry(td, keys.theta, (*per_record, d), "theta", dt)
+        returns = read_entry(td, keys.returns, per_record, "return", dt, scalar=True)
         log_q = None
         if self.weighting == "importance" and self.proposal == "mixture":
             log_q = self._mixture_log_prob(td, theta, batch)
         elif self.weighting == "importance":
-            log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
+            log_q = read_entry(td, keys.sample_log_prob, per_record, "sample_log_prob", dt, scalar=True)
         iteration = None
         if self.reuse_window == "max_ess":
-            iteration = read_per_record(td, keys.iteration, batch, (), "iteration", None)
+            iteration = read_entry(td, keys.iteration, per_record, "iteration", None, scalar=True)
         eta_d, tau_d = eta.detach(), tau.detach()
-        with torch.no_grad():
-            est = self.estimate(theta, returns, log_q, eta_d, tau_d, iteration)
-        loss = EstimatorSurrogate.apply(eta, tau, eta_d, tau_d, est)
+        est = None
+        if iteration is None and self.shaping == "none" and self._fused_applies(n, d):
+            # the records as read above fit fused_applicable: the compiled call without its checks
+            out = compiled_whole(theta, returns, eta_d, tau_d, log_q, self.truncation)
+            if out is not None and out.finite:
+                est = self._from_fused(out, tau_d, n)
+        if est is None:
+            with torch.no_grad():
+                est = self.estimate(theta, returns, log_q, eta_d, tau_d, iteration)
+        loss = EstimatorSurrogate.apply(eta, tau, None, None, est)  # at ρ itself
         diag = est.diagnostics
         if diag is not None:
-            return self._output(loss, est.baseline, None, None, diag["grad_norm"], est.n_used, batch, eta, diagnostics=diag)
+            return self._output_of(loss, est.baseline, diag, diag["grad_norm"], est.n_used)  # b* [*B], computed there
         g = est.grad
         grad_norm = torch.linalg.vector_norm(torch.cat((g.eta, g.tau), -1), dim=-1)  # ‖∇ρĴ‖ over both blocks
         # max_ess: the dropped records carry log w = −inf; frac_truncated counts over the kept ones

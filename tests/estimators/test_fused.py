@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from pgpe_rl.estimators import (
+    RhoGradient,
     hyper_log_prob,
     hyper_score,
     iw_pgpe_ob_gradient,
@@ -394,3 +395,97 @@ def test_zero_dimensional_theta_gives_the_composition_empty_gradient(truncation)
     assert g.eta.shape == g.tau.shape == (0,)
     torch.testing.assert_close(b, ref_b, rtol=1e-12, atol=0)
 
+
+
+# -- compiled_whole: the loss module's call -------------------------------------------------------
+
+
+def _compiled_whole_cases(gen):
+    yield _reuse(gen, 1000, 12, dtype=torch.float32)  # the benchmark's shape, one trial
+    yield _reuse(gen, 400, 12, (3,))  # several trials, float64
+
+
+@pytest.mark.parametrize("truncation", [None, 2.0])
+def test_compiled_whole_is_fused_iw_pgpe_ob_in_every_field_it_returns(gen, fused_backend, truncation):
+    """compiled_whole (what PGPELoss calls on the records it has read): under the compiled
+    backend, the same bits as fused_iw_pgpe_ob(details=True) in the estimate, b*, the mean
+    coefficient, the ESS, the surrogate's value and every diagnostic, without the log-weights
+    and the mask; under the torch backend None (the caller's general path takes the torch form)."""
+    from pgpe_rl.estimators._fused import compiled_whole
+
+    for theta, returns, eta, tau, log_q in _compiled_whole_cases(gen):
+        out = compiled_whole(theta, returns, eta, tau, log_q, truncation)
+        if fused_backend == "torch":
+            assert out is None
+            continue
+        ref = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, truncation, details=True)
+        assert ref.diagnostics is not None  # the compiled whole-records call made it too
+        assert out.log_weights is None and out.truncated is None and out.finite
+        for name in ("grad_eta", "grad_tau", "baseline", "mean_coef", "ess", "value"):
+            assert torch.equal(getattr(out, name), getattr(ref, name)), name
+        assert set(out.diagnostics) >= {"ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm"}
+        for name, x in out.diagnostics.items():
+            assert torch.equal(x, ref.diagnostics[name]), name
+
+
+def test_compiled_whole_declines_what_it_does_not_take(gen, fused_backend):
+    """None, for the caller's general path, where records are more than one chunk, where a record
+    entry requires grad (the compiled call reads the memory as numpy arrays) and where an input is
+    not finite (the general path raises the composition's error)."""
+    from pgpe_rl.estimators._fused import DEFAULT_CHUNK_BYTES, compiled_whole
+
+    theta, returns, eta, tau, log_q = _reuse(gen, DEFAULT_CHUNK_BYTES // 8 // 12 + 1, 12)  # one record past a chunk
+    assert compiled_whole(theta, returns, eta, tau, log_q, 2.0) is None
+    theta, returns, eta, tau, log_q = _reuse(gen, 400, 12, (2,))
+    for k in range(3):
+        args = [theta, returns, log_q]
+        args[k] = args[k].clone().requires_grad_()
+        assert compiled_whole(args[0], args[1], eta, tau, args[2], 2.0) is None
+    bad = returns.clone()
+    bad[1, 7] = float("nan")
+    assert compiled_whole(theta, bad, eta, tau, log_q, 2.0) is None
+    if fused_backend == "numba":
+        assert compiled_whole(theta, returns, eta, tau, log_q, 2.0) is not None
+
+
+def test_compiled_whole_takes_the_robust_coefficients_where_a_record_dominates(gen, fused_backend):
+    """A stale θ with log w ≈ +40 untruncated holds nearly all of b*'s mass: compiled_whole
+    returns what fused_iw_pgpe_ob returns there, the robust coefficients (its log-weights with
+    them), and the estimate is the composition's."""
+    from pgpe_rl.estimators._fused import compiled_whole
+
+    theta, returns, eta, tau, log_q = _reuse(gen, 600, 12, (2,))
+    log_q = log_q.clone()
+    log_q[1, 3] -= 40.0
+    out = compiled_whole(theta, returns, eta, tau, log_q, None)
+    if fused_backend == "torch":
+        assert out is None
+        return
+    ref = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, None, details=True)
+    assert ref.diagnostics is None and out.diagnostics is None  # the robust torch form, not the compiled call's
+    assert torch.equal(out.log_weights, ref.log_weights)
+    for name in ("grad_eta", "grad_tau", "baseline", "mean_coef", "ess"):
+        assert torch.equal(getattr(out, name), getattr(ref, name)), name
+    _assert_same((RhoGradient(out.grad_eta, out.grad_tau), out.baseline),
+                 iw_pgpe_ob_gradient(theta, returns, eta, tau, log_q, method="composed"))
+
+
+def test_the_whole_records_call_hands_over_what_is_asked(gen):
+    """_fused_numba.whole_pass: the log-weights only with ``weights`` and the truncation mask only
+    with ``details``, ``weights`` and a truncation; b* alone without ``details``, the loss
+    module's eight per-trial fields with it; the mask, where given, is the composition's."""
+    from pgpe_rl.estimators import _fused_numba
+
+    theta, returns, eta, tau, log_q = _reuse(gen, 300, 12, (2,))
+    log_c = math.log(2.0)
+    fields = {"baseline", "max_log_weight", "mean_coef", "ess", "frac_truncated", "value", "grad_norm", "max_weight"}
+    _, _, _, log_w, mask, _, _, got = _fused_numba.whole_pass(theta, eta, tau, log_q, returns, log_c, True, False)
+    assert log_w is None and mask is None and set(got) == fields
+    _, _, _, log_w, mask, _, _, got = _fused_numba.whole_pass(theta, eta, tau, log_q, returns, log_c, False, True)
+    assert mask is None and set(got) == {"baseline"}
+    ref_lw, ref_mask = truncate_log_weights(log_importance_weights(theta, eta, tau, log_q), 2.0)
+    torch.testing.assert_close(log_w, ref_lw, rtol=1e-12, atol=1e-12)
+    _, _, _, log_w, mask, _, _, got = _fused_numba.whole_pass(theta, eta, tau, log_q, returns, log_c, True, True)
+    assert 0 < ref_mask.sum() < ref_mask.numel() and torch.equal(mask, ref_mask) and set(got) == fields
+    _, _, _, _, mask, _, _, _ = _fused_numba.whole_pass(theta, eta, tau, log_q, returns, None, True, True)
+    assert mask is None  # nothing truncated without a truncation

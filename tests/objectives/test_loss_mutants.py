@@ -559,6 +559,23 @@ def test_per_record_scalars_with_a_trailing_singleton_are_read(gen, batch):
     assert torch.equal(hp.eta.grad, g_eta) and torch.equal(hp.tau.grad, g_tau)
 
 
+def test_a_trailing_singleton_is_taken_only_on_per_record_scalars(gen):
+    """_common.read_entry with ``scalar`` ignored, and read_per_record passing ``scalar=True`` for
+    every event shape: θ [*B, n, d, 1] (PGPELoss) and actions [*B, n, T, k, 1]
+    (read_gaussian_records) are shape errors naming the entry, not squeezed into the records."""
+    hp = _hp(gen, (2,))
+    td = _reuse(gen, hp)
+    col = td.clone()
+    col["theta"] = td["theta"].unsqueeze(-1)
+    with pytest.raises(ValueError, match=rf"'theta' \(theta\) must have shape \[2, {N}, {D}\]; got \[2, {N}, {D}, 1\]"):
+        PGPELoss(hp, baseline="optimal", weighting="importance")(col)
+    _, gtd, keys = _gaussian(gen)
+    bad = gtd.clone()
+    bad["action"] = gtd["action"].unsqueeze(-1)
+    with pytest.raises(ValueError, match=r"'action' \(action\) must have shape \[2, 6, 5, 2\]; got \[2, 6, 5, 2, 1\]"):
+        read_gaussian_records(bad, keys, torch.Size([2]), 3, 2, D64)
+
+
 def test_float32_records_are_read_in_the_parameters_dtype(gen):
     """_common.read_per_record__mutmut_39, _41 (floating records never cast, or cast to None):
     float32 records with float64 parameters give the loss and gradient of those records cast to

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -403,6 +404,46 @@ def test_the_fused_path_is_the_composed_estimate_within_rounding(gen, fused_call
     assert out["n_records"].item() == theta.shape[-2]
 
 
+def test_records_that_require_grad_give_the_same_estimate(gen, fused_calls):
+    """Records whose θ, return or log q require grad are not read as numpy arrays in grad mode:
+    the loss takes the general path (the estimator without gradient), which runs the fused
+    kernel once; the same estimate up to rounding, and no gradient into the records."""
+    hp, td = _big_reuse(gen)
+    loss = PGPELoss(hp, baseline="optimal", weighting="importance", truncation=2.0)
+    loss(td)["loss_pgpe"].backward()
+    assert len(fused_calls) == 1
+    ref = hp.eta.grad.clone(), hp.tau.grad.clone()
+    for key in ("theta", "return", "sample_log_prob"):
+        hp.eta.grad = hp.tau.grad = None
+        grad_td = td.clone()
+        grad_td.set(key, td[key].clone().requires_grad_())
+        loss(grad_td)["loss_pgpe"].backward()
+        for x, r in zip((hp.eta.grad, hp.tau.grad), ref):
+            assert ((x - r).abs().max() / r.abs().max()).item() < 1e-12
+        assert grad_td[key].grad is None
+    assert len(fused_calls) == 4
+
+
+def test_a_trial_whose_weights_overflow_at_fused_size(gen):
+    """Above n·d = 4096 with trial 1's log-weights near 1000 (float64: exp overflows, and one
+    record dominates b*): the fused kernel's result there is not finite, so the loss takes the
+    scaled composition; trial 0's −∇ρ loss is the composition's on its own records, trial 1's
+    is ±inf without NaN, and the loss infinite."""
+    hp, td = _big_reuse(gen, batch=(2,))
+    td["sample_log_prob"][1] -= 1000.0
+    loss = PGPELoss(hp, baseline="optimal", weighting="importance")
+    out = loss(td)
+    out["loss_pgpe"].backward()
+    assert math.isinf(out["loss_pgpe"].item())
+    g_eta, g_tau = hp.eta.grad, hp.tau.grad
+    assert not (g_eta.isnan().any() or g_tau.isnan().any())
+    assert torch.isinf(g_eta[1]).all() and torch.isinf(g_tau[1]).all()
+    hp0 = GaussianHyperPolicy(hp.eta.detach()[0].clone(), hp.tau.detach()[0].clone())
+    PGPELoss(hp0, baseline="optimal", weighting="importance")(td[0])["loss_pgpe"].backward()
+    for x, r in ((g_eta[0], hp0.eta.grad), (g_tau[0], hp0.tau.grad)):
+        assert ((x - r).abs().max() / r.abs().max()).item() < 1e-10
+
+
 def test_below_the_threshold_and_other_options_take_the_composition(gen, fused_calls):
     hp, td = _big_reuse(gen, n=300)  # n·d = 3600 < 4096
     PGPELoss(hp, baseline="optimal", weighting="importance")(td)
@@ -559,12 +600,15 @@ def _drifting_window(seed: int, trials: int, iters: int, per_iter: int, d: int):
 
 @pytest.mark.parametrize("truncation", [None, 2.0])
 @pytest.mark.parametrize("baseline", ["optimal", "none"])
-def test_max_ess_window_is_the_estimate_on_each_trials_kept_records(truncation, baseline):
+@pytest.mark.parametrize("per_iter,d", [(4, 3), (120, 12)])
+def test_max_ess_window_is_the_estimate_on_each_trials_kept_records(truncation, baseline, per_iter, d):
     """reuse_window='max_ess': per trial, −∇ρ loss, b* and the ESS are those of PGPELoss on that
-    trial's newest K iterations alone (the K of max_ess_window), trials choosing different K."""
+    trial's newest K iterations alone (the K of max_ess_window), trials choosing different K;
+    also where the window passed in is above the fused kernel's n·d = 4096 (600 × 12), whose
+    compiled call would read every record."""
     from pgpe_rl.estimators import max_ess_window
 
-    eta, tau, records = _drifting_window(16, trials=6, iters=5, per_iter=4, d=3)
+    eta, tau, records = _drifting_window(16, trials=6, iters=5, per_iter=per_iter, d=d)
     hp = GaussianHyperPolicy(eta.clone(), tau.clone())
     loss = PGPELoss(hp, baseline=baseline, weighting="importance", truncation=truncation, reuse_window="max_ess")
     out = loss(records)
@@ -586,9 +630,10 @@ def test_max_ess_window_is_the_estimate_on_each_trials_kept_records(truncation, 
             torch.testing.assert_close(out[key][b], ref[key], rtol=1e-10, atol=1e-12)
     if truncation is not None:
         assert bool((out["frac_truncated"] > 0).any())  # the fraction is tested where something is capped
-    fixed = PGPELoss(GaussianHyperPolicy(eta.clone(), tau.clone()), baseline=baseline, weighting="importance",
-                     truncation=truncation)(records)
-    assert not torch.allclose(fixed["ess"], out["ess"])  # and it is not the fixed window
+    if per_iter == 4:  # (at 120 per iteration the dropped records' weights are ~0: the ESS barely moves)
+        fixed = PGPELoss(GaussianHyperPolicy(eta.clone(), tau.clone()), baseline=baseline, weighting="importance",
+                         truncation=truncation)(records)
+        assert not torch.allclose(fixed["ess"], out["ess"])  # and it is not the fixed window
 
 
 def test_max_ess_window_needs_what_it_supports():
