@@ -43,8 +43,7 @@ class PGPEEstimate(NamedTuple):
     1/N Σₙ c_{n,i} per coordinate of each block (``[*B, d]``, or ``[*B]`` where one value holds
     for every coordinate, as with the fused kernel's scalar coefficients) and ``value`` the
     surrogate S at ρ (per trial; S = exp(value_log_scale) · value where the weights overflow),
-    from which
-    :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (see there).
+    from which :class:`EstimatorSurrogate` forms S(ρ′) for every ρ′ (see there).
     """
 
     grad: RhoGradient
