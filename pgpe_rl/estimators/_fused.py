@@ -87,9 +87,6 @@ _DOMINANT = 0.5
 BACKEND = "auto"
 
 
-_COMPILED_DTYPES = (torch.float32, torch.float64)
-
-
 @functools.cache
 def _big_log_weight(dtype: torch.dtype) -> float:
     return 0.25 * math.log(torch.finfo(dtype).max)
@@ -260,20 +257,16 @@ def compiled_whole(theta, returns, eta, tau, sample_log_prob, truncation: float 
     costs about what the arithmetic of ten records does."""
     if BACKEND == "torch" or not 0 < theta.numel() * theta.element_size() <= DEFAULT_CHUNK_BYTES:
         return None
-    if not (_fused_numba.HAVE_NUMBA and theta.is_cpu and eta.is_cpu and theta.dtype in _COMPILED_DTYPES):
+    if not (_fused_numba.available(theta) and eta.is_cpu):
         return None
     if theta.requires_grad or returns.requires_grad or sample_log_prob.requires_grad:  # as fused_applicable
         return None
     log_c = None if truncation is None or truncation == math.inf else math.log(truncation)
-    ok, m_max, s_max, _, _, g_eta, g_tau, fields = _fused_numba.whole_pass(
-        theta, eta, tau, sample_log_prob, returns, log_c, True, False)
-    if not ok:
-        return None
-    if m_max > _big_log_weight(theta.dtype) or s_max > _DOMINANT:  # the robust coefficients, as fused_iw_pgpe_ob
+    out = _whole_compiled(theta, returns, eta, tau, sample_log_prob, log_c, True, weights=False)
+    if out is False:  # the robust coefficients, as fused_iw_pgpe_ob takes them
         with torch.no_grad():
             return _whole(theta, returns, eta, tau, sample_log_prob, log_c, True)
-    return FusedResult(g_eta, g_tau, fields["baseline"], None, None, fields["mean_coef"], True, fields["ess"], fields["value"],
-                       fields)
+    return out
 
 
 def _whole_compiled(
@@ -284,13 +277,15 @@ def _whole_compiled(
     sample_log_prob: torch.Tensor,
     log_c: float | None,
     details: bool,
+    weights: bool = True,
 ) -> FusedResult | None | bool:
     """:func:`_whole` as one compiled call (:func:`pgpe_rl.estimators._fused_numba.whole_pass`:
     the ~40 torch ops of the whole-tensor form cost more than its arithmetic at this size).
     ``False`` where a record dominates b* or m is large (module docstring): then :func:`_whole`
-    takes the robust coefficients; ``None`` where an input is not finite."""
+    takes the robust coefficients; ``None`` where an input is not finite. ``weights=False``
+    leaves the result's ``log_weights`` and ``truncated`` None (:func:`compiled_whole`)."""
     ok, m_max, s_max, log_w, truncated, g_eta, g_tau, fields = _fused_numba.whole_pass(
-        theta, eta, tau, sample_log_prob, returns, log_c, details)
+        theta, eta, tau, sample_log_prob, returns, log_c, details, weights)
     if not ok:
         return None
     if m_max > _big_log_weight(theta.dtype) or s_max > _DOMINANT:

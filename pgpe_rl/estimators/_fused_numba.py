@@ -41,7 +41,7 @@ __all__ = ["available", "chunk_pass", "whole_pass", "CHUNK_ROWS", "WHOLE_FIELDS"
 CHUNK_ROWS = 256
 
 _FLAGS = {"reassoc", "contract"}
-HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 _KERNELS: dict = {}
 
 
@@ -309,7 +309,7 @@ _NO_MASK = np.empty((0, 0), np.bool_)  # never written (no mask wanted)
 
 def available(theta: torch.Tensor) -> bool:
     """Whether the compiled pass takes these records: numba installed, CPU, float32 or float64."""
-    return HAVE_NUMBA and theta.device.type == "cpu" and theta.dtype in (torch.float32, torch.float64)
+    return _HAVE_NUMBA and theta.is_cpu and theta.dtype in (torch.float32, torch.float64)
 
 
 _POOL: ThreadPoolExecutor | None = None

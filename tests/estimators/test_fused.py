@@ -429,9 +429,10 @@ def test_compiled_whole_is_fused_iw_pgpe_ob_in_every_field_it_returns(gen, fused
 
 
 def test_compiled_whole_declines_what_it_does_not_take(gen, fused_backend):
-    """None, for the caller's general path, where records are more than one chunk, where a record
-    entry requires grad (the compiled call reads the memory as numpy arrays) and where an input is
-    not finite (the general path raises the composition's error)."""
+    """None, for the caller's general path, where records are more than one chunk, where they are
+    not float32/float64 (bfloat16: the compiled call has no such form), where a record entry
+    requires grad (the compiled call reads the memory as numpy arrays) and where an input is not
+    finite (the general path raises the composition's error)."""
     from pgpe_rl.estimators._fused import DEFAULT_CHUNK_BYTES, compiled_whole
 
     theta, returns, eta, tau, log_q = _reuse(gen, DEFAULT_CHUNK_BYTES // 8 // 12 + 1, 12)  # one record past a chunk
@@ -441,6 +442,8 @@ def test_compiled_whole_declines_what_it_does_not_take(gen, fused_backend):
         args = [theta, returns, log_q]
         args[k] = args[k].clone().requires_grad_()
         assert compiled_whole(args[0], args[1], eta, tau, args[2], 2.0) is None
+    half = [x.to(torch.bfloat16) for x in (theta, returns, eta, tau, log_q)]
+    assert compiled_whole(*half, 2.0) is None
     bad = returns.clone()
     bad[1, 7] = float("nan")
     assert compiled_whole(theta, bad, eta, tau, log_q, 2.0) is None
