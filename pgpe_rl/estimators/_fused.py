@@ -243,14 +243,15 @@ def fused_iw_pgpe_ob(
                     compiled and backend != "torch")
 
 
-def compiled_whole(theta, returns, eta, tau, sample_log_prob, truncation: float | None) -> FusedResult | None:
+def compiled_whole(theta, returns, eta, tau, sample_log_prob, truncation: float | None, rho_arrays=None) -> FusedResult | None:
     """:func:`fused_iw_pgpe_ob` with ``details=True`` for :class:`pgpe_rl.objectives.PGPELoss`,
     as the compiled whole-records call, without the log-weights and the truncation mask (the
     result's ``log_weights`` and ``truncated`` are None; the loss module's diagnostics are in
     ``diagnostics``). Where a record dominates b*, the robust coefficients (:func:`_whole`), as
     there. ``None`` where the call does not apply (the module's backend is ``"torch"``; θ and η
     are not CPU float32/float64; θ is more than one chunk; a record entry requires grad) or an
-    input is not finite: the caller then takes the general path.
+    input is not finite: the caller then takes the general path. ``rho_arrays``: numpy views
+    ``[∏B, d]`` of η and τ (the loss module keeps them between calls), or None.
 
     The loss module has checked the shapes and the dtype of :func:`fused_applicable` and
     ``truncation`` (> 0 or None) already. They are not checked again: at 10³ records each check
@@ -262,7 +263,8 @@ def compiled_whole(theta, returns, eta, tau, sample_log_prob, truncation: float 
     if theta.requires_grad or returns.requires_grad or sample_log_prob.requires_grad:  # as fused_applicable
         return None
     log_c = None if truncation is None or truncation == math.inf else math.log(truncation)
-    out = _whole_compiled(theta, returns, eta, tau, sample_log_prob, log_c, True, weights=False)
+    e, t = (eta, tau) if rho_arrays is None else rho_arrays
+    out = _whole_compiled(theta, returns, e, t, sample_log_prob, log_c, True, weights=False)
     if out is False:  # the robust coefficients, as fused_iw_pgpe_ob takes them
         with torch.no_grad():
             return _whole(theta, returns, eta, tau, sample_log_prob, log_c, True)

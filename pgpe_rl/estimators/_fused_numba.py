@@ -268,8 +268,9 @@ def _whole(th, eta, tau, log_q, ret, log_c, clip, mask, out, trunc):
 def whole_pass(th, eta, tau, log_q, returns, log_c, details: bool = False, weights: bool = True):
     """IW-PGPE-OB (Thm 4.2) on records ``th`` [*B, n, d] small enough to stay in cache, in one
     compiled call (reshaped on the numpy side: at this size each torch op costs more than the
-    arithmetic). ``eta``, ``tau`` [*B, d]; ``log_q``, ``returns`` [*B, n]; all C-contiguous CPU
-    tensors of th's dtype. Truncation at ``log_c`` unless it is None.
+    arithmetic). ``eta``, ``tau`` [*B, d] (or numpy arrays [∏B, d]); ``log_q``, ``returns``
+    [*B, n]; all C-contiguous CPU tensors of th's dtype. Truncation at ``log_c`` unless it is
+    None.
 
     Returns ``(ok, m, top, log_w [*B, n] (None without ``weights``), truncated [*B, n] (bool,
     with ``details``, ``weights`` and ``log_c``; else None), g_eta [*B, d], g_tau [*B, d],
@@ -291,8 +292,10 @@ def whole_pass(th, eta, tau, log_q, returns, log_c, details: bool = False, weigh
     clip = log_c is not None
     mask = details and weights and clip
     trunc = np.empty((nb, n), np.bool_) if mask else _NO_MASK
+    if isinstance(eta, torch.Tensor):
+        eta, tau = eta.numpy().reshape(nb, d), tau.numpy().reshape(nb, d)
     chk, m, top = _kernel(_whole)(
-        th_np.reshape(nb, n, d), eta.numpy().reshape(nb, d), tau.numpy().reshape(nb, d), log_q.numpy().reshape(nb, n),
+        th_np.reshape(nb, n, d), eta, tau, log_q.numpy().reshape(nb, n),
         returns.numpy().reshape(nb, n), dt.type(log_c if clip else 0.0), clip, mask, out, trunc)
     # each tensor handed over costs ~1 µs, about what the kernel spends on 60 records: only those asked for
     out = out.reshape(*batch, -1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
@@ -20,6 +21,8 @@ __all__ = [
     "newest_iteration",
     "summarize_baseline",
 ]
+
+_NO_BATCH = torch.Size([])
 
 
 def check_reuse_options(weighting: str, truncation: float | None) -> None:
@@ -65,9 +68,10 @@ def read_entry(
     """:func:`read_per_record` with the batch checked already (several entries, one check):
     ``td[key]`` of shape ``expected`` = ``(*B, n, *event_shape)``, ``scalar`` where the event
     shape is ``()`` (the trailing singleton is then accepted), cast as there."""
-    x = td.get(key, None)
-    if x is None:
-        raise KeyError(f"records have no entry {key!r} ({name}); present: {sorted(map(str, td.keys(True, True)))}")
+    try:
+        x = td[key]  # td.get(key, None) costs 1.5 µs, this 0.3
+    except KeyError:
+        raise KeyError(f"records have no entry {key!r} ({name}); present: {sorted(map(str, td.keys(True, True)))}") from None
     if scalar and x.shape == (*expected, 1):
         x = x.squeeze(-1)
     if x.shape != expected:
@@ -205,8 +209,10 @@ class SampleReuseLoss(RecordKeysLoss):
         return self._output_of(loss, summarize_baseline(b, batch, like), diagnostics, grad_norm, n_used)
 
     def _output_of(self, loss, baseline: torch.Tensor, diagnostics, grad_norm: torch.Tensor, n_used: int) -> TensorDict:
-        """The output TensorDict of :meth:`_output` from its entries (``baseline`` [*B])."""
-        return TensorDict(
+        """The output TensorDict of :meth:`_output` from its entries (``baseline`` [*B]), built
+        without the constructor's checks (entries of this module's own making, tensors [*B]
+        under batch size []: they hold by construction, and cost a third of the build)."""
+        return TensorDict._new_unsafe(
             {
                 self._LOSS_KEY: loss,
                 "baseline": baseline,
@@ -215,9 +221,10 @@ class SampleReuseLoss(RecordKeysLoss):
                 "max_weight": diagnostics["max_weight"],
                 "frac_truncated": diagnostics["frac_truncated"],
                 "grad_norm": grad_norm,
-                "n_records": torch.scalar_tensor(n_used, dtype=torch.int64),
+                "n_records": torch.from_numpy(np.array(n_used, np.int64)),  # half of torch.scalar_tensor's cost
             },
-            batch_size=torch.Size([]),
+            batch_size=_NO_BATCH,
+            nested=False,
         )
 
     @staticmethod

@@ -26,6 +26,7 @@ from pgpe_rl.estimators import (
     symmetric_optimal_baseline,
     symmetric_split,
 )
+from pgpe_rl.estimators import _fused_numba
 from pgpe_rl.estimators._fused import compiled_whole, fused_applicable, fused_iw_pgpe_ob
 from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
 from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS, max_ess_window
@@ -270,6 +271,7 @@ class PGPELoss(SampleReuseLoss):
         self.natural = bool(natural)
         self.proposal = proposal
         self.reuse_window = reuse_window
+        self._rho_views = None  # (η, τ detached, their numpy views): _detached
 
     def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
@@ -336,6 +338,25 @@ class PGPELoss(SampleReuseLoss):
             b = pgpe_optimal_baseline(theta, returns, eta, tau, log_w, self.leave_one_out)
         c_eta, c_tau, s_eta, s_tau = scaled_advantage_coefficients(returns, b, log_w if log_w_est is None else log_w_est)
         return theta, c_eta, c_tau, s_eta, s_tau, b, log_w, truncated
+
+    def _detached(self, eta: torch.Tensor, tau: torch.Tensor):
+        """``(η, τ)`` detached, and their numpy views ``[∏B, d]`` for the compiled pass (None where
+        it takes no numpy views: not CPU float32/float64, or not contiguous). Kept between calls:
+        views of the parameters' memory, they see every in-place update (an optimiser step,
+        ``load_state_dict``); made again when that memory or its layout changes (``.data =``,
+        ``.to()``). Detaching and viewing cost ~10 µs a call, a third of the compiled pass at
+        (10³, 12)."""
+        views = self._rho_views
+        if views is not None and _same_tensor(eta, views[0]) and _same_tensor(tau, views[1]):
+            return views  # both alive: the same address is the same memory
+        eta_d, tau_d = eta.detach(), tau.detach()
+        arrays = None
+        if (_fused_numba.available(eta_d) and tau_d.dtype == eta_d.dtype and tau_d.is_cpu
+                and eta_d.is_contiguous() and tau_d.is_contiguous()):
+            d = eta_d.shape[-1]
+            arrays = (eta_d.numpy().reshape(-1, d), tau_d.numpy().reshape(-1, d))
+        self._rho_views = views = (eta_d, tau_d, arrays)
+        return views
 
     def _fused_applies(self, n: int, d: int) -> bool:
         """Whether the options and n records of d dims per trial take the fused kernel."""
@@ -409,7 +430,7 @@ class PGPELoss(SampleReuseLoss):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        hp = self.hyper_policy
+        hp = self._modules["hyper_policy"]  # not LossModule.__getattr__'s chain: ~3 µs a call
         keys = self.tensor_keys
         eta, tau = hp.eta, hp.tau
         shape = eta.shape
@@ -429,11 +450,11 @@ class PGPELoss(SampleReuseLoss):
         iteration = None
         if self.reuse_window == "max_ess":
             iteration = read_entry(td, keys.iteration, per_record, "iteration", None, scalar=True)
-        eta_d, tau_d = eta.detach(), tau.detach()
+        eta_d, tau_d, rho_arrays = self._detached(eta, tau)
         est = None
         if iteration is None and self.shaping == "none" and self._fused_applies(n, d):
             # the records as read above fit fused_applicable: the compiled call without its checks
-            out = compiled_whole(theta, returns, eta_d, tau_d, log_q, self.truncation)
+            out = compiled_whole(theta, returns, eta_d, tau_d, log_q, self.truncation, rho_arrays)
             if out is not None and out.finite:
                 est = self._from_fused(out, tau_d, n)
         if est is None:
@@ -449,3 +470,17 @@ class PGPELoss(SampleReuseLoss):
         n_kept = None if iteration is None else est.log_weights.isfinite().sum(-1)
         return self._output(loss, est.baseline, est.log_weights, est.truncated, grad_norm, est.n_used, batch, eta, est.ess,
                             n_kept)
+
+
+def _without_policy_contexts(cls: type) -> None:
+    """TorchRL's ``LossModule`` metaclass runs every ``forward`` inside ``set_exploration_type``
+    and ``set_recurrent_mode``, for the losses that sample a policy or unroll a recurrent one.
+    :class:`PGPELoss` does neither (it reads records), and the two context managers cost ~14 µs a
+    call, a tenth of the whole call at (10³, 12): its ``forward`` is taken without them (the
+    ``dispatch`` wrapper, and so ``loss(theta=..., ...)``, stay)."""
+    forward = cls.__dict__["forward"]
+    if forward.__code__.co_name == "new_forward" and hasattr(forward, "__wrapped__"):  # torchrl's _forward_wrapper
+        cls.forward = forward.__wrapped__
+
+
+_without_policy_contexts(PGPELoss)

@@ -444,6 +444,98 @@ def test_a_trial_whose_weights_overflow_at_fused_size(gen):
         assert ((x - r).abs().max() / r.abs().max()).item() < 1e-10
 
 
+def _fresh_grads(hp: GaussianHyperPolicy, td: TensorDict, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+    """−∇ρ loss of a new loss module on a new hyper-policy holding hp's present ρ (nothing kept)."""
+    ref = GaussianHyperPolicy(hp.eta.detach().clone(), hp.tau.detach().clone())
+    PGPELoss(ref, **kwargs)(td)["loss_pgpe"].backward()
+    return ref.eta.grad, ref.tau.grad
+
+
+def test_the_loss_sees_every_change_of_rho_between_calls(gen, fused_calls):
+    """The module keeps ρ detached and viewed as numpy arrays between calls (``_detached``). Each
+    call still estimates at the parameters' present values: after an in-place step, a new
+    tensor under ``.data``, the same memory viewed with other strides, ``load_state_dict``, a
+    cast, and in a deep copy or an unpickled copy of the module (whose parameters are other
+    memory) when the original then moves. Each against a fresh module on the same ρ, bit for
+    bit, and every call on the compiled path."""
+    import copy
+    import io
+
+    kwargs = dict(baseline="optimal", weighting="importance", truncation=2.0)
+    hp, td = _big_reuse(gen, batch=(2,))
+    loss = PGPELoss(hp, **kwargs)
+
+    def check(module=loss, records=td):
+        h = module.hyper_policy
+        h.eta.grad = h.tau.grad = None
+        module(records)["loss_pgpe"].backward()
+        ref = _fresh_grads(h, records, **kwargs)
+        assert torch.equal(h.eta.grad, ref[0]) and torch.equal(h.tau.grad, ref[1])
+
+    check()
+    with torch.no_grad():  # an optimiser's step: the same memory
+        hp.eta.add_(0.05)
+        hp.tau.mul_(1.05)
+    check()
+    hp.eta.data = hp.eta.detach() - 0.1  # other memory under the same parameter
+    check()
+    hp.tau.data = hp.tau.data.as_strided((2, 12), (1, 2))  # the same memory and shape, other strides
+    check()
+    views = loss._rho_views
+    check()
+    assert views is not None and loss._rho_views is views  # ρ unchanged: nothing made again
+    other, _ = _big_reuse(torch.Generator().manual_seed(1), batch=(2,))
+    hp.load_state_dict(other.state_dict())  # copied into the present memory
+    check()
+    twin = copy.deepcopy(loss)
+    buf = io.BytesIO()
+    torch.save(loss, buf)
+    buf.seek(0)
+    unpickled = torch.load(buf, weights_only=False)
+    with torch.no_grad():
+        hp.eta.add_(0.2)  # only the original moves
+    for module in (loss, twin, unpickled):
+        check(module)
+    assert not torch.equal(twin.hyper_policy.eta, hp.eta)
+    loss.to(torch.float32)
+    check(records=td.float())
+    # trials [2, 2] whose τ's memory is laid out trial-major: [4, d] is no view of it
+    hp4, td4 = _big_reuse(gen, batch=(2, 2))
+    loss4 = PGPELoss(hp4, **kwargs)
+    hp4.tau.data = hp4.tau.data.transpose(0, 1).contiguous().transpose(0, 1)
+    check(loss4, td4)
+    with torch.no_grad():
+        hp4.tau.mul_(1.05)
+    check(loss4, td4)
+    assert len(fused_calls) == 2 * 12  # each check's two calls on the compiled path
+
+
+def test_the_loss_leaves_the_callers_exploration_type(gen, monkeypatch):
+    """PGPELoss samples no policy: its forward runs without TorchRL's exploration-type and
+    recurrent-mode contexts (``_without_policy_contexts``), under the caller's settings, and
+    the call by keywords (``dispatch``) still gives the call on a TensorDict."""
+    import pgpe_rl.objectives.pgpe as module
+    from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
+
+    seen = []
+    real = module.compiled_whole
+
+    def spy(*args, **kwargs):
+        seen.append(exploration_type())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, "compiled_whole", spy)
+    hp, td = _big_reuse(gen)
+    loss = PGPELoss(hp, baseline="optimal", weighting="importance")
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = loss(td)
+    assert seen == [ExplorationType.RANDOM]
+    by_keywords = loss(theta=td["theta"], sample_log_prob=td["sample_log_prob"], **{"return": td["return"]})
+    assert len(by_keywords) == len(loss.out_keys)
+    for key, value in zip(loss.out_keys, by_keywords):
+        assert torch.equal(value, out[key]), key
+
+
 def test_below_the_threshold_and_other_options_take_the_composition(gen, fused_calls):
     hp, td = _big_reuse(gen, n=300)  # n·d = 3600 < 4096
     PGPELoss(hp, baseline="optimal", weighting="importance")(td)
