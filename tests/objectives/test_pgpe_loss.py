@@ -401,7 +401,7 @@ def test_the_fused_path_is_the_composed_estimate_within_rounding(gen, fused_call
     torch.testing.assert_close(out["max_weight"], lw.amax(-1).exp(), rtol=1e-12, atol=0)
     assert torch.equal(out["frac_truncated"], mask.to(D64).mean(-1))
     torch.testing.assert_close(out["grad_norm"], torch.sqrt(g_eta.square().sum(-1) + g_tau.square().sum(-1)), rtol=1e-12, atol=0)
-    assert out["n_records"].item() == theta.shape[-2]
+    assert out["n_records"].item() == theta.shape[-2] and out["n_records"].dtype == torch.int64
 
 
 def test_records_that_require_grad_give_the_same_estimate(gen, fused_calls):
@@ -508,6 +508,31 @@ def test_the_loss_sees_every_change_of_rho_between_calls(gen, fused_calls):
         hp4.tau.mul_(1.05)
     check(loss4, td4)
     assert len(fused_calls) == 2 * 12  # each check's two calls on the compiled path
+
+
+@pytest.mark.parametrize("dtype,bound", [(torch.bfloat16, 0.1), (torch.float16, 0.03)])
+def test_a_half_precision_hyper_policy_takes_the_general_path(gen, fused_calls, monkeypatch, dtype, bound):
+    """η, τ in bfloat16 or float16 at fused size: no numpy views are made of them (numpy has no
+    bfloat16; the compiled pass takes float32/float64 only), the loss runs the fused kernel's
+    torch form, and −∇ρ loss is the float64 estimate within the dtype's rounding (measured
+    0.024–0.030 relative for bfloat16, 0.009–0.010 for float16; bounded at about 3×). Under the
+    default backend (``"auto"``; ``"numba"`` refuses these dtypes by design)."""
+    from pgpe_rl.estimators import _fused
+
+    monkeypatch.setattr(_fused, "BACKEND", "auto")
+    kwargs = dict(baseline="optimal", weighting="importance", truncation=2.0)
+    hp, td = _big_reuse(gen, batch=(2,))
+    ref = _fresh_grads(hp, td, **kwargs)
+    half = GaussianHyperPolicy(hp.eta.detach().to(dtype), hp.tau.detach().to(dtype))
+    loss = PGPELoss(half, **kwargs)
+    for _ in range(2):  # the second call reuses what the first kept
+        half.eta.grad = half.tau.grad = None
+        loss(td)["loss_pgpe"].backward()
+        for x, r in zip((half.eta.grad, half.tau.grad), ref):
+            assert x.dtype == dtype
+            assert ((x.double() - r).abs().max() / r.abs().max()).item() < bound
+    assert loss._rho_views[2] is None
+    assert len(fused_calls) == 3  # the reference's call and the two here
 
 
 def test_the_loss_leaves_the_callers_exploration_type(gen, monkeypatch):
