@@ -19,8 +19,9 @@ largest log-weight, as the torch pass's do).
 The outputs are those of the torch pass (log w, the truncation mask, ‖f‖², the chunk maxima and
 the chunk sums) and, per chunk, the sums behind b*, its largest softmax weight, the ESS and the
 mean coefficient (:func:`chunk_pass`); ``_fused._chunked`` combines the chunks, checks the inputs
-and takes the dominant-record fallback in torch, as before. Chunks are independent, so splitting them over threads (each a serial, GIL-free
-call) gives the same numbers for any thread count. Floating-point semantics are IEEE except that
+and takes the dominant-record fallback in torch, as before. Chunks are independent, so splitting them over threads (pieces of
+chunks taken in turn, each piece a serial, GIL-free call) gives the same numbers for any thread
+count. Floating-point semantics are IEEE except that
 sums may be reassociated (``fastmath={"reassoc", "contract"}``: vectorised reductions and fused
 multiply-adds), so NaN and ±inf propagate as in torch, which the caller's input check relies on.
 """
@@ -369,11 +370,27 @@ def chunk_pass(th, eta, tinv, tinv2, c_log, log_q, returns, log_c, log_w, sq_nor
     if workers == 1:
         kernel(*args, c, clip, rows, 0, total, *outs)
     else:
-        # the calling thread runs the first share itself: workers − 1 helper threads
-        bounds = [total * k // workers for k in range(workers + 1)]
+        # pieces of the chunks taken in turn by the calling thread and workers − 1 helpers, each
+        # piece one serial call (a helper whose core is shared takes fewer of them)
+        piece = max(1, min(-(-total // (workers * _PIECES_PER_THREAD)), _PIECE_CHUNKS))
+        starts = iter(range(0, total, piece))  # next() on it is atomic under the GIL
+
+        def take() -> None:
+            for lo in starts:
+                kernel(*args, c, clip, rows, lo, min(total, lo + piece), *outs)
+
         pool = _pool(workers - 1)
-        futures = [pool.submit(kernel, *args, c, clip, rows, lo, hi, *outs) for lo, hi in zip(bounds[1:-1], bounds[2:])]
-        kernel(*args, c, clip, rows, bounds[0], bounds[1], *outs)
+        futures = [pool.submit(take) for _ in range(workers - 1)]
+        take()
         for f in futures:
             f.result()
     return chunk_max, acc, stats
+
+
+# Pieces of the chunks for the threads to take in turn: ~8 per thread, at most 64 chunks (a few
+# hundred µs) each. Static halves lose half the gain wherever one thread's core is shared: right
+# after any torch op large enough to run in parallel, torch's OpenMP workers spin on the other
+# cores for a while (at (10⁵, 12) on 2 threads, measured: the pass alone 1.4 ms, right after a
+# parallel ``x.sum()`` 2.8–3.0 ms with halves, the one-thread time, and 2.0 ms with pieces).
+_PIECES_PER_THREAD = 8
+_PIECE_CHUNKS = 64

@@ -315,10 +315,13 @@ def test_non_contiguous_records(gen):
         _assert_same(iw_pgpe_ob_gradient(theta_t, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk), ref)
 
 
-def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen):
-    """Its chunks are independent and each is one serial call: 1, 2 and 3 threads agree exactly
-    (several trials, several chunks each, a short last chunk)."""
-    theta, returns, eta, tau, log_q = _reuse(gen, 1100, 17, (3,), dtype=torch.float32)
+@pytest.mark.parametrize("n,d,batch", [(1100, 17, (3,)), (23 * 256 - 100, 3, ())])
+def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen, n, d, batch):
+    """Its chunks are independent and each piece of them is one serial call: 1, 2 and 3 threads
+    agree exactly (several trials, several chunks each, a short last chunk; and one trial of 23
+    chunks, which 2 threads take in pieces of 2 and 3 threads in pieces of 1: a short last
+    piece)."""
+    theta, returns, eta, tau, log_q = _reuse(gen, n, d, batch, dtype=torch.float32)
     threads = torch.get_num_threads()
     outs = []
     try:
