@@ -19,9 +19,9 @@ largest log-weight, as the torch pass's do).
 The outputs are those of the torch pass (log w, the truncation mask, ‖f‖², the chunk maxima and
 the chunk sums) and, per chunk, the sums behind b*, its largest softmax weight, the ESS and the
 mean coefficient (:func:`chunk_pass`); ``_fused._chunked`` combines the chunks, checks the inputs
-and takes the dominant-record fallback in torch, as before. Chunks are independent, so splitting them over threads (pieces of
-chunks taken in turn, each piece a serial, GIL-free call) gives the same numbers for any thread
-count. Floating-point semantics are IEEE except that
+and takes the dominant-record fallback in torch, as before. Chunks are independent, so splitting them over threads gives the
+same numbers for any thread count: two threads take one range from its two ends, each one
+serial, GIL-free call, and meet where their speeds put them (:func:`_pass`). Floating-point semantics are IEEE except that
 sums may be reassociated (``fastmath={"reassoc", "contract"}``: vectorised reductions and fused
 multiply-adds), so NaN and ±inf propagate as in torch, which the caller's input check relies on.
 """
@@ -59,8 +59,14 @@ def _kernel(fn=None):
     return k
 
 
-def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, q1, log_w, sq, trunc, cmax, acc, stats):
-    """Chunks q0..q1 of the flat (trial, chunk) index (the loop :func:`chunk_pass` describes)."""
+def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, q1, back, claimed, log_w, sq, trunc,
+          cmax, acc, stats):
+    """Chunks q0..q1 of the flat (trial, chunk) index (the loop :func:`chunk_pass` describes),
+    from the last down with ``back``. With ``claimed`` (one flag per chunk; empty: none) each
+    chunk is flagged before it is done, and the loop stops at the first chunk flagged already:
+    two threads from the two ends of the same range meet wherever their speeds put them (a
+    chunk both reach at once is done twice, to the same bits: its sums are formed in scratch
+    and copied out)."""
     nb, n, d = th.shape
     n_chunks = cmax.shape[0]
     one = th.dtype.type(1.0)
@@ -68,13 +74,19 @@ def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, 
     zb = np.empty((4, d), th.dtype)
     w = np.zeros(4, th.dtype)
     wr = np.zeros(4, th.dtype)
-    for q in range(q0, q1):
+    acc_c = np.empty((2, 2 * d), th.dtype)
+    shared = claimed.size > 0
+    for step in range(q1 - q0):
+        q = q1 - 1 - step if back else q0 + step
+        if shared:
+            if claimed[q]:
+                break
+            claimed[q] = 1
         t = q // n_chunks
         c = q - t * n_chunks
         s0 = c * rows
         s1 = min(n, s0 + rows)
         m = -np.inf
-        acc_c = acc[c, t]
         acc_c[:, :] = 0.0
         # Σ ŵ, Σ ŵ², Σ ŵ R′, Σ u, Σ u R′, max u with u = ‖f‖² ŵ² (b*'s softmax weights, unnormalised)
         s_w = s_w2 = s_wr = s_u = s_ur = u_max = th.dtype.type(0.0)
@@ -149,6 +161,7 @@ def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, 
                 acc_c[1, j] += w0 * z0 + w1 * z1 + w2 * z2 + w3 * z3
                 acc_c[1, d + j] += w0 * y0 + w1 * y1 + w2 * y2 + w3 * y3
             i += nr
+        acc[c, t] = acc_c
         cmax[c, t, 0] = m
         st = stats[c, t]
         st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7] = s_w, s_w2, s_wr, s_u, s_ur, u_max, n_tr, chk
@@ -329,8 +342,9 @@ def _pool(workers: int) -> ThreadPoolExecutor:
 
 
 def _reset_pool_after_fork() -> None:
-    global _POOL
+    global _POOL, _REGION
     _POOL = None
+    _REGION = False  # GNU OpenMP's threads do not survive a fork (_parallel_region)
 
 
 if hasattr(os, "register_at_fork"):
@@ -368,29 +382,79 @@ def chunk_pass(th, eta, tinv, tinv2, c_log, log_q, returns, log_c, log_w, sq_nor
     workers = max(1, min(torch.get_num_threads(), total))
     kernel = _kernel()
     if workers == 1:
-        kernel(*args, c, clip, rows, 0, total, *outs)
-    else:
-        # pieces of the chunks taken in turn by the calling thread and workers − 1 helpers, each
-        # piece one serial call (a helper whose core is shared takes fewer of them)
-        piece = max(1, min(-(-total // (workers * _PIECES_PER_THREAD)), _PIECE_CHUNKS))
-        starts = iter(range(0, total, piece))  # next() on it is atomic under the GIL
-
-        def take() -> None:
-            for lo in starts:
-                kernel(*args, c, clip, rows, lo, min(total, lo + piece), *outs)
-
+        kernel(*args, c, clip, rows, 0, total, False, _NO_CLAIMS, *outs)
+    elif not _parallel_region(workers, (*args, c, clip, rows, total), outs):
+        # ⌈workers/2⌉ ranges of the chunks, each done by two threads from its two ends (one thread
+        # for the last range of an odd count), each thread one GIL-free call
+        claimed = np.zeros(total, np.uint8)
+        ranges = -(-workers // 2)
+        bounds = [total * k // ranges for k in range(ranges + 1)]
+        jobs = [(lo, hi, back) for lo, hi in zip(bounds, bounds[1:]) for back in (False, True)][:workers]
         pool = _pool(workers - 1)
-        futures = [pool.submit(take) for _ in range(workers - 1)]
-        take()
+        futures = [pool.submit(kernel, *args, c, clip, rows, lo, hi, back, claimed, *outs) for lo, hi, back in jobs[1:]]
+        lo, hi, back = jobs[0]
+        kernel(*args, c, clip, rows, lo, hi, back, claimed, *outs)
         for f in futures:
             f.result()
     return chunk_max, acc, stats
 
 
-# Pieces of the chunks for the threads to take in turn: ~8 per thread, at most 64 chunks (a few
-# hundred µs) each. Static halves lose half the gain wherever one thread's core is shared: right
-# after any torch op large enough to run in parallel, torch's OpenMP workers spin on the other
-# cores for a while (at (10⁵, 12) on 2 threads, measured: the pass alone 1.4 ms, right after a
-# parallel ``x.sum()`` 2.8–3.0 ms with halves, the one-thread time, and 2.0 ms with pieces).
-_PIECES_PER_THREAD = 8
-_PIECE_CHUNKS = 64
+_NO_CLAIMS = np.empty(0, np.uint8)  # one thread: nothing to claim
+
+
+def _shares(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, total, workers, claimed, log_w, sq, trunc,
+            cmax, acc, stats):
+    """The threads of :func:`chunk_pass` as one parallel region of numba's threading layer: thread
+    k takes range k // 2 of ⌈workers/2⌉ from its front (k even) or its back (k odd), as the
+    thread pool's jobs do."""
+    ranges = (workers + 1) // 2
+    for k in _prange(workers):
+        r = k // 2
+        _pass_kernel(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, total * r // ranges,
+                     total * (r + 1) // ranges, k % 2 == 1, claimed, log_w, sq, trunc, cmax, acc, stats)
+
+
+_prange = range  # numba.prange and the compiled _pass, once numba is imported (_parallel_region)
+_pass_kernel = None
+_REGION = None  # the compiled _shares; False: not used (_parallel_region)
+
+
+def _parallel_region(workers: int, args: tuple, outs: list) -> bool:
+    """Run :func:`chunk_pass`'s threads as one parallel region of numba's threading layer
+    (OpenMP or TBB) rather than this module's thread pool; False where it is not used: numba's
+    layer is ``workqueue`` (it takes no launches from two threads at once), or this process is a
+    fork of one that may have started OpenMP threads (GNU OpenMP is not fork-safe).
+
+    Why not the pool: its threads sleep between passes, and on a machine whose other cores are
+    busy or idle-halted (the 2-core VM this was measured on: torch's OpenMP workers spin for a
+    while after any torch op large enough to run in parallel) a woken helper starts late or
+    shares a core: at (10⁵, 12) on 2 threads the pass took 2.9–3.4 ms right after a parallel
+    torch op, its one-thread time, against 1.5–1.8 ms as an OpenMP region. The region's threads
+    are told not to spin after it (``OMP_WAIT_POLICY=PASSIVE``, read once as numba's OpenMP
+    library loads), so that they leave the cores to torch's."""
+    global _REGION, _prange, _pass_kernel
+    if _REGION is False:
+        return False
+    import numba
+
+    first = _REGION is None
+    saved = os.environ.get("OMP_WAIT_POLICY")
+    if first:
+        _prange, _pass_kernel = numba.prange, _kernel()
+        _REGION = numba.njit(parallel=True, nogil=True, cache=True)(_shares)
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    previous = numba.get_num_threads()
+    workers = min(workers, numba.config.NUMBA_NUM_THREADS)
+    try:
+        numba.set_num_threads(workers)
+        _REGION(*args, workers, np.zeros(args[-1], np.uint8), *outs)
+    finally:
+        numba.set_num_threads(previous)
+        if first:
+            if saved is None:
+                os.environ.pop("OMP_WAIT_POLICY", None)
+            else:
+                os.environ["OMP_WAIT_POLICY"] = saved
+    if numba.threading_layer() == "workqueue":
+        _REGION = False  # this launch was one at a time; later ones take the pool
+    return True

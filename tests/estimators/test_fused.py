@@ -315,12 +315,18 @@ def test_non_contiguous_records(gen):
         _assert_same(iw_pgpe_ob_gradient(theta_t, returns, eta, tau, log_q, 2.0, method="fused", chunk_elements=chunk), ref)
 
 
+@pytest.mark.parametrize("threads_by", ["region", "pool"])
 @pytest.mark.parametrize("n,d,batch", [(1100, 17, (3,)), (23 * 256 - 100, 3, ())])
-def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen, n, d, batch):
-    """Its chunks are independent and each piece of them is one serial call: 1, 2 and 3 threads
-    agree exactly (several trials, several chunks each, a short last chunk; and one trial of 23
-    chunks, which 2 threads take in pieces of 2 and 3 threads in pieces of 1: a short last
-    piece)."""
+def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen, monkeypatch, n, d, batch, threads_by):
+    """Its chunks are independent and each is done by one serial call: 1, 2 and 3 threads agree
+    exactly, with the threads as one parallel region of numba's threading layer and as the
+    module's thread pool (two threads take a range from its two ends and meet where their
+    speeds put them; several trials, several chunks each, a short last chunk; one trial of 23
+    chunks, an odd count)."""
+    from pgpe_rl.estimators import _fused_numba
+
+    if threads_by == "pool":
+        monkeypatch.setattr(_fused_numba, "_REGION", False)
     theta, returns, eta, tau, log_q = _reuse(gen, n, d, batch, dtype=torch.float32)
     threads = torch.get_num_threads()
     outs = []
@@ -334,6 +340,40 @@ def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen, n, 
         for a, b in zip(out, outs[0]):
             if isinstance(a, torch.Tensor):
                 assert torch.equal(a, b)
+
+
+def _pass_in_child(queue) -> None:  # a forked child: the pass on 2 threads, its result back
+    torch.set_num_threads(2)
+    theta, returns, eta, tau, log_q = _reuse(torch.Generator().manual_seed(3), 23 * 256 - 100, 3, dtype=torch.float32)
+    out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba")
+    queue.put([t.numpy().tobytes() for t in (out.grad_eta, out.grad_tau, out.baseline, out.log_weights)])  # bytes: no shared memory
+
+
+def test_the_compiled_pass_runs_in_a_fork_of_a_process_that_ran_it_in_parallel():
+    """GNU OpenMP is not fork-safe: a forked child of a process whose pass ran as an OpenMP
+    region takes the module's thread pool (numba would stop the child at its first region), and
+    gives the parent's bits. The first region also leaves the environment as it found it (the
+    wait policy it sets is read once, as numba's OpenMP library loads)."""
+    import multiprocessing
+    import os
+
+    before = os.environ.get("OMP_WAIT_POLICY")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        theta, returns, eta, tau, log_q = _reuse(torch.Generator().manual_seed(3), 23 * 256 - 100, 3, dtype=torch.float32)
+        out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba")
+    finally:
+        torch.set_num_threads(threads)
+    assert os.environ.get("OMP_WAIT_POLICY") == before
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_pass_in_child, args=(queue,))
+    child.start()
+    got = queue.get(timeout=120)
+    child.join(60)
+    assert child.exitcode == 0
+    assert got == [t.numpy().tobytes() for t in (out.grad_eta, out.grad_tau, out.baseline, out.log_weights)]
 
 
 def test_the_backend_is_checked(gen):
