@@ -448,6 +448,11 @@ def _parallel_region(workers: int, args: tuple, outs: list) -> bool:
     try:
         numba.set_num_threads(workers)
         _REGION(*args, workers, np.zeros(args[-1], np.uint8), *outs)
+    except Exception:
+        if not first:
+            raise
+        _REGION = False  # no parallel region here (it failed to compile or to launch): the pool
+        return False
     finally:
         numba.set_num_threads(previous)
         if first:

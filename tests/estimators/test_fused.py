@@ -376,6 +376,43 @@ def test_the_compiled_pass_runs_in_a_fork_of_a_process_that_ran_it_in_parallel()
     assert got == [t.numpy().tobytes() for t in (out.grad_eta, out.grad_tau, out.baseline, out.log_weights)]
 
 
+def test_the_pass_takes_the_thread_pool_where_no_parallel_region_runs(gen, monkeypatch):
+    """Where numba's parallel region fails to compile or to launch (no threading layer), the
+    first pass on several threads falls back to the module's thread pool, and so do the later
+    ones: the same bits as on one thread, no error."""
+    import numba
+
+    from pgpe_rl.estimators import _fused_numba
+
+    _fused_numba._kernel()  # the serial kernel compiled before numba.njit is broken below
+
+    def broken(*args, **kwargs):
+        def decorate(fn):
+            def launch(*a):
+                raise RuntimeError("no threading layer")
+
+            return launch
+
+        return decorate
+
+    monkeypatch.setattr(_fused_numba, "_REGION", None)
+    monkeypatch.setattr(numba, "njit", broken)
+    theta, returns, eta, tau, log_q = _reuse(gen, 23 * 256 - 100, 3, dtype=torch.float32)
+    threads = torch.get_num_threads()
+    outs = []
+    try:
+        for k in (1, 2, 2):
+            torch.set_num_threads(k)
+            outs.append(fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba"))
+            assert _fused_numba._REGION is (None if k == 1 else False)
+    finally:
+        torch.set_num_threads(threads)
+    for out in outs[1:]:
+        for a, b in zip(out, outs[0]):
+            if isinstance(a, torch.Tensor):
+                assert torch.equal(a, b)
+
+
 def test_the_backend_is_checked(gen):
     theta, returns, eta, tau, log_q = _reuse(gen, 300, 20, dtype=torch.float32)
     with pytest.raises(ValueError, match="backend must be"):
