@@ -349,14 +349,18 @@ def _pass_in_child(queue) -> None:  # a forked child: the pass on 2 threads, its
     queue.put([t.numpy().tobytes() for t in (out.grad_eta, out.grad_tau, out.baseline, out.log_weights)])  # bytes: no shared memory
 
 
-def test_the_compiled_pass_runs_in_a_fork_of_a_process_that_ran_it_in_parallel():
+def test_the_compiled_pass_runs_in_a_fork_of_a_process_that_ran_it_in_parallel(monkeypatch):
     """GNU OpenMP is not fork-safe: a forked child of a process whose pass ran as an OpenMP
     region takes the module's thread pool (numba would stop the child at its first region), and
-    gives the parent's bits. The first region also leaves the environment as it found it (the
-    wait policy it sets is read once, as numba's OpenMP library loads)."""
+    gives the parent's bits. The first region (made again here, whatever ran before) also leaves
+    the environment as it found it (the wait policy it sets is read once, as numba's OpenMP
+    library loads)."""
     import multiprocessing
     import os
 
+    from pgpe_rl.estimators import _fused_numba
+
+    monkeypatch.setattr(_fused_numba, "_REGION", None)
     before = os.environ.get("OMP_WAIT_POLICY")
     threads = torch.get_num_threads()
     try:
