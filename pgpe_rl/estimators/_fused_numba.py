@@ -438,8 +438,8 @@ def _parallel_region(workers: int, args: tuple, outs: list) -> bool:
     import numba
 
     first = _REGION is None
-    saved = os.environ.get("OMP_WAIT_POLICY")
     if first:
+        saved = os.environ.get("OMP_WAIT_POLICY")
         _prange, _pass_kernel = numba.prange, _kernel()
         _REGION = numba.njit(parallel=True, nogil=True, cache=True)(_shares)
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"

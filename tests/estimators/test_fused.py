@@ -327,15 +327,26 @@ def test_the_compiled_pass_gives_the_same_bits_on_any_number_of_threads(gen, mon
 
     if threads_by == "pool":
         monkeypatch.setattr(_fused_numba, "_REGION", False)
-    theta, returns, eta, tau, log_q = _reuse(gen, n, d, batch, dtype=torch.float32)
+    _assert_same_bits(_passes_on_threads((1, 2, 3), _reuse(gen, n, d, batch, dtype=torch.float32)))
+
+
+def _passes_on_threads(counts, records, check=None) -> list:
+    """The compiled pass (``fused_iw_pgpe_ob``, details, chunks of 4096 elements) on ``records``
+    once per torch thread count in ``counts``, then ``check(count)``; torch's count restored."""
     threads = torch.get_num_threads()
     outs = []
     try:
-        for k in (1, 2, 3):
+        for k in counts:
             torch.set_num_threads(k)
-            outs.append(fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba"))
+            outs.append(fused_iw_pgpe_ob(*records, 2.0, 4096, details=True, backend="numba"))
+            if check is not None:
+                check(k)
     finally:
         torch.set_num_threads(threads)
+    return outs
+
+
+def _assert_same_bits(outs: list) -> None:
     for out in outs[1:]:
         for a, b in zip(out, outs[0]):
             if isinstance(a, torch.Tensor):
@@ -362,13 +373,7 @@ def test_the_compiled_pass_runs_in_a_fork_of_a_process_that_ran_it_in_parallel(m
 
     monkeypatch.setattr(_fused_numba, "_REGION", None)
     before = os.environ.get("OMP_WAIT_POLICY")
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        theta, returns, eta, tau, log_q = _reuse(torch.Generator().manual_seed(3), 23 * 256 - 100, 3, dtype=torch.float32)
-        out = fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba")
-    finally:
-        torch.set_num_threads(threads)
+    (out,) = _passes_on_threads((2,), _reuse(torch.Generator().manual_seed(3), 23 * 256 - 100, 3, dtype=torch.float32))
     assert os.environ.get("OMP_WAIT_POLICY") == before
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
@@ -401,20 +406,11 @@ def test_the_pass_takes_the_thread_pool_where_no_parallel_region_runs(gen, monke
 
     monkeypatch.setattr(_fused_numba, "_REGION", None)
     monkeypatch.setattr(numba, "njit", broken)
-    theta, returns, eta, tau, log_q = _reuse(gen, 23 * 256 - 100, 3, dtype=torch.float32)
-    threads = torch.get_num_threads()
-    outs = []
-    try:
-        for k in (1, 2, 2):
-            torch.set_num_threads(k)
-            outs.append(fused_iw_pgpe_ob(theta, returns, eta, tau, log_q, 2.0, 4096, details=True, backend="numba"))
-            assert _fused_numba._REGION is (None if k == 1 else False)
-    finally:
-        torch.set_num_threads(threads)
-    for out in outs[1:]:
-        for a, b in zip(out, outs[0]):
-            if isinstance(a, torch.Tensor):
-                assert torch.equal(a, b)
+
+    def region_state(k):
+        assert _fused_numba._REGION is (None if k == 1 else False)
+
+    _assert_same_bits(_passes_on_threads((1, 2, 2), _reuse(gen, 23 * 256 - 100, 3, dtype=torch.float32), region_state))
 
 
 def test_the_backend_is_checked(gen):
