@@ -676,11 +676,23 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: 
     ``params_at``: iterations (0 = the initial policy) whose parameters the result keeps in
     ``params_at`` besides the final ones, among those this call runs (a resumed call does not
     have the earlier ones). Copying them changes nothing else.
+
+    torch's global RNG is seeded from ``cfg.seed`` for the run (its own stream, and restored from
+    the checkpoint on resume), inside :func:`torch.random.fork_rng`: the caller's global RNG is
+    left as it was, and anything that draws from the global RNG (a custom env that calls
+    ``torch.rand`` without a generator) draws the same numbers on every run of the same config.
+    pgpe_rl's own draws all come from generators of their own streams.
     """
+    cfg, state, run_dir = _prepare(cfg, run_dir)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(_seed(int(cfg.seed), "torch_global"))
+        return _train(cfg, state, run_dir, params_at)
+
+
+def _train(cfg: DictConfig, state: dict[str, Any] | None, run_dir: str, params_at: Sequence[int]) -> TrainResult:
     from pgpe_rl.monitoring import RunLogger
     from pgpe_rl.trainers.video import log_mean_policy_video
 
-    cfg, state, run_dir = _prepare(cfg, run_dir)
     run = _Run(cfg, run_dir)
     start = 0 if state is None else run.load_state(state)
     logger = RunLogger(run_dir, tensorboard=cfg.logger.tensorboard, csv_file=cfg.logger.csv,
