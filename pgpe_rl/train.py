@@ -679,8 +679,9 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: 
 
     torch's global RNG is seeded from ``cfg.seed`` for the run (its own stream, and restored from
     the checkpoint on resume), inside :func:`torch.random.fork_rng`: the caller's global RNG is
-    left as it was, and anything that draws from the global RNG (a custom env that calls
-    ``torch.rand`` without a generator) draws the same numbers on every run of the same config.
+    left as it was, and anything in this process that draws from the global RNG (a custom env
+    that calls ``torch.rand`` without a generator) draws the same numbers on every run of the
+    same config.
     pgpe_rl's own draws all come from generators of their own streams.
     """
     cfg, state, run_dir = _prepare(cfg, run_dir)
