@@ -84,10 +84,13 @@ def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
     try:
         env = gym.make(env_id, **make_kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:
-        raise ModuleNotFoundError(
-            f"{field}={env_id!r} needs a package that is not installed ({err}); Gymnasium's MuJoCo "
-            "tasks need pip install -c constraints.txt 'gymnasium[mujoco]'"
-        ) from err
+        try:
+            entry = str(gym.spec(env_id).entry_point)
+        except gym.error.Error:
+            entry = ""
+        hint = ("; Gymnasium's MuJoCo tasks need pip install -c constraints.txt 'gymnasium[mujoco]'"
+                if "mujoco" in entry else "")
+        raise ModuleNotFoundError(f"{field}={env_id!r} needs a package that is not installed ({err}){hint}") from err
     except gym.error.Error as err:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         raise GymSpaceError(f"{field}={env_id!r} is not a Gymnasium id this install knows: {err}") from err
     _check_action_space(env.action_space, field, env_id)

@@ -157,3 +157,14 @@ def test_no_process_is_started():
 
 def test_is_an_envbase_with_one_process():
     assert issubclass(GymEpisodesEnv, __import__("torchrl").envs.EnvBase)
+
+
+@pytest.mark.parametrize(("env_id", "mujoco_hint"), [("HalfCheetah-v5", True), ("LunarLanderContinuous-v3", False)])
+def test_a_missing_dependency_names_the_field_and_gives_the_mujoco_hint_only_for_a_mujoco_task(monkeypatch, env_id, mujoco_hint):
+    def make(*args, **kwargs):
+        raise gym.error.DependencyNotInstalled("somepackage is not installed")
+
+    monkeypatch.setattr(gym, "make", make)
+    with pytest.raises(ModuleNotFoundError, match=rf"env.id='{env_id}' needs a package that is not installed") as info:
+        make_gym_env(env_id, 1)
+    assert ("gymnasium[mujoco]" in str(info.value)) is mujoco_hint
