@@ -91,8 +91,7 @@ def main() -> None:
         env = HumanoidReachEnv(args.task, num_envs=n, dtype=torch.float64, model=args.model)
         ret, dist = rollout(env, eta)
         found, found_ret = local_search(args.task, args.model, eta)
-        env = HumanoidReachEnv(args.task, num_envs=n, dtype=torch.float64, model=args.model)
-        found_dist = rollout(env, found)[1]
+        found_dist = rollout(env, found)[1]  # rollout resets the env: the same batch serves again
         if start is None:  # no iteration-0 parameters kept (fig4_12, fig4_14): no displacement columns
             start = {"eta": torch.full_like(eta, math.nan), "tau": torch.full_like(tau, math.nan)}
         rho_net = torch.cat([eta - start["eta"].double(), tau - start["tau"].double()], 1).norm(dim=1)
