@@ -1,4 +1,10 @@
-"""Every experiment recipe's quick version runs as a subprocess and writes its CSV, PNG and JSON."""
+"""Every experiment recipe's quick version runs and writes its CSV, PNG and JSON.
+
+One recipe runs as the user runs it, its own process (``python recipes/<id>.py quick=true``); the
+others run one after another in one more process (``tests/experiments/_run_recipes.py``: the
+same ``recipes/<id>.py`` as ``__main__``, the same arguments), which saves the suite an interpreter
+start and an import of torch per recipe.
+"""
 
 from __future__ import annotations
 
@@ -20,14 +26,38 @@ def test_every_recipe_has_a_config_and_a_module():
         assert os.path.exists(os.path.join(REPO, "pgpe_rl", "experiments", f"{rid}.py")), rid
 
 
+#: The recipe that runs in a process of its own, as a user runs it.
+OWN_PROCESS = "fig4_4"
+
+
+@pytest.fixture(scope="module")
+def shared_run(tmp_path_factory):
+    """Every recipe but ``OWN_PROCESS``, quick, in one process: (output dir, outcomes, its output)."""
+    out = tmp_path_factory.mktemp("recipes")
+    ids = [r for r in RECIPES if r != OWN_PROCESS]
+    # HYDRA_FULL_ERROR: a failing recipe raises (its traceback is recorded) instead of exiting
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "tests", "experiments", "_run_recipes.py"), str(out), *ids],
+                          cwd=str(out), capture_output=True, text=True, timeout=1800,
+                          env={**os.environ, "HYDRA_FULL_ERROR": "1"})
+    path = out / "outcomes.json"
+    outcomes = json.loads(path.read_text()) if path.exists() else {}
+    return out, outcomes, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+
 @pytest.mark.parametrize("rid", RECIPES)
-def test_quick_recipe_writes_csv_png_json(tmp_path, rid):
-    out = tmp_path / rid
-    proc = subprocess.run(
-        [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), "quick=true", f"hydra.run.dir={out}"],
-        cwd=str(tmp_path), capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+def test_quick_recipe_writes_csv_png_json(tmp_path, rid, request):
+    if rid == OWN_PROCESS:
+        out = tmp_path / rid
+        proc = subprocess.run(
+            [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), "quick=true", f"hydra.run.dir={out}"],
+            cwd=str(tmp_path), capture_output=True, text=True, timeout=600,
+        )
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    else:
+        root, outcomes, log = request.getfixturevalue("shared_run")
+        assert rid in outcomes, f"{rid} did not run; the recipes' process ended with: {log}"
+        assert outcomes[rid]["returncode"] == 0, (outcomes[rid]["error"] or "") + log
+        out = root / rid
     for ext in ("csv", "png", "json"):
         assert (out / f"{rid}.{ext}").stat().st_size > 0, (rid, ext)
     with open(out / f"{rid}.csv") as f:
