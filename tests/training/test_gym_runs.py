@@ -164,26 +164,30 @@ def _same_run(a, b):
 WORKER_RUN = (*PENDULUM, "iterations=3", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
 
 
-def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path):
+def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, monkeypatch):
     """collector.workers=2: TorchRL's MultiSyncCollector, 2 processes of 6 training slots (and of
     4 evaluation slots) each, every worker seeded alike per collection and its slots offset by its
     share: the same episodes, the same normaliser, the same ρ as in one process."""
+    from torchrl.collectors import MultiSyncCollector
+
+    import pgpe_rl.train
     from tests.collectors._workers import descendants
 
-    from pgpe_rl.train import _Run
-
     one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
-    before = descendants()
-    run = _Run(compose_cfg(*WORKER_RUN, "collector.workers=2"), run_dir=str(tmp_path / "probe"))
-    try:
-        from torchrl.collectors import MultiSyncCollector
+    seen, before = [], descendants()
 
-        assert isinstance(run.episode_task.train._collector, MultiSyncCollector)
-        assert run.episode_task.train.workers == 2 and tuple(run.train_env.batch_size) == (1,)  # specs only here
-        assert len(descendants() - before) >= 4  # 2 training + 2 evaluation workers
-    finally:
-        run.close()
+    class Looked(pgpe_rl.train._Run):  # the run's own collectors, as train() built them
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            seen.append((self.episode_task.train._collector, self.episode_task.train.workers,
+                         tuple(self.train_env.batch_size), len(descendants() - before)))
+
+    monkeypatch.setattr(pgpe_rl.train, "_Run", Looked)
     two = train(compose_cfg(*WORKER_RUN, "collector.workers=2"), run_dir=str(tmp_path / "two"))
+    [(collector, workers, batch_size, processes)] = seen
+    assert isinstance(collector, MultiSyncCollector)
+    assert workers == 2 and batch_size == (1,)  # specs only in this process
+    assert processes >= 4  # 2 training + 2 evaluation workers
     _same_run(one, two)
     a, b = latest_checkpoint(str(tmp_path / "one")), latest_checkpoint(str(tmp_path / "two"))
     assert a["history"] == b["history"]
