@@ -28,7 +28,7 @@ def random_policy_stats(task: str, model: str, draws: int, seed: int) -> dict[st
     env = HumanoidReachEnv(task, draws, dtype=torch.float64, model=model)
     k = len(env.task.joints)
     theta = torch.randn(draws, 2 * k, k, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    td = env.rollout(T, lambda td: td.set("action", torch.einsum("ni,nij->nj", td["observation"], theta)))
+    td = env.rollout_linear(theta, T)
     cost = td["next", "control_cost"][..., 0].numpy()
     dist = td["next", "distance"][..., 0].numpy()
     q = env.qpos_from_observation(td["next", "observation"][:, -1])[:, env._qadr]

@@ -201,7 +201,7 @@ def balanced_cost_weight(
     k = len(task.joints)
     gen = torch.Generator().manual_seed(seed)
     theta = torch.randn(draws, 2 * k, k, generator=gen, dtype=torch.float64)
-    td = env.rollout(horizon, lambda td: td.set("action", torch.einsum("ni,nij->nj", td["observation"], theta)))
+    td = env.rollout_linear(theta, horizon)
     discount = gamma ** torch.arange(horizon, dtype=torch.float64)
     distance_term = (torch.exp(-DISTANCE_SCALE * td["next", "distance"][..., 0]) * discount).sum(-1).mean()
     cost_term = (td["next", "control_cost"][..., 0].clamp(max=COST_CAP) * discount).sum(-1).mean()
@@ -577,6 +577,20 @@ class HumanoidReachEnv(EnvBase):
         k = len(self._qadr)
         qpos[..., self._qadr] = obs[..., :k] / self.observation_scale[:k]
         return qpos
+
+    def rollout_linear(self, theta: torch.Tensor, steps: int) -> TensorDictBase:
+        """The ``steps``-step episodes from a reset of the linear policies a = Θᵀs, one per env:
+        ``theta`` ``[N, 2k, k]`` (N = ``num_envs``); returns the rollout TensorDict ``[N, steps]``.
+
+        For scripts and rules that roll out gains directly (:func:`balanced_cost_weight`,
+        ``scripts/reach_model_stats.py``, ``scripts/reach_search_diagnostics.py``); training
+        collects through ``pgpe_rl.collectors``.
+        """
+        k = len(self._qadr)
+        want = (self.num_envs, 2 * k, k)
+        if tuple(theta.shape) != want:
+            raise ValueError(f"theta: expected shape {list(want)} (num_envs, 2k, k), got {list(theta.shape)}")
+        return self.rollout(steps, lambda td: td.set("action", torch.einsum("ni,nij->nj", td["observation"], theta)))
 
     def posture_theta(self, posture: Sequence[float] | np.ndarray) -> torch.Tensor:
         """A hand-designed Θ (``[2k, k]``) whose closed loop holds the joints at ``posture``.

@@ -394,3 +394,17 @@ def test_non_finite_state_is_a_clear_error_naming_the_episode(in_tmp):
     with pytest.raises(SimulationUnstableError, match=r"episode 1 at step 0") as err:
         env.step(td.set("action", torch.zeros(3, 4)))
     assert err.value.episode == 1
+
+
+def test_rollout_linear_is_the_episode_of_a_equals_theta_transpose_s_and_checks_its_shape():
+    env = HumanoidReachEnv("reach-2dof", 3, dtype=torch.float64)
+    theta = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    td = env.rollout_linear(theta, 12)
+    assert td.batch_size == torch.Size([3, 12])
+    for n in range(3):  # each env's own gains, step by step, on an env of one
+        one = HumanoidReachEnv("reach-2dof", 1, dtype=torch.float64)
+        ref = one.rollout(12, lambda td: td.set("action", td["observation"] @ theta[n]))
+        torch.testing.assert_close(td["action"][n], ref["action"][0], rtol=0, atol=1e-12)
+        torch.testing.assert_close(td["next", "distance"][n], ref["next", "distance"][0], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"theta: expected shape \[3, 4, 2\]"):
+        env.rollout_linear(theta[:, :2], 12)
