@@ -17,6 +17,16 @@ short"): for each trial of a ``recipes/fig4_9.py`` run directory and each method
 
 ``--smoothed`` adds J(ρ) at each trial's own τ centred on η and on the local search's θ: whether
 the objective the learner climbs also prefers the reach.
+
+``--joints`` (4 and 9 DoF) shows, joint by joint, where the learned mean policy's episodes and the
+local search's end: the posture at the last step (and which joints' commanded targets lie beyond
+their limits, clipped by the env), and two kinematic bounds from it (``pgpe_rl.envs.humanoid
+.hand_positions``, coarse-to-fine grids, no dynamics): how close the hand could come moving only
+the right arm's joints (the trunk held where it ended), and only the trunk's (waist yaw, torso
+roll and pitch, where active; the arm held). A near miss whose arm bound is no better than where
+it stopped, and whose trunk bound reaches, is a reach that lacks the trunk's turn.
+
+    MUJOCO_GL=egl python scripts/reach_search_diagnostics.py /tmp/f414_1000 --task reach-9dof --joints
 """
 
 from __future__ import annotations
@@ -30,17 +40,24 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
 
-from pgpe_rl.envs.humanoid import HumanoidReachEnv  # noqa: E402
+from pgpe_rl.envs.humanoid import HumanoidReachEnv, hand_positions  # noqa: E402
 
 T, GAMMA, REACH = 100, 0.9, 0.05
+ARM = ("right_shoulder_pitch", "right_shoulder_roll", "right_elbow_pitch")
+TRUNK = ("waist_yaw", "torso_roll", "torso_pitch")
+
+
+def episodes(env: HumanoidReachEnv, theta: torch.Tensor) -> TensorDictBase:
+    """The T-step episodes (a TensorDict ``[M, T]``) of the linear policies ``theta`` ``[M, 2k·k]``."""
+    k = len(env.task.joints)
+    return env.rollout_linear(theta.reshape(-1, 2 * k, k), T)
 
 
 def rollout(env: HumanoidReachEnv, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Discounted returns ``[M]`` and distances ``[M, T]`` of the linear policies ``theta`` ``[M, 2k·k]``."""
-    k = len(env.task.joints)
-    gains = theta.reshape(-1, 2 * k, k)
-    td = env.rollout(T, lambda td: td.set("action", torch.einsum("ni,nij->nj", td["observation"], gains)))
+    td = episodes(env, theta)
     discount = GAMMA ** torch.arange(T, dtype=torch.float64)
     return (td["next", "reward"][..., 0] * discount).sum(-1), td["next", "distance"][..., 0]
 
@@ -65,6 +82,52 @@ def local_search(task: str, model: str, start: torch.Tensor, candidates: int = 6
     return x, best
 
 
+def closest_moving(env: HumanoidReachEnv, qpos: np.ndarray, joints: tuple[str, ...], points: int = 41,
+                   rounds: int = 6) -> float:
+    """The least hand–target distance [m] over the named joints' ranges (coarse-to-fine grid, as
+    ``closest_configuration``), every other joint held at ``qpos`` ``[nq]``; kinematics only."""
+    idx = [env.model.joint(j).qposadr[0] for j in joints]
+    lo, hi = env.model.jnt_range[idx, 0], env.model.jnt_range[idx, 1]
+    centre, width, best = qpos[idx].copy(), hi - lo, math.inf
+    for _ in range(rounds + 1):
+        axes = [np.linspace(max(lo[j], centre[j] - width[j] / 2), min(hi[j], centre[j] + width[j] / 2), points)
+                for j in range(len(idx))]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(idx))
+        q = np.repeat(qpos[None], len(grid), 0)
+        q[:, idx] = grid
+        d = np.linalg.norm(hand_positions(env.model, q) - env.target, axis=1)
+        i = int(np.argmin(d))
+        if d[i] < best:
+            best, centre = float(d[i]), grid[i].copy()
+        width = width / 2
+    return best
+
+
+def joint_table(task: str, model: str, theta: torch.Tensor, label: str) -> None:
+    """The last step's posture of each row of ``theta`` and the arm-only and trunk-only bounds."""
+    env = HumanoidReachEnv(task, num_envs=theta.shape[0], dtype=torch.float64, model=model)
+    td = episodes(env, theta)
+    dist = td["next", "distance"][..., 0]
+    qpos = env.qpos()  # after the last step: where each episode ended
+    # the last step's commanded targets beyond a limit: the env clips them, so small changes of
+    # the gains that feed that joint change nothing (a flat return in those directions)
+    target = td["action"][:, -1].numpy() + env.action_origin
+    saturated = (target < env.joint_low) | (target > env.joint_high)
+    names = list(env.task.joints)
+    trunk = tuple(j for j in TRUNK if j in names)
+    print(f"\n{label}: the last step's posture [deg; * its commanded target beyond the limit, clipped]"
+          " and the kinematic bounds from it [cm]")
+    print("trial d100 " + " ".join(f"{j[:14]:>14}" for j in names) + "  arm only  trunk only")
+    for i in range(theta.shape[0]):
+        angles = [math.degrees(qpos[i, env.model.joint(j).qposadr[0]]) for j in names]
+        here = float(np.linalg.norm(hand_positions(env.model, qpos[i : i + 1])[0] - env.target))
+        assert abs(here - float(dist[i, -1])) < 1e-6, (here, float(dist[i, -1]))  # qpos is the last step's
+        arm = closest_moving(env, qpos[i], ARM)
+        body = closest_moving(env, qpos[i], trunk) if trunk else math.nan
+        print(f"{i:5d} {100 * dist[i, -1]:4.1f} " + " ".join(f"{a:13.1f}{'*' if c else ' '}" for a, c in zip(angles, saturated[i]))
+              + f"  {100 * arm:8.1f}  {100 * body:10.1f}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path, help="a recipes/fig4_9.py output directory")
@@ -74,6 +137,8 @@ def main() -> None:
     p.add_argument("--smoothed", action="store_true",
                    help="also J(ρ) at each trial's own τ, centred on η and on the local search's θ (256 draws, common random numbers)")
     p.add_argument("--c", type=float, default=0.1, help="the step constant of the run (thesis: 0.1)")
+    p.add_argument("--joints", action="store_true",
+                   help="also the final postures of η and of the local search's θ, joint by joint, with the arm-only and trunk-only bounds")
     args = p.parse_args()
     runs = args.run_dir / "runs"
     names = args.methods or sorted(q.name for q in runs.iterdir() if (q / "params.pt").exists() and "_it" not in q.name)
@@ -114,6 +179,9 @@ def main() -> None:
             print("J at own τ, centred on η:     ", " ".join(f"{v:5.2f}" for v in j_eta))
             print("J at own τ, centred on search:", " ".join(f"{v:5.2f}" for v in j_found),
                   f"(higher on {int((j_found > j_eta).sum())}/{n})")
+        if args.joints:
+            joint_table(args.task, args.model, eta, f"{method}, the learned mean policy θ = η")
+            joint_table(args.task, args.model, found, f"{method}, the local search's θ")
         print(f"reached {int(stay.sum())}/{n}; local search from η reaches {int(found_stay.sum())}/{n};"
               f" median ‖Δρ‖/path {np.median(rho_net.numpy()) / path:.2f}")
 
