@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 
-from pgpe_rl.envs.humanoid import HumanoidReachEnv, hand_positions  # noqa: E402
+from pgpe_rl.envs.humanoid import HumanoidReachEnv, closest_configuration, hand_positions  # noqa: E402
 
 T, GAMMA, REACH = 100, 0.9, 0.05
 ARM = ("right_shoulder_pitch", "right_shoulder_roll", "right_elbow_pitch")
@@ -82,25 +82,11 @@ def local_search(task: str, model: str, start: torch.Tensor, candidates: int = 6
     return x, best
 
 
-def closest_moving(env: HumanoidReachEnv, qpos: np.ndarray, joints: tuple[str, ...], points: int = 41,
-                   rounds: int = 6) -> float:
-    """The least hand–target distance [m] over the named joints' ranges (coarse-to-fine grid, as
-    ``closest_configuration``), every other joint held at ``qpos`` ``[nq]``; kinematics only."""
-    idx = [env.model.joint(j).qposadr[0] for j in joints]
-    lo, hi = env.model.jnt_range[idx, 0], env.model.jnt_range[idx, 1]
-    centre, width, best = qpos[idx].copy(), hi - lo, math.inf
-    for _ in range(rounds + 1):
-        axes = [np.linspace(max(lo[j], centre[j] - width[j] / 2), min(hi[j], centre[j] + width[j] / 2), points)
-                for j in range(len(idx))]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(idx))
-        q = np.repeat(qpos[None], len(grid), 0)
-        q[:, idx] = grid
-        d = np.linalg.norm(hand_positions(env.model, q) - env.target, axis=1)
-        i = int(np.argmin(d))
-        if d[i] < best:
-            best, centre = float(d[i]), grid[i].copy()
-        width = width / 2
-    return best
+def closest_moving(env: HumanoidReachEnv, qpos: np.ndarray, joints: tuple[str, ...]) -> float:
+    """The least hand–target distance [m] over the named joints' ranges, every other joint held
+    at ``qpos`` ``[nq]`` (``closest_configuration``'s grid search; kinematics only)."""
+    free = [env.model.joint(j).qposadr[0] for j in joints]
+    return closest_configuration(env.model, env.target, free=free, held=qpos)[1]
 
 
 def joint_table(task: str, model: str, theta: torch.Tensor, label: str) -> None:

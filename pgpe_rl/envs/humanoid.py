@@ -267,30 +267,39 @@ def closest_configuration(
     target: Sequence[float] | np.ndarray,
     points: int | None = None,
     rounds: int = 6,
+    free: Sequence[int] | None = None,
+    held: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
     """Joint angles (``[nq]``) within the joint limits that bring the hand closest to ``target``.
 
     A coarse-to-fine grid search: a grid of ``points`` angles per joint over the full ranges,
     then ``rounds`` grids around the best point, each half as wide. Returns the best angles and
     their hand–target distance [m] (an upper bound on the true minimum).
+
+    ``free``: the qpos indices searched (default: every joint); the others stay at ``held``
+    (``[nq]``, default the initial pose 0), e.g. how close the arm alone could come with the
+    trunk where an episode left it.
     """
     target = np.asarray(target, dtype=np.float64)
-    lo, hi = model.jnt_range[:, 0].copy(), model.jnt_range[:, 1].copy()
+    free = list(range(model.nq)) if free is None else list(free)
+    held = np.zeros(model.nq) if held is None else np.asarray(held, dtype=np.float64)
+    lo, hi = model.jnt_range[free, 0].copy(), model.jnt_range[free, 1].copy()
     if points is None:  # about 2·10⁵ configurations per round
-        points = max(3, int(2e5 ** (1.0 / model.nq)))
-    best, best_d = np.zeros(model.nq), math.inf
+        points = max(3, int(2e5 ** (1.0 / len(free))))
+    best, best_d = held.copy(), math.inf
     width = hi - lo
     centre = (lo + hi) / 2
     for _ in range(rounds + 1):
         start = np.maximum(lo, centre - width / 2)
         stop = np.minimum(hi, centre + width / 2)
-        axes = [np.linspace(start[j], stop[j], points) for j in range(model.nq)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, model.nq)
+        axes = [np.linspace(start[j], stop[j], points) for j in range(len(free))]
+        grid = np.repeat(held[None], points ** len(free), 0)
+        grid[:, free] = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(free))
         d = np.linalg.norm(hand_positions(model, grid) - target, axis=1)
         i = int(np.argmin(d))
         if d[i] < best_d:
             best, best_d = grid[i].copy(), float(d[i])
-        centre, width = best, width / 2
+        centre, width = best[free], width / 2
     return best, best_d
 
 

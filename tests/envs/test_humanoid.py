@@ -408,3 +408,23 @@ def test_rollout_linear_is_the_episode_of_a_equals_theta_transpose_s_and_checks_
         torch.testing.assert_close(td["next", "distance"][n], ref["next", "distance"][0], rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match=r"theta: expected shape \[3, 4, 2\]"):
         env.rollout_linear(theta[:, :2], 12)
+
+
+def test_closest_configuration_over_some_joints_holds_the_others():
+    """free/held: only the named joints move, from the full range; the rest keep their angles."""
+    m = load_model("reach-4dof")
+    target = TASKS["reach-4dof"].target
+    q_all, d_all = closest_configuration(m, target)
+    waist = m.joint("waist_yaw").qposadr[0]
+    arm = [m.joint(j).qposadr[0] for j in ("right_shoulder_pitch", "right_shoulder_roll", "right_elbow_pitch")]
+    # the waist held where the full search put it: the arm alone finds that reach again
+    q_arm, d_arm = closest_configuration(m, target, free=arm, held=q_all)
+    assert q_arm[waist] == q_all[waist] and d_arm < d_all + 0.01
+    # the waist held straight (0), with the arm started at a limit: the full range is still
+    # searched, and the arm alone stays out of reach (the target is 9 cm beyond the straight arm)
+    start = m.jnt_range[:, 1].copy()
+    start[waist] = 0.0
+    q_held, d_held = closest_configuration(m, target, free=arm, held=start)
+    assert q_held[waist] == 0.0 and d_held > 0.05
+    hand = hand_positions(m, q_held[None])[0]
+    assert abs(np.linalg.norm(hand - np.asarray(target)) - d_held) < 1e-12
