@@ -127,6 +127,11 @@ class EnvName(enum.StrEnum):
     reach_4dof = "reach_4dof"
     reach_9dof = "reach_9dof"
     gym = "gym"
+    torchrl = "torchrl"  # your own TorchRL env: env.make=module:function (pgpe_rl.envs.factory)
+
+
+# The tasks whose episodes may end early, collected by TorchRL's collectors (pgpe_rl.trainers.episode_task)
+EPISODE_TASKS = ("gym", "torchrl")
 
 
 class Features(enum.StrEnum):
@@ -290,6 +295,9 @@ class EnvConfig:
     # early (docs/gym.md). features=auto is identity_bias there, a = Θᵀ[s; 1].
     id: Optional[str] = None  # the Gymnasium id, e.g. InvertedPendulum-v5 (was gym_id)
     max_episode_steps: Optional[int] = None  # gymnasium.make's time limit; null: the registered one
+    # env.name=torchrl: your own TorchRL env, 'module:function' with function(num_envs[, first_index=i])
+    # returning an EnvBase of batch [num_envs] (pgpe_rl.envs.factory); otherwise as env=gym
+    make: Optional[str] = None
     clip_actions: bool = True  # clip a to the action space's bounds before the env sees it
     normalize_obs: bool = False  # a running observation normaliser before φ, per trial
     # with normalize_obs: empty the store when a trial's map moved more than this after a
@@ -594,15 +602,20 @@ def _validate_run(c: DictConfig) -> None:
         _fail("env.gamma", e.gamma, "must be in (0, 1]")
     if e.force_bound is not None and not e.force_bound > 0:
         _fail("env.force_bound", e.force_bound, "must be > 0")
-    if e.name == "gym":
-        _need_package("env.name", e.name, "gymnasium", "Gymnasium", "gym")
-        if not e.id:
-            _fail("env.id", e.id, "env.name=gym needs a Gymnasium id")
+    if e.name in EPISODE_TASKS:
+        name = f"env.name={e.name}"
+        if e.name == "gym":
+            _need_package("env.name", e.name, "gymnasium", "Gymnasium", "gym")
+            if not e.id:
+                _fail("env.id", e.id, "env.name=gym needs a Gymnasium id")
+        elif not e.make:
+            _fail("env.make", e.make, "env.name=torchrl needs an env factory, 'module:function' "
+                  "(function(num_envs) returns a TorchRL EnvBase of batch [num_envs])")
         if a.family != "pgpe":
-            _fail("algo.family", a.family, "env.name=gym (episodes that end early) is wired for the PGPE family only")
+            _fail("algo.family", a.family, f"{name} (episodes that end early) is wired for the PGPE family only")
         col = c.collector
         if col.shards is not None and col.shards != col.workers:
-            _fail("collector.shards", col.shards, "env.name=gym: its bits never depend on the workers, so there are no "
+            _fail("collector.shards", col.shards, f"{name}: its bits never depend on the workers, so there are no "
                   "shards to fix; leave it null")
         from pgpe_rl.trainers.episode_task import eval_round, remote_collection
 
@@ -611,20 +624,28 @@ def _validate_run(c: DictConfig) -> None:
             slots = {"trials·episodes": c.trials * c.episodes, "trials·c (evaluation round)": c.trials * eval_round(2 * c.eval_episodes, c.episodes)}
             for what, num in slots.items():
                 if num % col.workers:
-                    _fail("collector.workers", col.workers, f"env.name=gym: must divide {what} = {num} "
+                    _fail("collector.workers", col.workers, f"{name}: must divide {what} = {num} "
                           "(each worker runs an equal share of the slots)")
         if e.features not in ("auto", "identity", "identity_bias"):
-            _fail("env.features", e.features, "env.name=gym takes auto | identity | identity_bias")
+            _fail("env.features", e.features, f"{name} takes auto | identity | identity_bias")
         if e.max_episode_steps is not None and e.max_episode_steps < 1:
             _fail("env.max_episode_steps", e.max_episode_steps, "must be ≥ 1 or null")
         if not e.normalizer_clear_shift > 0:
             _fail("env.normalizer_clear_shift", e.normalizer_clear_shift, "must be > 0")
-        from pgpe_rl.envs.gym import GymSpaceError, check_gym_id
+        if e.name == "gym":
+            from pgpe_rl.envs.gym import GymSpaceError, check_gym_id
 
-        try:  # an unknown id or a discrete action space, before anything is built
-            check_gym_id(e.id, field="env.id", **({} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}))
-        except (GymSpaceError, ModuleNotFoundError) as err:
-            raise ConfigError(str(err)) from None
+            try:  # an unknown id or a discrete action space, before anything is built
+                check_gym_id(e.id, field="env.id", **({} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}))
+            except (GymSpaceError, ModuleNotFoundError) as err:
+                raise ConfigError(str(err)) from None
+        else:
+            from pgpe_rl.envs.factory import EnvFactoryError, check_env_factory
+
+            try:  # an unimportable factory, a wrong batch, a discrete action, before anything is written
+                check_env_factory(e.make, field="env.make", workers=col.workers if remote_collection(c) else 1)
+            except EnvFactoryError as err:
+                raise ConfigError(str(err)) from None
     if p.kind == "mlp" and (not p.hidden or any(h < 1 for h in p.hidden)):
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:

@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
 from pgpe_rl.checkpoint import CheckpointError, _list as _checkpoint_list, latest_checkpoint, save_checkpoint
-from pgpe_rl.config import ConfigError, TrainConfig, explore_start, from_yaml, register_configs, to_yaml, validate
+from pgpe_rl.config import EPISODE_TASKS, ConfigError, TrainConfig, explore_start, from_yaml, register_configs, to_yaml, validate
 
 __all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
 
@@ -74,6 +74,8 @@ def build_env(cfg_env: DictConfig, num_envs: int):
                                 model=str(cfg_env.reach_model))
     if name == "gym":  # in this process, one episode per slot, retired when it ends (seeded per collection)
         return _gym_worker_env(cfg_env, num_envs)
+    if name == "torchrl":  # your own EnvBase, from env.make's factory
+        return _factory_worker_env(cfg_env, num_envs)
     raise ValueError(f"env.name={name!r} is not a known task")
 
 
@@ -83,7 +85,8 @@ def build_features(cfg_env: DictConfig, env) -> torch.nn.Module:
 
     kind = cfg_env.features
     if kind == "auto":
-        auto = {"cartpole": "cartpole_kernels", "mountain_car": "mountain_car_kernels", "gym": "identity_bias"}
+        auto = {"cartpole": "cartpole_kernels", "mountain_car": "mountain_car_kernels", "gym": "identity_bias",
+                "torchrl": "identity_bias"}
         kind = auto.get(cfg_env.name, "identity")
     if kind == "cartpole_kernels":
         return CartPoleKernels()
@@ -134,6 +137,20 @@ def _gym_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
                         max_episode_steps=cfg_env.max_episode_steps, field="env.id")
 
 
+def _factory_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
+    """The env of ``env.name=torchrl``: ``env.make``'s factory, ``num_envs`` slots from episode
+    ``first_index`` (:func:`pgpe_rl.envs.make_factory_env`)."""
+    from pgpe_rl.envs import make_factory_env
+
+    return make_factory_env(cfg_env.make, num_envs, first_index, field="env.make")
+
+
+def _episode_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
+    """A worker's env of a task whose episodes may end early (``env.name`` in ``EPISODE_TASKS``)."""
+    build = _gym_worker_env if cfg_env.name == "gym" else _factory_worker_env
+    return build(cfg_env, num_envs, first_index)
+
+
 def _shard_count(cfg: DictConfig) -> int:
     col = cfg.collector
     return col.workers if col.shards is None else col.shards
@@ -150,7 +167,7 @@ def build_sharded_collector(cfg: DictConfig, family: str):
     from pgpe_rl.collectors import CollectionKind, ShardedCollector
 
     col, shards = cfg.collector, _shard_count(cfg)
-    if shards == 1 or cfg.env.name == "gym":  # gym: TorchRL's collectors (pgpe_rl.trainers.episode_task)
+    if shards == 1 or cfg.env.name in EPISODE_TASKS:  # TorchRL's collectors (pgpe_rl.trainers.episode_task)
         return None
     m, n, e, t = cfg.trials, cfg.episodes, cfg.eval_episodes, cfg.env.horizon
     if family == "pgpe":
@@ -189,13 +206,13 @@ class _Run:
         # own env; this process keeps one env of one slot for the specs.
         from pgpe_rl.trainers.episode_task import remote_collection
 
-        self.gym_remote = e.name == "gym" and remote_collection(cfg)
+        self.gym_remote = e.name in EPISODE_TASKS and remote_collection(cfg)
         self.train_env = build_env(e, 1 if self.gym_remote else self.m * self.n)
         # On a deterministic task (no random start, no noise: mountain car, the reach tasks) every
         # episode of the mean policy is the same episode: it is run once per trial, not e times.
         self.mean_episodes = 1 if getattr(self.train_env, "deterministic", False) else self.e
         eval_slots = self.e + self.mean_episodes if self.family == "pgpe" else self.e  # per trial
-        if e.name == "gym":  # MuJoCo envs cost memory: the evaluation runs in rounds of ≤ N episodes
+        if e.name in EPISODE_TASKS:  # MuJoCo envs cost memory: the evaluation runs in rounds of ≤ N episodes
             from pgpe_rl.trainers.episode_task import eval_round
 
             eval_slots = eval_round(2 * self.e, self.n)
@@ -215,13 +232,13 @@ class _Run:
                 self.policy = MLPPolicy(self.features, list(cfg.policy.hidden), action_dim=self.k, action_scale=cfg.policy.action_scale)
             else:
                 self.policy = LinearPolicy(self.features, action_dim=self.k)
-            if e.name == "gym":
+            if e.name in EPISODE_TASKS:
                 from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
 
                 self.episode_task = EpisodeTaskCollection(
                     cfg, self.train_env, self.eval_env, self.features,
                     lambda k: _worker_policy(cfg.policy, self.features, k),
-                    env_factory=functools.partial(_gym_worker_env, e),
+                    env_factory=functools.partial(_episode_worker_env, e),
                 )
             d = self.policy.param_dim
             eta0 = eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)

@@ -100,6 +100,30 @@ def _indexed_env(create_env: EnvFactory, num_envs: int, first_index: int) -> Env
     return TransformedEnv(env, EpisodeIndex(first_index, num_envs))
 
 
+def _observation_dim(env: EnvBase) -> int:
+    """o, the length of the flat ``"observation"`` each slot's policy reads; a clear error with the
+    TorchRL transform that fixes it when the env has no such entry or a non-flat one."""
+    spec = env.full_observation_spec
+    names = [k if isinstance(k, str) else ".".join(k) for k in spec.keys(True, True)]
+    if "observation" not in spec.keys(True, True):
+        keys = [k for k in spec.keys(True, True)]
+        raise ValueError(
+            f"the env's observation spec has no 'observation' entry (it has {names}); pgpe_rl's policies "
+            "read one flat vector 'observation' per slot: concatenate yours into it, e.g. "
+            f"TransformedEnv(env, CatTensors(in_keys={keys!r}, out_key='observation'))"
+        )
+    shape = tuple(spec["observation"].shape[len(env.batch_size):])
+    if len(shape) != 1:
+        raise ValueError(
+            f"the env's 'observation' has shape {shape} per slot; pgpe_rl's policies read a flat vector: "
+            f"flatten it, e.g. TransformedEnv(env, FlattenObservation({-len(shape)}, -1, in_keys=['observation']))"
+            if shape else
+            "the env's 'observation' is a scalar per slot; pgpe_rl's policies read a vector: "
+            "e.g. TransformedEnv(env, UnsqueezeTransform(-1, in_keys=['observation']))"
+        )
+    return int(shape[0])
+
+
 def episode_policy(
     env: EnvBase,
     feature_map: nn.Module,
@@ -134,7 +158,7 @@ def episode_policy(
     if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
         raise ValueError(f"the env's action spec must be continuous (a floating Box); got {action_spec}")
     k = int(action_spec.shape[-1])
-    obs_dim = int(env.full_observation_spec["observation"].shape[-1])
+    obs_dim = _observation_dim(env)
     low = high = None
     space = getattr(action_spec, "space", None)
     if clip_actions and hasattr(space, "low"):
@@ -225,6 +249,12 @@ class EpisodeCollector:
             if tuple(env.batch_size) != (num,):
                 raise ValueError(
                     f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
+                    + (
+                        ": an env of one episode at a time can be batched, e.g. "
+                        f"torchrl.envs.SerialEnv({num}, make_env), or for a Gymnasium id "
+                        f"pgpe_rl.envs.make_gym_env(id, {num})"
+                        if not tuple(env.batch_size) else ""
+                    )
                 )
             self.env = env
             self._collector = Collector(

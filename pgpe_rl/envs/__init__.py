@@ -6,6 +6,8 @@ Batch = number of parallel episodes; observation ``"observation"`` is the raw st
 * toy system (§3.4.1), cart-pole swing-up (§3.4.2), mountain car (§4.3.2): pure torch;
 * any Gymnasium task, in-process, one episode per slot (:func:`make_gym_env`, which may end
   early), and a running observation normaliser (:class:`ObservationNormalizer`);
+* any TorchRL env from an importable factory (:func:`make_factory_env`, ``env=torchrl
+  env.make=module:function``);
 * upper-body humanoid reaching in MuJoCo (§4.3.3): ``HumanoidReachEnv`` with the tasks
   ``reach-2dof``, ``reach-4dof``, ``reach-9dof``; pictures of its episodes in
   :mod:`pgpe_rl.envs.render`. Imported on first use, so that ``import pgpe_rl.envs`` does not
@@ -22,6 +24,7 @@ from pgpe_rl.envs.features import (
     IdentityFeatures,
     MountainCarKernels,
 )
+from pgpe_rl.envs.factory import EnvFactoryError, check_env_factory, load_env_factory, make_factory_env
 from pgpe_rl.envs.gym import GymEpisodesEnv, GymSpaceError, check_gym_id, make_gym_env
 from pgpe_rl.envs.normalizer import ObservationNormalizer, remap_linear_tau, remap_linear_theta, remap_records
 from pgpe_rl.envs.mountain_car import VALLEY_BOTTOM, MountainCarEnv
@@ -34,6 +37,7 @@ __all__ = [
     "BatchedTaskEnv",
     "CartPoleKernels",
     "CartPoleSwingUpEnv",
+    "EnvFactoryError",
     "GymEpisodesEnv",
     "GymSpaceError",
     "IdentityBiasFeatures",
@@ -43,7 +47,10 @@ __all__ = [
     "ObservationNormalizer",
     "ToyEnv",
     "VALLEY_BOTTOM",
+    "check_env_factory",
     "check_gym_id",
+    "load_env_factory",
+    "make_factory_env",
     "make_gym_env",
     "remap_linear_theta",
     "remap_linear_tau",

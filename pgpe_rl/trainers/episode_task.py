@@ -1,4 +1,4 @@
-"""The collections of a run on a task whose episodes may end early (``env.name=gym``).
+"""The collections of a run on a task whose episodes may end early (``env.name=gym`` or ``torchrl``).
 
 The thesis' tasks run in the fused loop of fixed-length episodes
 (:func:`pgpe_rl.collectors.collect_linear`); a Gymnasium task is collected by TorchRL's own
@@ -53,7 +53,7 @@ def remote_collection(cfg: DictConfig) -> bool:
 
 
 class EpisodeTaskCollection:
-    """Training and evaluation collections of ``env.name=gym`` for the PGPE family.
+    """Training and evaluation collections of ``env.name=gym`` or ``torchrl`` for the PGPE family.
 
     Args:
         cfg: the run's config (``env``, ``trials``, ``episodes``, ``eval_episodes``, ``seed``,

@@ -366,3 +366,51 @@ def test_bad_input_names_the_field():
             collector.set_seed(2**32)  # a worker would pass it to np.random.seed
         with pytest.raises(TypeError, match="seed must be an int"):
             collector.set_seed(True)
+
+
+def test_an_env_without_a_flat_observation_gets_the_transform_that_fixes_it():
+    """Any TorchRL env: the policy reads one flat 'observation' per slot. An env that names it
+    otherwise, or shapes it otherwise, gets an error naming the TorchRL transform, and that
+    transform, applied as printed, makes the env collect."""
+    from torchrl.envs import CatTensors, Compose, FlattenObservation, RenameTransform, TransformedEnv, UnsqueezeTransform
+
+    n = 4
+    lengths = [G.countdown_length(e) for e in range(n)]
+    renamed = TransformedEnv(G.countdown(n), RenameTransform(in_keys=["observation"], out_keys=["state"]))
+    with pytest.raises(ValueError, match=r"no 'observation' entry \(it has \['state'\]\).*CatTensors\(in_keys=\['state'\], out_key='observation'\)"):
+        episode_policy(renamed, IdentityBiasFeatures(2), n)
+    nested = TransformedEnv(G.countdown(n), UnsqueezeTransform(-1, in_keys=["observation"]))
+    with pytest.raises(ValueError, match=r"shape \(2, 1\) per slot.*FlattenObservation\(-2, -1, in_keys=\['observation'\]\)"):
+        episode_policy(nested, IdentityBiasFeatures(2), n)
+    fixed = [  # the same envs with the printed transform appended
+        TransformedEnv(G.countdown(n), Compose(RenameTransform(in_keys=["observation"], out_keys=["state"]),
+                                               CatTensors(in_keys=["state"], out_key="observation"))),
+        TransformedEnv(G.countdown(n), Compose(UnsqueezeTransform(-1, in_keys=["observation"]),
+                                               FlattenObservation(-2, -1, in_keys=["observation"]))),
+    ]
+    theta = torch.zeros(n, 3, dtype=torch.float64)
+    theta[:, 2] = 2.0  # a = 2 each step: the return is 2 L
+    for env in fixed:
+        policy = episode_policy(env, IdentityBiasFeatures(2), n)
+        with EpisodeCollector(env, policy, horizon=10) as collector:
+            records = collector.collect(theta, gamma=1.0).records
+        assert records["length"].tolist() == lengths
+        assert records["return"].tolist() == [2.0 * length for length in lengths]
+
+
+def test_an_env_of_one_episode_at_a_time_is_told_how_to_batch_it():
+    from torchrl.envs import GymEnv, SerialEnv
+
+    single = GymEnv("InvertedPendulum-v5")
+    policy = episode_policy(single, IdentityBiasFeatures(4), 2)
+    with pytest.raises(ValueError, match=r"batch \[E\] = \[2\].*got \(\).*SerialEnv\(2, make_env\).*make_gym_env\(id, 2\)"):
+        EpisodeCollector(single, policy, horizon=5)
+    single.close()
+    batched = SerialEnv(2, functools.partial(GymEnv, "InvertedPendulum-v5"))
+    policy = episode_policy(batched, IdentityBiasFeatures(4), 2)
+    theta = torch.zeros(2, 5, dtype=torch.float64)
+    with EpisodeCollector(batched, policy, horizon=5) as collector:
+        records = collector.collect(theta, gamma=1.0).records
+    assert records["length"].tolist() == [5, 5]  # θ = 0 holds the pole for 5 steps
+    assert records["return"].tolist() == [5.0, 5.0]
+    batched.close()

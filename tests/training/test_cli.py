@@ -149,7 +149,7 @@ def test_the_command_leaves_nothing_behind_for_a_bad_run_or_sweep(tmp_path):
         (cli(["algo.optim.lr=-1", *TOY], cwd=str(tmp_path)), "algo.optim.lr=-1.0: must be > 0"),
         (cli(["-m", "algo.optim.lr=1,-1", *TOY], cwd=str(tmp_path)), "algo.optim.lr=-1.0"),
         # a choice its StrEnum does not list: Hydra itself refuses it while composing
-        (cli(["env.name=nowhere", *TOY], cwd=str(tmp_path)), "Invalid value 'nowhere', expected one of [toy, cartpole, mountain_car, reach_2dof, reach_4dof, reach_9dof, gym]\n"
+        (cli(["env.name=nowhere", *TOY], cwd=str(tmp_path)), "Invalid value 'nowhere', expected one of [toy, cartpole, mountain_car, reach_2dof, reach_4dof, reach_9dof, gym, torchrl]\n"
          "    full_key: env.name"),
     ]
     for p, key in procs:

@@ -201,3 +201,54 @@ def test_ray_actors_from_the_cli_give_the_one_process_bits(tmp_path, local_ray):
     one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
     ray_run = train(compose_cfg(*WORKER_RUN, "collector=ray", "collector.workers=2"), run_dir=str(tmp_path / "ray"))
     _same_run(one, ray_run)
+
+
+# ---------------------------------------------------------------------------- env=torchrl
+OWN = ("env=torchrl", "env.make=tests.envs._factories:countdown", "env.horizon=10", "trials=2", "episodes=5",
+       "eval_episodes=2", "logger=none")
+
+
+def test_your_own_torchrl_env_trains_from_the_cli_config(tmp_path):
+    """``env=torchrl env.make=module:function``: the countdown env's slot e ends after 3 + e mod 5
+    steps and pays the action received (clipped to [−10, 10]) per step; a = clip(Θᵀ[s; 1])."""
+    from tests.collectors._gym_workers import countdown_length
+
+    res = train(compose_cfg(*OWN, "iterations=6"), run_dir=str(tmp_path))
+    assert res.params["eta"].shape == (2, (2 + 1) * 1)
+    ckpt = latest_checkpoint(str(tmp_path))
+    lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
+    # every episode ended early, at its own step: the mean length over the 10 slots
+    assert lengths == pytest.approx([sum(countdown_length(e) for e in range(10)) / 10] * 6)
+    store = ckpt["store"]["data"]
+    assert torch.equal(store["trajectory"]["mask"].sum(-1), store["length"])
+    # the returns can only be as large as the clip allows, and the search climbs towards it
+    first, last = res.expected_return[0], res.expected_return[-1]
+    assert float(res.expected_return.abs().max()) <= 10.0 * 7 + 1e-9
+    assert bool((last > first + 1.0).all()), (first, last)
+
+
+def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(tmp_path):
+    one = train(compose_cfg(*OWN, "iterations=2"), run_dir=str(tmp_path / "one"))
+    two = train(compose_cfg(*OWN, "iterations=2", "collector.workers=2"), run_dir=str(tmp_path / "two"))
+    _same_run(one, two)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "why"),
+    [
+        (("env.make=null",), "env.make=None", "env.name=torchrl needs an env factory"),
+        (("env.make=no_such_module_xyz:make",), "env.make='no_such_module_xyz:make'", "cannot import"),
+        (("env.make=tests.envs._factories:not_an_env",), "env.make=", "not a TorchRL EnvBase"),
+        (("env.make=tests.envs._factories:discrete",), "env.make=", "need a floating action"),
+        (("env.make=tests.envs._factories:countdown_without_index", "collector.workers=2"), "env.make=",
+         "takes no first_index"),
+        (("algo=reinforce",), "algo.family='reinforce'", "PGPE family only"),
+        (("env.features=cartpole_kernels",), "env.features='cartpole_kernels'", "auto | identity | identity_bias"),
+    ],
+)
+def test_a_bad_torchrl_env_config_names_its_key_before_anything_is_built(tmp_path, overrides, key, why):
+    cfg = compose_cfg(*OWN, *overrides, f"out_dir={tmp_path / 'run'}")
+    with pytest.raises(ConfigError) as err:
+        check_config(cfg)
+    assert str(err.value).startswith(key) and why in str(err.value), str(err.value)
+    assert not (tmp_path / "run").exists()

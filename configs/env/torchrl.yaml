@@ -1,0 +1,19 @@
+# Your own TorchRL env, e.g.
+#   pgpe-train env=torchrl env.make=my_envs:make_env env.horizon=200
+# env.make names 'module:function'; function(num_envs) (or function(num_envs, first_index=i), which
+# collector.workers=K needs) returns a TorchRL EnvBase of batch [num_envs], one slot per episode,
+# with a flat float "observation" and a continuous "action". Its episodes may end early (done per
+# slot), as on env=gym (docs/gym.md): the same collection, policy a = clip(Θᵀ[s̃; 1]), normaliser
+# and start. The module is imported by name (one beside the working directory is found too).
+name: torchrl
+make: null
+horizon: 200
+gamma: 1.0
+features: identity_bias
+dtype: float64
+default_lr: 0.1
+clip_actions: true
+normalize_obs: false
+# the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate
+default_tau0: 0.3
+default_eta0_std: 0.0
