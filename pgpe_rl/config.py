@@ -298,6 +298,9 @@ class EnvConfig:
     # env.name=torchrl: your own TorchRL env, 'module:function' with function(num_envs[, first_index=i])
     # returning an EnvBase of batch [num_envs] (pgpe_rl.envs.factory); otherwise as env=gym
     make: Optional[str] = None
+    # env=gym: further keywords of gymnasium.make (+env.kwargs.terminate_when_unhealthy=false);
+    # env=torchrl: of env.make's factory
+    kwargs: dict[str, Any] = field(default_factory=dict)
     clip_actions: bool = True  # clip a to the action space's bounds before the env sees it
     normalize_obs: bool = False  # a running observation normaliser before φ, per trial
     # with normalize_obs: empty the store when a trial's map moved more than this after a
@@ -387,6 +390,13 @@ def register_configs() -> None:
 
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
+
+
+def env_kwargs(cfg_env: DictConfig) -> dict[str, Any]:
+    """``env.kwargs`` as a plain dict (what ``gymnasium.make`` or ``env.make``'s factory receives;
+    picklable, for worker processes)."""
+    kwargs = cfg_env.get("kwargs") or {}
+    return dict(OmegaConf.to_container(kwargs, resolve=True)) if isinstance(kwargs, DictConfig) else dict(kwargs)
 
 
 def _fail(key: str, value: Any, why: str) -> None:
@@ -632,20 +642,26 @@ def _validate_run(c: DictConfig) -> None:
             _fail("env.max_episode_steps", e.max_episode_steps, "must be ≥ 1 or null")
         if not e.normalizer_clear_shift > 0:
             _fail("env.normalizer_clear_shift", e.normalizer_clear_shift, "must be > 0")
+        kwargs = env_kwargs(e)
         if e.name == "gym":
             from pgpe_rl.envs.gym import GymSpaceError, check_gym_id
 
+            steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
             try:  # an unknown id or a discrete action space, before anything is built
-                check_gym_id(e.id, field="env.id", **({} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}))
+                check_gym_id(e.id, field="env.id", **steps, **kwargs)
             except (GymSpaceError, ModuleNotFoundError) as err:
                 raise ConfigError(str(err)) from None
+            except TypeError as err:  # a keyword gymnasium.make's env does not take
+                _fail("env.kwargs", kwargs, f"gymnasium.make({e.id!r}, **env.kwargs) refused them: {err}")
         else:
             from pgpe_rl.envs.factory import EnvFactoryError, check_env_factory
 
             try:  # an unimportable factory, a wrong batch, a discrete action, before anything is written
-                check_env_factory(e.make, field="env.make", workers=col.workers if remote_collection(c) else 1)
+                check_env_factory(e.make, field="env.make", workers=col.workers if remote_collection(c) else 1, **kwargs)
             except EnvFactoryError as err:
                 raise ConfigError(str(err)) from None
+    elif e.kwargs:
+        _fail("env.kwargs", env_kwargs(e), f"env.name={e.name}: only env=gym and env=torchrl take keywords")
     if p.kind == "mlp" and (not p.hidden or any(h < 1 for h in p.hidden)):
         _fail("policy.hidden", list(p.hidden), "needs positive layer sizes")
     if not p.action_scale > 0:

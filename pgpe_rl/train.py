@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
 from pgpe_rl.checkpoint import CheckpointError, _list as _checkpoint_list, latest_checkpoint, save_checkpoint
-from pgpe_rl.config import EPISODE_TASKS, ConfigError, TrainConfig, explore_start, from_yaml, register_configs, to_yaml, validate
+from pgpe_rl.config import EPISODE_TASKS, ConfigError, TrainConfig, env_kwargs, explore_start, from_yaml, register_configs, to_yaml, validate
 
 __all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
 
@@ -134,7 +134,7 @@ def _gym_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
     from pgpe_rl.envs import make_gym_env
 
     return make_gym_env(cfg_env.id, num_envs, dtype=getattr(torch, cfg_env.dtype), seed=0, first_index=first_index,
-                        max_episode_steps=cfg_env.max_episode_steps, field="env.id")
+                        max_episode_steps=cfg_env.max_episode_steps, field="env.id", **env_kwargs(cfg_env))
 
 
 def _factory_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):
@@ -142,7 +142,7 @@ def _factory_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0
     ``first_index`` (:func:`pgpe_rl.envs.make_factory_env`)."""
     from pgpe_rl.envs import make_factory_env
 
-    return make_factory_env(cfg_env.make, num_envs, first_index, field="env.make")
+    return make_factory_env(cfg_env.make, num_envs, first_index, field="env.make", **env_kwargs(cfg_env))
 
 
 def _episode_worker_env(cfg_env: DictConfig, num_envs: int, first_index: int = 0):

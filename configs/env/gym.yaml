@@ -10,6 +10,8 @@ gamma: 1.0
 features: identity_bias
 dtype: float64
 default_lr: 0.1
+# further keywords of gymnasium.make, added with Hydra's +: +env.kwargs.terminate_when_unhealthy=false
+kwargs: {}
 clip_actions: true
 normalize_obs: false
 # The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0 and τ₀ = 0.3 on the

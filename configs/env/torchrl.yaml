@@ -12,6 +12,8 @@ gamma: 1.0
 features: identity_bias
 dtype: float64
 default_lr: 0.1
+# further keywords of the factory, added with Hydra's +: +env.kwargs.size=3
+kwargs: {}
 clip_actions: true
 normalize_obs: false
 # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate

@@ -64,21 +64,28 @@ def takes_first_index(fn: Callable[..., Any]) -> bool:
     return any(p.name == "first_index" or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
 
 
-def make_factory_env(path: str, num_envs: int, first_index: int = 0, *, field: str = "env.make"):
-    """``make(num_envs[, first_index=...])`` for the factory ``path`` names, checked to be a TorchRL
-    ``EnvBase`` of batch ``[num_envs]``."""
+def make_factory_env(path: str, num_envs: int, first_index: int = 0, *, field: str = "env.make", **kwargs: Any):
+    """``make(num_envs[, first_index=...], **kwargs)`` for the factory ``path`` names, checked to be
+    a TorchRL ``EnvBase`` of batch ``[num_envs]``."""
     from torchrl.envs import EnvBase
 
     fn = load_env_factory(path, field=field)
+    if kwargs:
+        try:
+            inspect.signature(fn).bind(num_envs, **kwargs)
+        except TypeError as err:
+            raise EnvFactoryError(f"{field}={path!r} does not take the keywords {kwargs} (env.kwargs): {err}") from None
+        except ValueError:
+            pass  # no signature to check: the call says
     if takes_first_index(fn):
-        env = fn(num_envs, first_index=first_index)
+        env = fn(num_envs, first_index=first_index, **kwargs)
     elif first_index:
         raise EnvFactoryError(
             f"{field}={path!r} takes no first_index: a worker process builds its share of the slots with "
             "make(num_envs, first_index=i); add the argument, or run with collector.workers=1"
         )
     else:
-        env = fn(num_envs)
+        env = fn(num_envs, **kwargs)
     if not isinstance(env, EnvBase):
         raise EnvFactoryError(f"{field}={path!r} returned a {type(env).__name__}, not a TorchRL EnvBase")
     if tuple(env.batch_size) != (num_envs,):
@@ -90,7 +97,7 @@ def make_factory_env(path: str, num_envs: int, first_index: int = 0, *, field: s
     return env
 
 
-def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1) -> None:
+def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, **kwargs: Any) -> None:
     """Build one env of one slot and check what pgpe_rl needs of it (for a config check, before
     anything is written): a continuous ``"action"`` and a flat ``"observation"``."""
     from pgpe_rl.collectors.torchrl_collect import _observation_dim
@@ -101,7 +108,7 @@ def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1) -
             f"{field}={path!r} takes no first_index, which collector.workers={workers} needs "
             "(make(num_envs, first_index=i) builds a worker's share of the slots)"
         )
-    env = make_factory_env(path, 1, field=field)
+    env = make_factory_env(path, 1, field=field, **kwargs)
     try:
         spec = env.full_action_spec
         if "action" not in spec.keys():

@@ -111,6 +111,7 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
         (("env.features=mountain_car_kernels",), "env.features='mountain_car_kernels'", "auto | identity | identity_bias"),
         (("env.max_episode_steps=0",), "env.max_episode_steps=0", "≥ 1"),
         (("env.normalizer_clear_shift=0",), "env.normalizer_clear_shift=0.0", "> 0"),
+        (("+env.kwargs.nonsense=3",), "env.kwargs={'nonsense': 3}", "gymnasium.make('InvertedPendulum-v5', **env.kwargs) refused"),
     ],
 )
 def test_a_bad_gym_config_names_its_key_before_anything_is_built(tmp_path, overrides, key, why):
@@ -233,6 +234,26 @@ def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(t
     _same_run(one, two)
 
 
+def test_env_kwargs_reach_gymnasium_make_and_the_factory(tmp_path):
+    """+env.kwargs.<k>=<v>: Hopper-v5 with terminate_when_unhealthy=false never ends early (θ of
+    scale 10 topples it at once otherwise); the Point env from start = 1 ends after one step."""
+    hop = ("env=gym", "env.id=Hopper-v5", "env.horizon=30", "trials=1", "episodes=2", "eval_episodes=1", "iterations=1",
+           "algo.explore.eta0_std=10", "logger=none")
+    lengths = {}
+    for name, extra in (("ends", ()), ("stands", ("+env.kwargs.terminate_when_unhealthy=false",))):
+        train(compose_cfg(*hop, *extra), run_dir=str(tmp_path / name))
+        lengths[name] = [v for tag, _, v in latest_checkpoint(str(tmp_path / name))["history"] if tag == "train/episode_length"]
+    assert lengths["stands"] == [30.0] and lengths["ends"][0] < 30
+    # the Point env's mean policy θ = η₀ = 0 never moves: 20 steps of −|s|, a return of −20·start
+    point = ("env=torchrl", "env.make=pgpe_rl.envs.examples:point", "env.horizon=20", "trials=1", "episodes=2",
+             "eval_episodes=2", "iterations=0", "logger=none")
+    for start, extra in ((3.0, ()), (1.5, ("+env.kwargs.start=1.5",))):
+        res = train(compose_cfg(*point, *extra), run_dir=str(tmp_path / f"point{start}"))
+        assert res.mean_policy_return.tolist() == [[-20 * start]]
+    with pytest.raises(ConfigError, match=r"env\.kwargs=\{'a': 1\}: env\.name=toy: only env=gym and env=torchrl"):
+        check_config(compose_cfg("env=toy", "+env.kwargs.a=1"))
+
+
 @pytest.mark.parametrize(
     ("overrides", "key", "why"),
     [
@@ -242,6 +263,8 @@ def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(t
         (("env.make=tests.envs._factories:discrete",), "env.make=", "need a floating action"),
         (("env.make=tests.envs._factories:countdown_without_index", "collector.workers=2"), "env.make=",
          "takes no first_index"),
+        (("env.make=tests.envs._factories:countdown", "+env.kwargs.size=3"), "env.make=",
+         "does not take the keywords {'size': 3} (env.kwargs)"),
         (("algo=reinforce",), "algo.family='reinforce'", "PGPE family only"),
         (("env.features=cartpole_kernels",), "env.features='cartpole_kernels'", "auto | identity | identity_bias"),
     ],
