@@ -1,0 +1,167 @@
+"""The learned policy of a run, to act with after training: ``load_policy(run_dir)``.
+
+A run of the PGPE family ends with a hyper-policy ρ = (η, τ) per trial; the policy it learned is
+the mean policy θ = η (what ``eval/mean_policy_return`` scores). :func:`load_policy` rebuilds it
+from the run directory's newest checkpoint (or a checkpoint file) exactly as the run applied it:
+the same feature map φ, the same θ-policy (linear or MLP), the observation normaliser's map of
+that checkpoint (``env.normalize_obs``), and the clip to the action bounds (``env.clip_actions``)::
+
+    from pgpe_rl.learned import load_policy
+    policy = load_policy("outputs/2026-12-24/09-00-00_iw_pgpe_ob_plus_gym", trial=0)
+    action = policy(observation)            # numpy in, numpy out; torch in, torch out; [o] or [B, o]
+    returns = policy.evaluate(episodes=10, seed=123)      # fresh episodes of the run's env
+    policy.save_animation("hopper.gif", seed=0)            # env=gym: one episode, rendered
+
+The REINFORCE family's mean policy (the Gaussian policy's mean action) is not rebuilt here.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint
+
+__all__ = ["LearnedPolicy", "load_policy"]
+
+
+class LearnedPolicy:
+    """Trial ``trial``'s mean policy θ = η of a run (module docstring).
+
+    Attributes:
+        cfg: the run's config.
+        theta: θ ``[d]``.
+        policy: the :class:`pgpe_rl.policies.EpisodePolicy` of one episode that applies it
+            (observation cast, normalised, a = policy(θ, φ(s̃)), clipped, cast to the action dtype).
+        iteration: the checkpoint's iteration.
+    """
+
+    def __init__(self, cfg, theta: torch.Tensor, policy, iteration: int) -> None:
+        self.cfg, self.theta, self.policy, self.iteration = cfg, theta, policy, iteration
+
+    @torch.no_grad()
+    def __call__(self, observation):
+        """The action for ``observation`` ``[o]`` or ``[B, o]`` (numpy or torch, any float dtype)."""
+        is_numpy = not isinstance(observation, torch.Tensor)
+        obs = torch.as_tensor(np.asarray(observation) if is_numpy else observation)
+        single = obs.ndim == 1
+        rows = obs.reshape(1, -1) if single else obs
+        if rows.ndim != 2:
+            raise ValueError(f"observation must be [o] or [B, o]; got {tuple(obs.shape)}")
+        index = torch.zeros(rows.shape[0], dtype=torch.int64)  # every row is the one episode's
+        action = self.policy.act(rows, index)["action"]
+        action = action[0] if single else action
+        return action.numpy() if is_numpy else action
+
+    def _episode_env(self, episodes: int, seed: int):
+        from pgpe_rl.train import build_env
+
+        env = build_env(self.cfg.env, episodes)
+        env.set_seed(int(seed))
+        return env
+
+    @torch.no_grad()
+    def evaluate(self, episodes: int = 10, seed: int = 0, horizon: int | None = None) -> torch.Tensor:
+        """The returns ``[episodes]`` of fresh episodes of the run's env (``env.gamma``-discounted,
+        as the run scored them), each up to its end or ``horizon`` (default ``env.horizon``)."""
+        from pgpe_rl.collectors import EpisodeCollector
+        from pgpe_rl.policies import EpisodePolicy
+
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"episodes must be a positive int; got {episodes!r}")
+        env = self._episode_env(episodes, seed)
+        p = self.policy
+        bounds = {"action_low": p.action_low, "action_high": p.action_high} if p.clip else {}
+        many = EpisodePolicy(p.policy, episodes, dtype=p.dtype, normalizer=p.normalizer,
+                             action_dtype=p.action_dtype, **bounds)
+        try:
+            with EpisodeCollector(env, many, horizon=int(horizon or self.cfg.env.horizon)) as collector:
+                theta = self.theta.expand(episodes, -1)
+                return collector.collect(theta, gamma=float(self.cfg.env.gamma), update_normalizer=False).returns
+        finally:
+            env.close()
+
+    def frames(self, seed: int = 0, horizon: int | None = None) -> np.ndarray:
+        """One episode on ``gymnasium.make(env.id, render_mode="rgb_array")``: its frames
+        ``[L + 1, H, W, 3]`` uint8, the reset's first (``env=gym`` only)."""
+        import gymnasium
+
+        from pgpe_rl.config import env_kwargs
+
+        e = self.cfg.env
+        if e.name != "gym":
+            raise ValueError(f"frames and save_animation render env=gym tasks; this run's env.name is {e.name!r}")
+        steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
+        env = gymnasium.make(e.id, render_mode="rgb_array", **steps, **env_kwargs(e))
+        try:
+            obs, _ = env.reset(seed=int(seed))
+            out = [env.render()]
+            for _ in range(int(horizon or e.horizon)):
+                obs, _, terminated, truncated, _ = env.step(self(np.asarray(obs, dtype=np.float64)))
+                out.append(env.render())
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        return np.stack(out).astype(np.uint8)
+
+    def save_animation(self, path: str | os.PathLike, seed: int = 0, *, fps: float | None = None,
+                       every: int = 1, horizon: int | None = None, size: tuple[int, int] | None = None) -> Path:
+        """:meth:`frames` as an animated GIF at ``path``, every ``every``-th frame, played in real
+        time by default (``fps``: the env's ``render_fps``), resized to ``size`` (W, H) if given."""
+        from pgpe_rl.envs.render import save_animation
+
+        frames = self.frames(seed, horizon)
+        if fps is None:
+            import gymnasium
+
+            fps = float(gymnasium.spec(self.cfg.env.id).kwargs.get("render_fps") or 0) or 30.0
+        return save_animation(frames, path, fps=fps / every, every=every, size=size)
+
+
+def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
+    """Trial ``trial``'s mean policy from ``run``: a run directory (its newest checkpoint) or a
+    checkpoint file (``<run>/checkpoints/ckpt_*.pt``)."""
+    from pgpe_rl.collectors import episode_policy
+    from pgpe_rl.config import EPISODE_TASKS, from_yaml
+    from pgpe_rl.envs import ObservationNormalizer
+    from pgpe_rl.train import _worker_policy, build_env, build_features
+
+    run = os.fspath(run)
+    if os.path.isdir(run):
+        state = latest_checkpoint(run)
+        if state is None:
+            raise FileNotFoundError(f"{run!r}: no checkpoint in {os.path.join(run, 'checkpoints')}")
+    elif os.path.isfile(run):
+        state = load_checkpoint(run)
+    else:
+        raise FileNotFoundError(f"{run!r} is neither a run directory nor a checkpoint file")
+    cfg = from_yaml(state["config_yaml"])
+    if cfg.algo.family != "pgpe":
+        raise ValueError(f"load_policy rebuilds the PGPE family's mean policy θ = η; this run's algo.family is {str(cfg.algo.family)!r}")
+    eta = state["loss"]["hyper_policy.eta"]
+    if isinstance(trial, bool) or not isinstance(trial, int) or not 0 <= trial < eta.shape[0]:
+        raise ValueError(f"trial must be an int in [0, {eta.shape[0]}) (the run's trials); got {trial!r}")
+    env = build_env(cfg.env, 1)
+    try:
+        features = build_features(cfg.env, env)
+        k = int(env.full_action_spec["action"].shape[-1])
+        inner = _worker_policy(cfg.policy, features, k)
+        normalizer = None
+        saved = state.get("episode_task", {}).get("normalizer")
+        if saved is not None:  # the checkpoint's map, trial ``trial``'s row
+            full = ObservationNormalizer(int(saved["loc"].shape[-1]), trials=int(saved["loc"].shape[0]))
+            full.load_state_dict(saved)
+            normalizer = ObservationNormalizer(full.obs_dim, trials=1, min_var=full.min_var, clip=full.clip)
+            normalizer.load_state_dict({key: value[trial : trial + 1] for key, value in full.state_dict().items()})
+        clip = bool(cfg.env.clip_actions) if cfg.env.name in EPISODE_TASKS else False
+        policy = episode_policy(env, features, 1, normalizer=normalizer, clip_actions=clip, policy=inner)
+    finally:
+        env.close()
+    theta = eta[trial].to(policy.dtype)
+    policy.set_theta(theta.reshape(1, -1))
+    return LearnedPolicy(cfg, theta, policy, int(state["iteration"]))

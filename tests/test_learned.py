@@ -1,0 +1,99 @@
+"""``pgpe_rl.learned.load_policy``: a run's mean policy θ = η rebuilt from its checkpoint acts as
+the run applied it (the same returns as the run's own evaluation, the normaliser's map of the
+trial asked for, the clip), and renders a Gymnasium episode."""
+
+from __future__ import annotations
+
+import glob
+
+import numpy as np
+import pytest
+import torch
+
+from pgpe_rl.checkpoint import latest_checkpoint
+from pgpe_rl.learned import load_policy
+from pgpe_rl.train import train
+
+from .training._util import compose_cfg
+
+QUIET = ("logger=none",)
+
+
+@pytest.fixture(scope="module")
+def point_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("point")
+    train(compose_cfg("env=torchrl", "env.make=pgpe_rl.envs.examples:point", "env.horizon=20", "trials=2",
+                      "episodes=6", "eval_episodes=2", "iterations=4", *QUIET), run_dir=str(run))
+    return str(run)
+
+
+def test_the_mean_policy_returns_what_the_run_scored_it(point_run):
+    """The Point env is deterministic: each trial's θ = η earns exactly the run's last
+    eval/mean_policy return."""
+    ckpt = latest_checkpoint(point_run)
+    scored = ckpt["eval"]["mean_policy"][-1]
+    for trial in range(2):
+        policy = load_policy(point_run, trial=trial)
+        assert policy.iteration == 4
+        assert torch.equal(policy.theta, ckpt["loss"]["hyper_policy.eta"][trial])
+        returns = policy.evaluate(episodes=2, seed=3)
+        assert returns.tolist() == [float(scored[trial])] * 2
+    assert not torch.equal(ckpt["loss"]["hyper_policy.eta"][0], ckpt["loss"]["hyper_policy.eta"][1])
+
+
+def test_it_acts_as_clip_of_theta_times_features(point_run):
+    policy = load_policy(point_run, trial=1)
+    w, b = policy.theta.tolist()
+    s = np.array([[3.0], [0.5], [-40.0]])
+    want = np.clip(s[:, 0] * w + b, -1.0, 1.0)
+    got = policy(s)
+    assert isinstance(got, np.ndarray) and got.shape == (3, 1)
+    np.testing.assert_allclose(got[:, 0], want, rtol=1e-12, atol=1e-12)
+    one = policy(torch.tensor([0.5], dtype=torch.float32))
+    assert isinstance(one, torch.Tensor) and one.shape == (1,)
+    assert float(one) == pytest.approx(want[1], abs=1e-6)
+
+
+def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
+    newest = sorted(glob.glob(f"{point_run}/checkpoints/ckpt_*.pt"))[-1]
+    assert torch.equal(load_policy(newest, 0).theta, load_policy(point_run, 0).theta)
+    with pytest.raises(ValueError, match=r"trial must be an int in \[0, 2\)"):
+        load_policy(point_run, trial=2)
+    with pytest.raises(FileNotFoundError, match="neither a run directory nor a checkpoint file"):
+        load_policy(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_policy(tmp_path)
+    with pytest.raises(ValueError, match="render env=gym tasks"):
+        load_policy(point_run).frames()
+    with pytest.raises(ValueError, match="episodes must be a positive int"):
+        load_policy(point_run).evaluate(episodes=0)
+
+
+def test_the_reinforce_family_is_refused(tmp_path):
+    train(compose_cfg("env=toy", "algo=reinforce", "trials=1", "episodes=2", "eval_episodes=1", "iterations=1", *QUIET),
+          run_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="algo.family is 'reinforce'"):
+        load_policy(tmp_path)
+
+
+def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
+    """InvertedPendulum with the normaliser: trial 1's action is clip(θᵀ[(s − μ₁)/σ₁; 1], ±3) with
+    trial 1's row of the checkpoint's map, not trial 0's; one rendered episode as a GIF."""
+    pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+    from PIL import Image
+
+    train(compose_cfg("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=50", "env.normalize_obs=true", "trials=2",
+                      "episodes=4", "eval_episodes=1", "iterations=2", *QUIET), run_dir=str(tmp_path))
+    saved = latest_checkpoint(str(tmp_path))["episode_task"]["normalizer"]
+    assert not torch.equal(saved["loc"][0], saved["loc"][1])
+    policy = load_policy(tmp_path, trial=1)
+    s = np.random.default_rng(0).normal(size=(5, 4))
+    z = (s - saved["loc"][1].numpy()) / saved["scale"][1].numpy()
+    want = np.clip(np.concatenate([z, np.ones((5, 1))], 1) @ policy.theta.numpy().reshape(5, 1), -3.0, 3.0)
+    np.testing.assert_allclose(policy(s), want.astype(np.float32), rtol=1e-6, atol=1e-6)
+    frames = policy.frames(seed=0, horizon=4)
+    assert frames.dtype == np.uint8 and frames.ndim == 4 and 2 <= frames.shape[0] <= 5 and frames.shape[-1] == 3
+    assert frames.any()
+    path = policy.save_animation(tmp_path / "ip.gif", seed=0, horizon=4, size=(96, 96))
+    with Image.open(path) as gif:
+        assert gif.size == (96, 96) and gif.n_frames == frames.shape[0]
