@@ -26,7 +26,7 @@ import torch
 
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["LearnedPolicy", "load_policy"]
+__all__ = ["LearnedPolicy", "load_policy", "main"]
 
 
 class LearnedPolicy:
@@ -38,10 +38,11 @@ class LearnedPolicy:
         policy: the :class:`pgpe_rl.policies.EpisodePolicy` of one episode that applies it
             (observation cast, normalised, a = policy(θ, φ(s̃)), clipped, cast to the action dtype).
         iteration: the checkpoint's iteration.
+        trials: the run's number of trials.
     """
 
-    def __init__(self, cfg, theta: torch.Tensor, policy, iteration: int) -> None:
-        self.cfg, self.theta, self.policy, self.iteration = cfg, theta, policy, iteration
+    def __init__(self, cfg, theta: torch.Tensor, policy, iteration: int, trials: int = 1) -> None:
+        self.cfg, self.theta, self.policy, self.iteration, self.trials = cfg, theta, policy, iteration, trials
 
     @torch.no_grad()
     def __call__(self, observation):
@@ -164,4 +165,45 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         env.close()
     theta = eta[trial].to(policy.dtype)
     policy.set_theta(theta.reshape(1, -1))
-    return LearnedPolicy(cfg, theta, policy, int(state["iteration"]))
+    return LearnedPolicy(cfg, theta, policy, int(state["iteration"]), trials=int(eta.shape[0]))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console script ``pgpe-eval RUN``: the mean policy θ = η of each trial of a run (or of one),
+    on fresh episodes of the run's env; ``--gif`` renders one episode of an ``env=gym`` task."""
+    args = parser().parse_args(argv)
+    _evaluate_run(args)
+
+
+def parser():
+    """``pgpe-eval``'s argument parser."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="pgpe-eval", description=main.__doc__)
+    parser.add_argument("run", help="a run directory (its newest checkpoint) or a checkpoint file")
+    parser.add_argument("--trial", type=int, default=None, help="one trial (default: every trial)")
+    parser.add_argument("--episodes", type=int, default=10, help="fresh episodes per trial (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="the env's seed (default 0)")
+    parser.add_argument("--gif", default=None, help="env=gym: write one episode of the trial (default 0) as a GIF")
+    parser.add_argument("--every", type=int, default=2, help="with --gif: every k-th frame (default 2)")
+    return parser
+
+
+def _evaluate_run(args) -> None:
+    try:
+        first = load_policy(args.run, 0 if args.trial is None else args.trial)
+        if args.gif and first.cfg.env.name != "gym":
+            raise ValueError(f"--gif renders env=gym tasks; this run's env.name is {str(first.cfg.env.name)!r}")
+        trials = [args.trial] if args.trial is not None else range(first.trials)
+        print(f"{first.cfg.algo.name} on {first.cfg.env.name}, checkpoint of iteration {first.iteration}: "
+              f"return of the mean policy over {args.episodes} episodes (seed {args.seed})")
+        for trial in trials:
+            policy = first if trial == (args.trial or 0) else load_policy(args.run, trial)
+            r = policy.evaluate(episodes=args.episodes, seed=args.seed)
+            se = float(r.std(unbiased=True)) / len(r) ** 0.5 if len(r) > 1 else 0.0
+            print(f"trial {trial}: {float(r.mean()):.3f} ± {se:.3f}")
+        if args.gif:
+            print(f"wrote {first.save_animation(args.gif, seed=args.seed, every=args.every)}")
+    except (FileNotFoundError, ValueError) as err:
+        print(f"pgpe-eval: {type(err).__name__}: {err}", file=__import__("sys").stderr)
+        raise SystemExit(1) from None

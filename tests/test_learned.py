@@ -97,3 +97,22 @@ def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
     path = policy.save_animation(tmp_path / "ip.gif", seed=0, horizon=4, size=(96, 96))
     with Image.open(path) as gif:
         assert gif.size == (96, 96) and gif.n_frames == frames.shape[0]
+
+
+def test_the_console_script_prints_each_trials_mean_policy_return(point_run, capsys, tmp_path):
+    from pgpe_rl.learned import main
+
+    main([point_run, "--episodes", "2", "--seed", "3"])
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("IW-PGPE-OB on torchrl, checkpoint of iteration 4")
+    want = [load_policy(point_run, t).evaluate(episodes=2, seed=3) for t in range(2)]
+    assert out[1:] == [f"trial {t}: {float(r.mean()):.3f} ± 0.000" for t, r in enumerate(want)]
+    main([point_run, "--trial", "1", "--episodes", "1"])
+    assert capsys.readouterr().out.splitlines()[1:] == [f"trial 1: {float(want[1][0]):.3f} ± 0.000"]
+    for argv, why in (([point_run, "--gif", str(tmp_path / "x.gif")], "--gif renders env=gym tasks"),
+                      ([str(tmp_path / "none")], "neither a run directory nor a checkpoint file"),
+                      ([point_run, "--trial", "5"], "trial must be an int in [0, 2)")):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 1 and why in capsys.readouterr().err
+    assert not (tmp_path / "x.gif").exists()

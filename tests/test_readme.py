@@ -111,5 +111,11 @@ def test_command_is_valid(cmd):
                               capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
         return
+    if words[0] == "pgpe-eval":  # its arguments parse (the run directory is the reader's own)
+        from pgpe_rl.learned import parser
+
+        args = parser().parse_args(words[1:])
+        assert args.run.startswith("outputs/"), cmd
+        return
     known = {("python", "-m", "pytest"), ("tensorboard", "--logdir", "outputs")}
     assert tuple(words) in known, f"a README command this test does not know how to check: {cmd}"
