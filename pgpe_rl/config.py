@@ -618,9 +618,13 @@ def _validate_run(c: DictConfig) -> None:
             _need_package("env.name", e.name, "gymnasium", "Gymnasium", "gym")
             if not e.id:
                 _fail("env.id", e.id, "env.name=gym needs a Gymnasium id")
-        elif not e.make:
-            _fail("env.make", e.make, "env.name=torchrl needs an env factory, 'module:function' "
-                  "(function(num_envs) returns a TorchRL EnvBase of batch [num_envs])")
+        else:
+            if not e.make:
+                _fail("env.make", e.make, "env.name=torchrl needs an env factory, 'module:function' "
+                      "(function(num_envs) returns a TorchRL EnvBase of batch [num_envs])")
+            if e.max_episode_steps is not None:
+                _fail("env.max_episode_steps", e.max_episode_steps, "is Gymnasium's time limit; on env=torchrl an "
+                      "episode ends at the env's done or at env.horizon")
         if a.family != "pgpe":
             _fail("algo.family", a.family, f"{name} (episodes that end early) is wired for the PGPE family only")
         col = c.collector

@@ -267,6 +267,7 @@ def test_env_kwargs_reach_gymnasium_make_and_the_factory(tmp_path):
          "does not take the keywords {'size': 3} (env.kwargs)"),
         (("algo=reinforce",), "algo.family='reinforce'", "PGPE family only"),
         (("env.features=cartpole_kernels",), "env.features='cartpole_kernels'", "auto | identity | identity_bias"),
+        (("env.max_episode_steps=5",), "env.max_episode_steps=5", "Gymnasium's time limit"),
     ],
 )
 def test_a_bad_torchrl_env_config_names_its_key_before_anything_is_built(tmp_path, overrides, key, why):
