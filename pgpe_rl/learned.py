@@ -39,10 +39,13 @@ class LearnedPolicy:
             (observation cast, normalised, a = policy(θ, φ(s̃)), clipped, cast to the action dtype).
         iteration: the checkpoint's iteration.
         trials: the run's number of trials.
+        obs_dim: o, the observation's length.
     """
 
-    def __init__(self, cfg, theta: torch.Tensor, policy, iteration: int, trials: int = 1) -> None:
+    def __init__(self, cfg, theta: torch.Tensor, policy, iteration: int, trials: int = 1,
+                 obs_dim: int | None = None) -> None:
         self.cfg, self.theta, self.policy, self.iteration, self.trials = cfg, theta, policy, iteration, trials
+        self.obs_dim = obs_dim
 
     @torch.no_grad()
     def __call__(self, observation):
@@ -51,8 +54,8 @@ class LearnedPolicy:
         obs = torch.as_tensor(np.asarray(observation) if is_numpy else observation)
         single = obs.ndim == 1
         rows = obs.reshape(1, -1) if single else obs
-        if rows.ndim != 2:
-            raise ValueError(f"observation must be [o] or [B, o]; got {tuple(obs.shape)}")
+        if rows.ndim != 2 or (self.obs_dim is not None and rows.shape[-1] != self.obs_dim):
+            raise ValueError(f"observation must be [o] or [B, o] with o = {self.obs_dim}; got {tuple(obs.shape)}")
         index = torch.zeros(rows.shape[0], dtype=torch.int64)  # every row is the one episode's
         action = self.policy.act(rows, index)["action"]
         action = action[0] if single else action
@@ -149,6 +152,7 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         raise ValueError(f"trial must be an int in [0, {eta.shape[0]}) (the run's trials); got {trial!r}")
     env = build_env(cfg.env, 1)
     try:
+        obs_dim = int(env.full_observation_spec["observation"].shape[-1])
         features = build_features(cfg.env, env)
         k = int(env.full_action_spec["action"].shape[-1])
         inner = _worker_policy(cfg.policy, features, k)
@@ -165,7 +169,7 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         env.close()
     theta = eta[trial].to(policy.dtype)
     policy.set_theta(theta.reshape(1, -1))
-    return LearnedPolicy(cfg, theta, policy, int(state["iteration"]), trials=int(eta.shape[0]))
+    return LearnedPolicy(cfg, theta, policy, int(state["iteration"]), trials=int(eta.shape[0]), obs_dim=obs_dim)
 
 
 def main(argv: list[str] | None = None) -> None:

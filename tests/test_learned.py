@@ -52,6 +52,8 @@ def test_it_acts_as_clip_of_theta_times_features(point_run):
     one = policy(torch.tensor([0.5], dtype=torch.float32))
     assert isinstance(one, torch.Tensor) and one.shape == (1,)
     assert float(one) == pytest.approx(want[1], abs=1e-6)
+    with pytest.raises(ValueError, match=r"observation must be \[o\] or \[B, o\] with o = 1; got \(2, 2\)"):
+        policy(np.zeros((2, 2)))
 
 
 def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
