@@ -61,23 +61,18 @@ class LearnedPolicy:
         action = action[0] if single else action
         return action.numpy() if is_numpy else action
 
-    def _episode_env(self, episodes: int, seed: int):
-        from pgpe_rl.train import build_env
-
-        env = build_env(self.cfg.env, episodes)
-        env.set_seed(int(seed))
-        return env
-
     @torch.no_grad()
     def evaluate(self, episodes: int = 10, seed: int = 0, horizon: int | None = None) -> torch.Tensor:
         """The returns ``[episodes]`` of fresh episodes of the run's env (``env.gamma``-discounted,
         as the run scored them), each up to its end or ``horizon`` (default ``env.horizon``)."""
         from pgpe_rl.collectors import EpisodeCollector
         from pgpe_rl.policies import EpisodePolicy
+        from pgpe_rl.train import build_env
 
         if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
             raise ValueError(f"episodes must be a positive int; got {episodes!r}")
-        env = self._episode_env(episodes, seed)
+        env = build_env(self.cfg.env, episodes)
+        env.set_seed(int(seed))
         p = self.policy
         bounds = {"action_low": p.action_low, "action_high": p.action_high} if p.clip else {}
         many = EpisodePolicy(p.policy, episodes, dtype=p.dtype, normalizer=p.normalizer,
@@ -90,17 +85,17 @@ class LearnedPolicy:
             env.close()
 
     def frames(self, seed: int = 0, horizon: int | None = None) -> np.ndarray:
-        """One episode on ``gymnasium.make(env.id, render_mode="rgb_array")``: its frames
-        ``[L + 1, H, W, 3]`` uint8, the reset's first (``env=gym`` only)."""
-        import gymnasium
-
+        """One episode on ``gymnasium.make(env.id, render_mode="rgb_array")``, built as the run's
+        slots are (:func:`pgpe_rl.envs.make_gym_env`'s ``env.kwargs``, time limit and flattened
+        observation): its frames ``[L + 1, H, W, 3]`` uint8, the reset's first (``env=gym`` only)."""
         from pgpe_rl.config import env_kwargs
+        from pgpe_rl.envs.gym import _make_one
 
         e = self.cfg.env
         if e.name != "gym":
             raise ValueError(f"frames and save_animation render env=gym tasks; this run's env.name is {e.name!r}")
         steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
-        env = gymnasium.make(e.id, render_mode="rgb_array", **steps, **env_kwargs(e))
+        env = _make_one(e.id, "env.id", {"render_mode": "rgb_array", **steps, **env_kwargs(e)})
         try:
             obs, _ = env.reset(seed=int(seed))
             out = [env.render()]
@@ -131,6 +126,7 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
     """Trial ``trial``'s mean policy from ``run``: a run directory (its newest checkpoint) or a
     checkpoint file (``<run>/checkpoints/ckpt_*.pt``)."""
     from pgpe_rl.collectors import episode_policy
+    from pgpe_rl.collectors.torchrl_collect import _observation_dim
     from pgpe_rl.config import EPISODE_TASKS, from_yaml
     from pgpe_rl.envs import ObservationNormalizer
     from pgpe_rl.train import _worker_policy, build_env, build_features
@@ -152,7 +148,7 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         raise ValueError(f"trial must be an int in [0, {eta.shape[0]}) (the run's trials); got {trial!r}")
     env = build_env(cfg.env, 1)
     try:
-        obs_dim = int(env.full_observation_spec["observation"].shape[-1])
+        obs_dim = _observation_dim(env)
         features = build_features(cfg.env, env)
         k = int(env.full_action_spec["action"].shape[-1])
         inner = _worker_policy(cfg.policy, features, k)
