@@ -119,3 +119,14 @@ def test_command_is_valid(cmd):
         return
     known = {("python", "-m", "pytest"), ("tensorboard", "--logdir", "outputs")}
     assert tuple(words) in known, f"a README command this test does not know how to check: {cmd}"
+
+
+def test_training_section_lists_every_env_config():
+    """The Training section's ``env=`` list names every config of the ``env`` group, no more."""
+    with open(README, encoding="utf-8") as f:
+        text = f.read()
+    listed = re.search(r"`env=` \((.*?)\),", text, flags=re.S)
+    assert listed, "the Training section's `env=` (...) list is missing"
+    names = set(re.findall(r"`(\w+)`", listed.group(1)))
+    shipped = {f[:-5] for f in os.listdir(os.path.join(REPO, "configs", "env")) if f.endswith(".yaml")}
+    assert names == shipped, f"README lists {sorted(names)}; configs/env has {sorted(shipped)}"
