@@ -1,16 +1,19 @@
 """Peak memory and seconds per iteration of ``pgpe-train env=gym`` at the default population.
 
-Runs the CLI a user runs, ``pgpe-train env=gym env.id=<id> trials=10 episodes=10`` (the
-defaults of ``configs/config.yaml``: eval_episodes = 100, so 2000 evaluation episodes per
-evaluation), as a child process, twice: with ``iterations=1`` and ``iterations=1+K``, evaluating
-only at the start and the end (``eval_every`` large). The difference of the wall times over K is
-the time of a training iteration (collect → store → loss → step → refresh), the first run's
-time the start-up plus two evaluations; the peak resident memory is the child's
-(``getrusage(RUSAGE_CHILDREN).ru_maxrss``, the largest of the runs).
+Runs the CLI a user runs, ``pgpe-train env=gym env.id=<id> trials=10 episodes=10`` (IW-PGPE-OB+,
+normalised), as a child process, three times: with ``iterations=1`` and ``iterations=1+K``,
+evaluating only at the start and the end (``eval_every`` large), and with ``iterations=1+K`` as a
+default run evaluates, after every iteration. From the first two, over K, the time of a training
+iteration (collect → store → loss → step → refresh); the first run's time is the start-up plus
+two evaluations. From the first and the third, over K, **the time of an iteration as a default run
+pays it**: a training iteration and its evaluation of 2E episodes per trial (E =
+``eval_episodes``: env=gym's default 10, ``configs/env/gym.yaml``; before session 32 it was
+config.yaml's 100, ``--set eval_episodes=100`` gives that path again). The peak resident memory
+is the children's (``getrusage(RUSAGE_CHILDREN).ru_maxrss``, the largest of the runs).
 
     python benchmarks/gym_cli.py [--id Hopper-v5] [--k 3] [--trials 10] [--episodes 10] [--set collector.workers=2]
 
-``--set KEY=VALUE`` (repeatable) adds an override to both runs, e.g. ``collector.workers=2`` for
+``--set KEY=VALUE`` (repeatable) adds an override to every run, e.g. ``collector.workers=2`` for
 TorchRL's ``MultiSyncCollector`` of 2 processes; the peak is then that of the largest single
 process (``ru_maxrss`` of the children is a maximum, not a sum).
 
@@ -46,18 +49,32 @@ def main() -> None:
     a = p.parse_args()
     tmp = tempfile.mkdtemp(prefix="gym_cli_")
     common = ["env=gym", f"env.id={a.id}", f"trials={a.trials}", f"episodes={a.episodes}", "env.normalize_obs=true",
-              "algo=iw_pgpe_ob_plus", "eval_every=100000", "logger.progress=false", "logger.plot=false", *a.set]
+              "algo=iw_pgpe_ob_plus", "logger.progress=false", "logger.plot=false", *a.set]
+    rare = [*common, "eval_every=100000"]
     try:
-        t1 = run([*common, "iterations=1", f"hydra.run.dir={tmp}/a"])
-        tk = run([*common, f"iterations={1 + a.k}", f"hydra.run.dir={tmp}/b"])
+        t1 = run([*rare, "iterations=1", f"hydra.run.dir={tmp}/a"])
+        tk = run([*rare, f"iterations={1 + a.k}", f"hydra.run.dir={tmp}/b"])
+        td = run([*common, f"iterations={1 + a.k}", f"hydra.run.dir={tmp}/c"])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
-    per_it = (tk - t1) / a.k
+    e = eval_episodes(a.set)
     extra = "".join(f" {o}" for o in a.set)
-    print(f"pgpe-train env=gym env.id={a.id} trials={a.trials} episodes={a.episodes}{extra} (eval_episodes=100, IW-PGPE-OB+, normalised)")
-    print(f"peak resident memory: {peak_gib:.2f} GiB" + (" (the largest single process)" if a.set else ""))
-    print(f"one training iteration: {per_it:.2f} s   (start-up + 2 evaluations of {2 * 100 * a.trials} episodes + 1 iteration: {t1:.1f} s)")
+    print(f"pgpe-train env=gym env.id={a.id} trials={a.trials} episodes={a.episodes}{extra} (eval_episodes={e}, IW-PGPE-OB+, normalised)")
+    print(f"peak resident memory: {peak_gib:.2f} GiB" + (" (the largest single process)" if any(o.startswith("collector.") for o in a.set) else ""))
+    print(f"one training iteration: {(tk - t1) / a.k:.2f} s   (start-up + 2 evaluations of {2 * e * a.trials} episodes + 1 iteration: {t1:.1f} s)")
+    print(f"one iteration as a default run pays it (training + an evaluation of {2 * e * a.trials} episodes): {(td - t1) / a.k:.2f} s")
+
+
+def eval_episodes(overrides: list[str]) -> int:
+    """E of the runs: an ``eval_episodes=`` override, or env=gym's composed default."""
+    from hydra import compose, initialize_config_module
+
+    from pgpe_rl.config import register_configs
+
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        return int(compose("config", overrides=["env=gym", *overrides]).eval_episodes)
 
 
 if __name__ == "__main__":

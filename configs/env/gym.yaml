@@ -1,26 +1,36 @@
+# @package _global_
+# (the file sets env.* and, beside it, the top-level eval_episodes)
 # Any Gymnasium task with a continuous action space, e.g.
 #   pgpe-train env=gym env.id=InvertedPendulum-v5 env.horizon=1000
 # Episodes may end early (a fallen pendulum, a reached goal): each slot is retired at its end and
 # the return sums the steps it took (docs/gym.md). a = clip(Θᵀ[s̃; 1]) with s̃ the observation,
 # normalised per trial if env.normalize_obs=true.
-name: gym
-id: InvertedPendulum-v5
-horizon: 1000
-gamma: 1.0
-features: identity_bias
-dtype: float64
-default_lr: 0.1
-# further keywords of gymnasium.make, added with Hydra's +: +env.kwargs.terminate_when_unhealthy=false
-kwargs: {}
-clip_actions: true
-normalize_obs: false
-# The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0 and τ₀ = 0.3 on the
-# normalised observations, as the peers start at Θ = 0 with a small perturbation (ARS ν = 0.03);
-# the thesis' τ₀ = 1, η₀ ~ N(0, I) saturates the actions of a linear policy over ~18 features.
-# Chosen on tuning seeds 0-2 of benchmarks/gym_suite.py's four tasks, by the suite's own order
-# (median episodes, success, final return) summed over the tasks, among τ₀ = 1 with η₀ ~ N(0, I)
-# and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
-default_tau0: 0.3
-default_eta0_std: 0.0
-# A task whose return is capped (InvertedPendulum-v5's 1000): algo.restart.ties_are_progress=true
-# keeps IW-PGPE-OB+'s restarts off a solved search (off by default; docs/gym.md has both sides).
+env:
+  name: gym
+  id: InvertedPendulum-v5
+  horizon: 1000
+  gamma: 1.0
+  features: identity_bias
+  dtype: float64
+  default_lr: 0.1
+  # further keywords of gymnasium.make, added with Hydra's +: +env.kwargs.terminate_when_unhealthy=false
+  kwargs: {}
+  clip_actions: true
+  normalize_obs: false
+  # The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0 and τ₀ = 0.3 on the
+  # normalised observations, as the peers start at Θ = 0 with a small perturbation (ARS ν = 0.03);
+  # the thesis' τ₀ = 1, η₀ ~ N(0, I) saturates the actions of a linear policy over ~18 features.
+  # Chosen on tuning seeds 0-2 of benchmarks/gym_suite.py's four tasks, by the suite's own order
+  # (median episodes, success, final return) summed over the tasks, among τ₀ = 1 with η₀ ~ N(0, I)
+  # and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
+  default_tau0: 0.3
+  default_eta0_std: 0.0
+  # A task whose return is capped (InvertedPendulum-v5's 1000): algo.restart.ties_are_progress=true
+  # keeps IW-PGPE-OB+'s restarts off a solved search (off by default; docs/gym.md has both sides).
+
+# The evaluation: 10 test episodes per trial and evaluation, not config.yaml's 100 (the thesis'
+# protocol for its own tasks). Each evaluation runs 2E episodes per trial (E draws θ ~ p(θ|ρ) and E
+# of the mean policy), so at trials=10 episodes=10 E = 100 made 2000 test episodes against 100
+# training ones: a default Hopper-v5 run spent ~45 s of each iteration evaluating (docs/gym.md).
+# eval_episodes=100 on the command line restores it.
+eval_episodes: 10

@@ -1,8 +1,14 @@
+# @package _global_
+# (the file sets env.* and, beside it, the top-level eval_episodes)
 # Gymnasium's Pendulum-v1 (fixed 200-step episodes), a linear policy on the raw observation;
 # configs/env/gym.yaml is the generic Gymnasium task (episodes that end early, a bias term).
-name: gym
-id: Pendulum-v1
-horizon: 200
-gamma: 0.99
-features: identity
-default_lr: 0.1
+env:
+  name: gym
+  id: Pendulum-v1
+  horizon: 200
+  gamma: 0.99
+  features: identity
+  default_lr: 0.1
+
+# The evaluation: 10 test episodes per trial (see configs/env/gym.yaml).
+eval_episodes: 10

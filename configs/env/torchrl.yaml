@@ -1,3 +1,5 @@
+# @package _global_
+# (the file sets env.* and, beside it, the top-level eval_episodes)
 # Your own TorchRL env, e.g.
 #   pgpe-train env=torchrl env.make=my_envs:make_env env.horizon=200
 # env.make names 'module:function'; function(num_envs) (or function(num_envs, first_index=i), which
@@ -5,17 +7,21 @@
 # with a flat float "observation" and a continuous "action". Its episodes may end early (done per
 # slot), as on env=gym (docs/gym.md): the same collection, policy a = clip(Θᵀ[s̃; 1]), normaliser
 # and start. The module is imported by name (one beside the working directory is found too).
-name: torchrl
-make: null
-horizon: 200
-gamma: 1.0
-features: identity_bias
-dtype: float64
-default_lr: 0.1
-# further keywords of the factory, added with Hydra's +: +env.kwargs.size=3
-kwargs: {}
-clip_actions: true
-normalize_obs: false
-# the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate
-default_tau0: 0.3
-default_eta0_std: 0.0
+env:
+  name: torchrl
+  make: null
+  horizon: 200
+  gamma: 1.0
+  features: identity_bias
+  dtype: float64
+  default_lr: 0.1
+  # further keywords of the factory, added with Hydra's +: +env.kwargs.size=3
+  kwargs: {}
+  clip_actions: true
+  normalize_obs: false
+  # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate
+  default_tau0: 0.3
+  default_eta0_std: 0.0
+
+# The evaluation: 10 test episodes per trial (see configs/env/gym.yaml).
+eval_episodes: 10

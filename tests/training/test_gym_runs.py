@@ -42,6 +42,18 @@ def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
     assert torch.equal(mask.sum(-1), length)
 
 
+@pytest.mark.parametrize("env, expected", [("gym", 10), ("torchrl", 10), ("gym_pendulum", 10),
+                                           ("mountain_car", 100), ("reach_2dof", 100)])
+def test_episode_envs_evaluate_on_10_test_episodes_and_the_thesis_tasks_on_100(env, expected):
+    """configs/env/gym.yaml (and torchrl, gym_pendulum) sets the top-level eval_episodes to 10:
+    at trials=10 the thesis' 100 made 2000 test episodes per evaluation against 100 training ones.
+    The command line still wins, and the thesis' tasks keep their protocol's 100."""
+    make = ("env.make=pgpe_rl.envs.examples:point",) if env == "torchrl" else ()
+    cfg = compose_cfg(f"env={env}", *make)
+    assert cfg.eval_episodes == expected
+    assert compose_cfg(f"env={env}", *make, "eval_episodes=37").eval_episodes == 37
+
+
 def test_a_gym_run_starts_from_the_tasks_start_unless_the_algo_sets_one(tmp_path):
     """env=gym's start (configs/env/gym.yaml: η₀ = 0, τ₀ = env.default_tau0, docs/gym.md), not the
     thesis' η₀ ~ N(0, I), τ₀ = 1, which algo.explore still sets where asked."""
