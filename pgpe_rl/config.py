@@ -216,9 +216,10 @@ class RestartConfig:
     keep_best: bool = False
     # an iteration that samples the search's best return again (above the lowest it has sampled)
     # counts as a rise: a search on a return cap (InvertedPendulum's 1000) is not restarted off it.
-    # Off by default: on mountain car's quantised returns it also holds searches on a tie below
-    # the goal (docs/gym.md has the measurement)
-    ties_are_progress: bool = False
+    # null: the task's env.default_ties_are_progress, off on the thesis' tasks (on mountain car's
+    # quantised returns it also holds searches on a tie below the goal) and on for env=gym and
+    # env=torchrl (docs/gym.md has both measurements)
+    ties_are_progress: Optional[bool] = None
 
 
 @dataclass
@@ -287,6 +288,9 @@ class EnvConfig:
     # and τ₀ = 1 (§4.3) for its tasks; env=gym sets a smaller one (configs/env/gym.yaml, docs/gym.md).
     default_tau0: float = 1.0
     default_eta0_std: float = 1.0
+    # algo.restart.ties_are_progress where it is null (and restarts are on): off on the thesis'
+    # tasks, on for env=gym / torchrl, whose returns are often capped (configs/env/gym.yaml)
+    default_ties_are_progress: bool = False
     force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
     # the reach tasks' model (pgpe_rl.envs.humanoid): balanced (the default; §4.3.3's rule) or
     # original (the first reproduction's, under which the cost swamps the distance: docs/reaching.md)
@@ -462,6 +466,15 @@ def validate(cfg: DictConfig | TrainConfig) -> None:
     _validate_run(c)
     _validate_collector(c)
     _validate_logger(c)
+
+
+def ties_are_progress(cfg: DictConfig | TrainConfig) -> bool:
+    """``algo.restart.ties_are_progress`` of a run: its value, or the task's
+    ``env.default_ties_are_progress`` where it is null; False without restarts."""
+    r = cfg.algo.restart
+    if r.patience is None:
+        return False
+    return bool(r.ties_are_progress if r.ties_are_progress is not None else cfg.env.default_ties_are_progress)
 
 
 def explore_start(cfg: DictConfig | TrainConfig) -> tuple[float, float]:

@@ -25,8 +25,11 @@ env:
   # and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
   default_tau0: 0.3
   default_eta0_std: 0.0
-  # A task whose return is capped (InvertedPendulum-v5's 1000): algo.restart.ties_are_progress=true
-  # keeps IW-PGPE-OB+'s restarts off a solved search (off by default; docs/gym.md has both sides).
+  # algo.restart.ties_are_progress where null: a search that samples its best return again is not
+  # restarted, so a solved task with a capped return (InvertedPendulum-v5's 1000) stays solved
+  # (IW-PGPE-OB+'s restarts). On the 10 tuning seeds of benchmarks/gym_suite.py it changed only
+  # InvertedPendulum's curves, at the same episodes to 950 (docs/gym.md); off on the thesis' tasks.
+  default_ties_are_progress: true
 
 # The evaluation: 10 test episodes per trial and evaluation, not config.yaml's 100 (the thesis'
 # protocol for its own tasks). Each evaluation runs 2E episodes per trial (E draws θ ~ p(θ|ρ) and E

@@ -9,6 +9,8 @@ env:
   gamma: 0.99
   features: identity
   default_lr: 0.1
+  # as configs/env/gym.yaml: a search sampling its best return again (a return cap) is not restarted
+  default_ties_are_progress: true
 
 # The evaluation: 10 test episodes per trial (see configs/env/gym.yaml).
 eval_episodes: 10

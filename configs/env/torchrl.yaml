@@ -22,6 +22,8 @@ env:
   # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate
   default_tau0: 0.3
   default_eta0_std: 0.0
+  # as configs/env/gym.yaml: a search sampling its best return again (a return cap) is not restarted
+  default_ties_are_progress: true
 
 # The evaluation: 10 test episodes per trial (see configs/env/gym.yaml).
 eval_episodes: 10

@@ -27,7 +27,7 @@ import torch
 from tensordict import TensorDictBase
 
 from pgpe_rl._seeding import derived_generator
-from pgpe_rl.config import explore_start
+from pgpe_rl.config import explore_start, ties_are_progress
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 
 if TYPE_CHECKING:
@@ -327,5 +327,5 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
                              eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1,
                              normalizer=normalizer if r.keep_best else None, action_dim=action_dim,
-                             bias=cfg.env.features != "identity", ties_are_progress=r.ties_are_progress))
+                             bias=cfg.env.features != "identity", ties_are_progress=ties_are_progress(cfg)))
     return opts

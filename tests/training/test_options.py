@@ -14,6 +14,7 @@ from tensordict import TensorDict
 
 from pgpe_rl._seeding import derived_generator
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from pgpe_rl.config import ties_are_progress, validate
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 from pgpe_rl.trainers import PlateauGrowth, Restarts, ReweightedSteps, TauBounds, iteration_options
 from pgpe_rl.train import _Run, train
@@ -267,6 +268,29 @@ def test_the_config_switches_on_the_options_in_the_order_they_act():
     assert not opts[2].ties_are_progress
     cfg = compose_cfg("algo=iw_pgpe_ob_plus", "algo.restart.ties_are_progress=true")
     assert iteration_options(cfg, GaussianHyperPolicy(torch.zeros(1, 1, dtype=D64)))[2].ties_are_progress
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    (("algo=iw_pgpe_ob_plus",), False),  # the thesis' tasks: off (mountain car's quantised returns)
+    (("algo=iw_pgpe_ob_plus", "env=reach_2dof"), False),
+    (("algo=iw_pgpe_ob_plus", "env=gym"), True),  # env.default_ties_are_progress: a return cap
+    (("algo=iw_pgpe_ob_plus", "env=gym_pendulum"), True),
+    (("algo=iw_pgpe_ob_plus", "env=torchrl", "env.make=pgpe_rl.envs.examples:point"), True),
+    (("algo=iw_pgpe_ob_plus", "env=gym", "algo.restart.ties_are_progress=false"), False),  # explicit wins
+    (("algo=iw_pgpe_ob_plus", "algo.restart.ties_are_progress=true"), True),
+])
+def test_ties_are_progress_null_takes_the_tasks_default(overrides, expected):
+    cfg = compose_cfg(*overrides)
+    assert ties_are_progress(cfg) is expected
+    restarts = [o for o in iteration_options(cfg, GaussianHyperPolicy(torch.zeros(1, 1, dtype=D64))) if isinstance(o, Restarts)]
+    assert restarts[0].ties_are_progress is expected
+
+
+def test_an_env_default_of_ties_are_progress_needs_no_restarts():
+    """env=gym's default applies to restarts only: a method without them validates and has none."""
+    cfg = compose_cfg("algo=iw_pgpe_ob", "env=gym")
+    validate(cfg)
+    assert ties_are_progress(cfg) is False
 
 
 # ---------------------------------------------------------------------------- in training
