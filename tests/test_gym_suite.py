@@ -117,6 +117,10 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
         unit("evotorch", s, 200, lr=0.05)
         unit("evotorch", s, 100, lr=0.01)  # better on the reported seeds: must not be picked
         unit("iw_pgpe_ob_plus", s, 100)
+        # a measured variant (suite.MEASURED), better here (reaches at 50): never "ours best"
+        spec = {"task": spec_task, "method": "iw_pgpe_ob_plus_mis", "seed": s, "eval_episodes": 3}
+        r = suite.unit_result(spec, [0, 50, 200], [0.0, 20.0, 20.0], 10, 1.0)
+        (units / f"{spec_task['id']}__iw_pgpe_ob_plus_mis__s{s}.json").write_text(json.dumps(r))
     monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--seeds", "100-101",
                                      "--tune-seeds", "0-1", "--report", str(tmp_path)])
     suite.main()
@@ -124,3 +128,4 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
     assert "evotorch_lr0.05" in text and "evotorch_lr0.01 " not in text and "| evotorch_lr0.01 |" not in text
     assert "chosen on the tuning seeds [0, 1]: InvertedPendulum-v5: 0.05" in text
     assert "| InvertedPendulum-v5 | iw_pgpe_ob_plus | evotorch_lr0.05 | 0.50 |" in text
+    assert "| InvertedPendulum-v5 | 10 | 10 | 300 | iw_pgpe_ob_plus_mis | 50 |" in text  # measured, listed
