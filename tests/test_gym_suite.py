@@ -106,8 +106,7 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
 
     def unit(method, seed, reach, lr=None):
         spec = {"task": spec_task, "method": method, "seed": seed, "eval_episodes": 3, **({"lr": lr} if lr else {})}
-        curve_r = [0.0, 20.0 if reach <= 100 else 0.0, 20.0]
-        r = suite.unit_result(spec, [0, 100, reach if reach > 100 else 200], curve_r, 10, 1.0)
+        r = suite.unit_result(spec, [0, reach, 300], [0.0, 20.0, 20.0], 10, 1.0)  # reaches 10 at `reach`
         (units / f"{spec_task['id']}__{suite.method_name(method, lr)}__s{seed}.json").write_text(json.dumps(r))
 
     for s in (0, 1):
@@ -117,10 +116,7 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
         unit("evotorch", s, 200, lr=0.05)
         unit("evotorch", s, 100, lr=0.01)  # better on the reported seeds: must not be picked
         unit("iw_pgpe_ob_plus", s, 100)
-        # a measured variant (suite.MEASURED), better here (reaches at 50): never "ours best"
-        spec = {"task": spec_task, "method": "iw_pgpe_ob_plus_mis", "seed": s, "eval_episodes": 3}
-        r = suite.unit_result(spec, [0, 50, 200], [0.0, 20.0, 20.0], 10, 1.0)
-        (units / f"{spec_task['id']}__iw_pgpe_ob_plus_mis__s{s}.json").write_text(json.dumps(r))
+        unit("iw_pgpe_ob_plus_mis", s, 50)  # a measured variant (suite.MEASURED), better: never "ours best"
     monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--seeds", "100-101",
                                      "--tune-seeds", "0-1", "--report", str(tmp_path)])
     suite.main()
