@@ -48,6 +48,8 @@ ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB+ without keeping the best search", PLUS, {"algo.restart.keep_best": False}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ restarting around η (no fresh η)", PLUS, {"algo.restart.fresh_eta": False}, ("reach_2dof",)),
     ("IW-PGPE-OB+ with restart patience 10", PLUS, {"algo.restart.patience": 10}, ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ without late restarts (none with fewer than 5 iterations left)", PLUS,
+     {"algo.restart.skip_late": True}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ with ties as progress (a search sampling its best again is not stale)", PLUS,
      {"algo.restart.ties_are_progress": True}, ("mountain_car",)),
     ("IW-PGPE-OB+ without IW reuse (on-policy, 1 step)", PLUS,

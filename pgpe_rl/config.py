@@ -220,6 +220,9 @@ class RestartConfig:
     # quantised returns it also holds searches on a tie below the goal) and on for env=gym and
     # env=torchrl (docs/gym.md has both measurements)
     ties_are_progress: Optional[bool] = None
+    # no restart where fewer than `patience` iterations are left: a search started then cannot be
+    # judged by the rule that started it, and with keep_best the run would end on the older one
+    skip_late: bool = False
 
 
 @dataclass
@@ -538,8 +541,8 @@ def _validate_algo(c: DictConfig) -> None:
     # -- algo.restart
     if r.patience is not None and r.patience < 1:
         _fail("algo.restart.patience", r.patience, "must be ≥ 1 or null")
-    if r.patience is None and (r.fresh_eta or r.keep_best or r.ties_are_progress):
-        key = next(f"algo.restart.{k}" for k in ("fresh_eta", "keep_best", "ties_are_progress") if getattr(r, k))
+    if r.patience is None and (r.fresh_eta or r.keep_best or r.ties_are_progress or r.skip_late):
+        key = next(f"algo.restart.{k}" for k in ("fresh_eta", "keep_best", "ties_are_progress", "skip_late") if getattr(r, k))
         _fail(key, True, "applies to restarts: set algo.restart.patience too")
     # -- the estimator
     if not 0 < a.xi <= 1:

@@ -171,6 +171,7 @@ def stagnation_restart(
     tau_restart: float,
     reset_best: bool = False,
     low: torch.Tensor | None = None,
+    allow: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Widen the search again where it has stopped finding anything better (not in the thesis).
 
@@ -189,11 +190,15 @@ def stagnation_restart(
     the low: mountain car's floor, which still restarts). Returns that vary continuously never tie,
     so there nothing changes.
 
+    With ``allow=False`` no trial restarts this iteration (the caller's "too late to start a
+    search": fewer than ``patience`` iterations left); ``best`` and ``stale`` are updated as
+    always, and τ is returned unchanged bit for bit.
+
     Args:
         tau: ``[*B, d]``. best, stale: ``[*B]`` (float, int64). returns: ``[*B, N]``, the returns
             of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0.
             reset_best: forget the best where a trial restarts. low: ``[*B]`` or None (only a
-            higher return is a rise).
+            higher return is a rise). allow: whether a trial may restart this iteration.
 
     Returns:
         ``(tau, best, stale, restarted [*B])``.
@@ -208,7 +213,7 @@ def stagnation_restart(
         improved = improved | ((new == best) & (best > low))
     best = torch.maximum(best, new)
     stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
-    restarted = stale >= patience
+    restarted = (stale >= patience) & allow
     widened = torch.maximum(tau, torch.full_like(tau, tau_restart))
     tau = torch.where(restarted.unsqueeze(-1), widened, tau)
     stale = torch.where(restarted, torch.zeros_like(stale), stale)

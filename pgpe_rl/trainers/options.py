@@ -146,6 +146,10 @@ class PlateauGrowth:
     Only a plateau at the lowest return the trial has sampled counts: equal returns above it are
     a maximum the search climbed to (a return cap), which widening would throw it off.
 
+    With ``skip_late`` no trial restarts where fewer than ``patience`` iterations are left after
+    the iteration (``last_iteration − it < patience``): a search started then could not stagnate
+    for ``patience`` iterations, the rule's own test of a search, before the run ends.
+
     State (checkpointed): per trial the lowest return judged so far (none before the first
     iteration, and in a checkpoint from before it was kept: the next window sets it)."""
 
@@ -213,7 +217,7 @@ class Restarts:
     def __init__(self, params: GaussianHyperPolicy, *, patience: int, tau0: float, fresh_eta: bool = False,
                  keep_best: bool = False, eta0_std: float = 1.0, seed: int = 0, last_iteration: int | None = None,
                  normalizer: Any = None, action_dim: int | None = None, bias: bool = True,
-                 ties_are_progress: bool = False):
+                 ties_are_progress: bool = False, skip_late: bool = False):
         if patience < 1:
             raise ValueError(f"patience must be ≥ 1; got {patience!r}")
         if normalizer is not None and action_dim is None:
@@ -222,7 +226,9 @@ class Restarts:
         self.incumbent_map: tuple[torch.Tensor, torch.Tensor] | None = None  # (loc, scale) [M, o]
         self.patience, self.tau0, self.fresh_eta, self.keep_best = patience, tau0, fresh_eta, keep_best
         self.eta0_std, self.seed, self.last_iteration = eta0_std, seed, last_iteration
-        self.ties_are_progress = ties_are_progress
+        self.ties_are_progress, self.skip_late = ties_are_progress, skip_late
+        if skip_late and last_iteration is None:
+            raise ValueError("skip_late needs the run's last_iteration")
         batch, dtype = params.eta.shape[:-1], params.eta.dtype
         self.best_return = torch.full(batch, -math.inf, dtype=dtype)
         self.low = torch.full(batch, math.inf, dtype=dtype)  # the present search's lowest sampled return
@@ -245,7 +251,8 @@ class Restarts:
             self.low = torch.minimum(self.low, returns.amin(-1).to(self.low.dtype))
             tau, self.best_return, self.stale, restarted = stagnation_restart(
                 hp.tau.detach(), self.best_return, self.stale, returns, self.patience, self.tau0, reset_best=self.fresh_eta,
-                low=self.low if self.ties_are_progress else None)
+                low=self.low if self.ties_are_progress else None,
+                allow=not (self.skip_late and self.last_iteration - it < self.patience))
             hp.tau.copy_(tau)
             if self.fresh_eta:  # a new search: its own lowest return, as its own best
                 self.low = torch.where(restarted, torch.full_like(self.low, math.inf), self.low)
@@ -327,5 +334,6 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
                              eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1,
                              normalizer=normalizer if r.keep_best else None, action_dim=action_dim,
-                             bias=cfg.env.features != "identity", ties_are_progress=ties_are_progress(cfg)))
+                             bias=cfg.env.features != "identity", ties_are_progress=ties_are_progress(cfg),
+                             skip_late=r.skip_late))
     return opts

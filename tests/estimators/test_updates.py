@@ -259,6 +259,20 @@ def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_b
         stagnation_restart(tau, best, stale, seq[0], patience=0, tau_restart=1.0)
 
 
+def test_stagnation_restart_not_allowed_keeps_tau_and_counts_on():
+    from pgpe_rl.estimators import stagnation_restart
+
+    tau = torch.tensor([[0.05, 2.0], [0.05, 0.05]], dtype=D64)
+    best, stale = torch.tensor([1.0, 5.0], dtype=D64), torch.tensor([0, 1])
+    r = torch.tensor([[2.0, 0.0], [4.0, 4.9]], dtype=D64)
+    new_tau, new_best, new_stale, restarted = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0,
+                                                                 reset_best=True, allow=False)
+    assert restarted.tolist() == [False, False] and torch.equal(new_tau, tau)
+    assert new_best.tolist() == [2.0, 5.0] and new_stale.tolist() == [0, 2]  # trial 1 stays due
+    *_, due = stagnation_restart(tau, best, stale, r, patience=2, tau_restart=1.0)
+    assert due.tolist() == [False, True]
+
+
 def test_stagnation_restart_with_reset_best_judges_a_new_search_by_its_own_best():
     from pgpe_rl.estimators import stagnation_restart
 

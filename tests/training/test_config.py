@@ -232,6 +232,7 @@ def test_multirun_over_seeds(tmp_path):
      r"algo\.restart\.fresh_eta=True: applies to restarts: set algo\.restart\.patience too"),
     (["algo=iw_pgpe_ob", "algo.restart.keep_best=true"], r"algo\.restart\.keep_best=True: applies to restarts"),
     (["algo=iw_pgpe_ob", "algo.restart.ties_are_progress=true"], r"algo\.restart\.ties_are_progress=True: applies to restarts"),
+    (["algo=iw_pgpe_ob", "algo.restart.skip_late=true"], r"algo\.restart\.skip_late=True: applies to restarts"),
     (["algo=pgpe_ob", "algo.reuse_window=max_ess"], r"algo\.reuse_window='max_ess': .*algo\.weighting=none \(needs importance\)"),
     (["algo=iw_reinforce_ob", "algo.reuse_window=max_ess"], r"algo\.reuse_window='max_ess': .*algo\.family=reinforce \(needs pgpe\)"),
     (["algo=iw_pgpe_ob_plus", "algo.reuse_window=max_ess", "algo.baseline=optimal_per_coordinate"],

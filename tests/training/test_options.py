@@ -167,10 +167,10 @@ def test_restarts_with_ties_as_progress_leave_a_search_on_a_return_cap_and_resta
 
 
 # ---------------------------------------------------------------------------- Restarts
-def _restart_case(fresh_eta, keep_best, last_iteration=3):
+def _restart_case(fresh_eta, keep_best, last_iteration=3, skip_late=False):
     hp = GaussianHyperPolicy(torch.tensor([[0.5], [-0.7]], dtype=D64), 0.05)
     opt = Restarts(hp, patience=2, tau0=1.0, fresh_eta=fresh_eta, keep_best=keep_best, eta0_std=1.0, seed=7,
-                   last_iteration=last_iteration)
+                   last_iteration=last_iteration, skip_late=skip_late)
     # trial 0 beats its best every iteration; trial 1 not after its first: it restarts at iteration 2
     seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [4.5, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
     outs = [opt.after_step(_Stand(hp), _records(r, it), None, {}) for it, r in enumerate(seq)]
@@ -183,6 +183,22 @@ def test_restarts_widen_tau_around_eta_after_patience_iterations():
     assert torch.equal(hp.eta.detach(), torch.tensor([[0.5], [-0.7]], dtype=D64))  # η kept
     assert torch.equal(hp.tau.detach(), torch.tensor([[0.05], [1.0]], dtype=D64))  # τ ← max(τ, τ₀) for trial 1 only
     assert opt.incumbent is None and "ended_on_best" not in outs[-1]
+
+
+def test_restarts_skip_late_start_no_search_the_run_cannot_judge():
+    """Patience 2: trial 1 is due at iteration 2. With the run's last update at iteration 3, one
+    iteration is left after it (< 2): ``skip_late`` holds it (τ, η untouched, bit for bit) and it
+    stays due, ``stale`` counting on. With the last update at 4 two are left: it restarts as
+    without the option. Without ``last_iteration`` the option is refused."""
+    hp, opt, outs = _restart_case(fresh_eta=True, keep_best=False, skip_late=True)
+    assert [o["restarted"].tolist() for o in outs] == [[False, False]] * 4
+    assert torch.equal(hp.tau.detach(), torch.full((2, 1), 0.05, dtype=D64))
+    assert torch.equal(hp.eta.detach(), torch.tensor([[0.5], [-0.7]], dtype=D64))
+    assert opt.stale.tolist() == [0, 3]
+    hp, opt, outs = _restart_case(fresh_eta=True, keep_best=False, skip_late=True, last_iteration=4)
+    assert [o["restarted"].tolist() for o in outs] == [[False, False], [False, False], [False, True], [False, False]]
+    with pytest.raises(ValueError, match="last_iteration"):
+        Restarts(GaussianHyperPolicy(torch.zeros(1, 1, dtype=D64), 0.05), patience=2, tau0=1.0, skip_late=True)
 
 
 def test_restarts_with_fresh_eta_draw_from_the_restart_stream():
@@ -410,7 +426,8 @@ def _as_flat_layout(state: dict) -> dict:
     algo = plain["algo"]
     for (section, key), old in _FLAT.items():
         algo[old] = algo[section].pop(key)
-    algo["restart"].pop("ties_are_progress")  # added after the split: no flat name
+    for added in ("ties_are_progress", "skip_late"):  # added after the split: no flat name
+        algo["restart"].pop(added)
     for section in ("optim", "explore", "restart"):
         assert not algo.pop(section)
     plain.pop("store")
