@@ -146,10 +146,6 @@ class PlateauGrowth:
     Only a plateau at the lowest return the trial has sampled counts: equal returns above it are
     a maximum the search climbed to (a return cap), which widening would throw it off.
 
-    With ``skip_late`` no trial restarts where fewer than ``patience`` iterations are left after
-    the iteration (``last_iteration − it < patience``): a search started then could not stagnate
-    for ``patience`` iterations, the rule's own test of a search, before the run ends.
-
     State (checkpointed): per trial the lowest return judged so far (none before the first
     iteration, and in a checkpoint from before it was kept: the next window sets it)."""
 
@@ -198,6 +194,10 @@ class Restarts:
     (``stagnation_restart``'s ``low``): a search on a return cap (InvertedPendulum-v5 balancing
     for the whole horizon) is not restarted off it; a search that never left its floor (mountain
     car before the goal) still is.
+
+    With ``skip_late`` no trial restarts where fewer than ``patience`` iterations are left after
+    the iteration (``last_iteration − it < patience``): a search started then could not stagnate
+    for ``patience`` iterations, the rule's own test of a search, before the run ends.
 
     State (checkpointed): per trial the best return, the lowest return of the present search and
     the iterations since the best rose, and with ``keep_best`` the incumbent (score, η, τ), score
