@@ -541,9 +541,9 @@ def _validate_algo(c: DictConfig) -> None:
     # -- algo.restart
     if r.patience is not None and r.patience < 1:
         _fail("algo.restart.patience", r.patience, "must be ≥ 1 or null")
-    if r.patience is None and (r.fresh_eta or r.keep_best or r.ties_are_progress or r.skip_late):
-        key = next(f"algo.restart.{k}" for k in ("fresh_eta", "keep_best", "ties_are_progress", "skip_late") if getattr(r, k))
-        _fail(key, True, "applies to restarts: set algo.restart.patience too")
+    needs_restarts = [k for k in ("fresh_eta", "keep_best", "ties_are_progress", "skip_late") if getattr(r, k)]
+    if r.patience is None and needs_restarts:
+        _fail(f"algo.restart.{needs_restarts[0]}", True, "applies to restarts: set algo.restart.patience too")
     # -- the estimator
     if not 0 < a.xi <= 1:
         _fail("algo.xi", a.xi, "must be in (0, 1]")
