@@ -210,7 +210,10 @@ class _Run:
         self.train_env = build_env(e, 1 if self.gym_remote else self.m * self.n)
         # On a deterministic task (no random start, no noise: mountain car, the reach tasks) every
         # episode of the mean policy is the same episode: it is run once per trial, not e times.
-        self.mean_episodes = 1 if getattr(self.train_env, "deterministic", False) else self.e
+        # Only pgpe_rl's own envs say so: a user's env is not asked (torchrl's SerialEnv forwards an
+        # unknown attribute to its sub-envs and, before it is started, recurses without end).
+        own = e.name not in EPISODE_TASKS
+        self.mean_episodes = 1 if own and getattr(self.train_env, "deterministic", False) else self.e
         eval_slots = self.e + self.mean_episodes if self.family == "pgpe" else self.e  # per trial
         if e.name in EPISODE_TASKS:  # MuJoCo envs cost memory: the evaluation runs in rounds of ≤ N episodes
             from pgpe_rl.trainers.episode_task import eval_round

@@ -56,9 +56,12 @@ def load_env_factory(path: str, *, field: str = "env.make") -> Callable[..., Any
 
 
 def takes_first_index(fn: Callable[..., Any]) -> bool:
-    """Whether ``fn`` accepts ``first_index=`` (then it can build a worker's share of the slots)."""
+    """Whether ``fn`` accepts ``first_index=`` (then it can build a worker's share of the slots).
+
+    A class is judged by its ``__init__``: TorchRL's ``EnvBase`` metaclass has a ``__call__(*args,
+    **kwargs)`` that would accept any keyword and hand it to an ``__init__`` that may not."""
     try:
-        params = inspect.signature(fn).parameters.values()
+        params = inspect.signature(fn.__init__ if inspect.isclass(fn) else fn).parameters.values()
     except (TypeError, ValueError):
         return False
     return any(p.name == "first_index" or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
@@ -77,15 +80,20 @@ def make_factory_env(path: str, num_envs: int, first_index: int = 0, *, field: s
             raise EnvFactoryError(f"{field}={path!r} does not take the keywords {kwargs} (env.kwargs): {err}") from None
         except ValueError:
             pass  # no signature to check: the call says
-    if takes_first_index(fn):
-        env = fn(num_envs, first_index=first_index, **kwargs)
-    elif first_index:
+    with_index = takes_first_index(fn)
+    if first_index and not with_index:
         raise EnvFactoryError(
             f"{field}={path!r} takes no first_index: a worker process builds its share of the slots with "
             "make(num_envs, first_index=i); add the argument, or run with collector.workers=1"
         )
-    else:
-        env = fn(num_envs, **kwargs)
+    call = f"make({num_envs}{', first_index=' + str(first_index) if with_index else ''}{''.join(f', {k}={v!r}' for k, v in kwargs.items())})"
+    try:
+        env = fn(num_envs, first_index=first_index, **kwargs) if with_index else fn(num_envs, **kwargs)
+    except Exception as err:  # the user's code: say which call of which field failed, keep the traceback
+        raise EnvFactoryError(
+            f"{field}={path!r}: {call} raised {type(err).__name__}: {err} (an env factory is called as "
+            "make(num_envs[, first_index=i], **env.kwargs) and returns a TorchRL EnvBase of batch [num_envs])"
+        ) from err
     if not isinstance(env, EnvBase):
         raise EnvFactoryError(f"{field}={path!r} returned a {type(env).__name__}, not a TorchRL EnvBase")
     if tuple(env.batch_size) != (num_envs,):
@@ -124,4 +132,8 @@ def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, *
         except ValueError as err:
             raise EnvFactoryError(f"{field}={path!r}: {err}") from None
     finally:
-        env.close()
+        try:
+            env.close()
+        except Exception:  # noqa: BLE001 - e.g. a SerialEnv never started ("trying to close a closed
+            pass  # environment"): it must not hide the error above, and an env that was checked is dropped
+

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 from torchrl.data import Categorical
-from torchrl.envs import RenameTransform, TransformedEnv
+from torchrl.envs import RenameTransform, SerialEnv, TransformedEnv
 
 from tests.collectors._gym_workers import CountdownEnv
 
@@ -36,3 +36,15 @@ def discrete(num_envs: int) -> CountdownEnv:
 
 def renamed_observation(num_envs: int):
     return TransformedEnv(CountdownEnv(num_envs), RenameTransform(in_keys=["observation"], out_keys=["state"]))
+
+
+def raises(num_envs: int):
+    raise RuntimeError("the licence server is unreachable")
+
+
+def serial(num_envs: int):
+    """Gymnasium's Pendulum-v1 one episode at a time (torchrl's GymEnv, batch []), batched by TorchRL's
+    SerialEnv: the fix the batch error names, and a common way to write a factory."""
+    from torchrl.envs import GymEnv
+
+    return SerialEnv(num_envs, lambda: GymEnv("Pendulum-v1"))

@@ -47,12 +47,38 @@ def test_the_env_is_built_with_its_slot_offset():
         (f"{MOD}:discrete", {}, r"the env's action is torch\.int64 \(Categorical\).*need a floating action"),
         (f"{MOD}:renamed_observation", {}, r"no 'observation' entry \(it has \['state'\]\).*CatTensors"),
         (f"{MOD}:countdown_without_index", {"workers": 2}, r"takes no first_index, which collector\.workers=2 needs"),
+        (f"{MOD}:raises", {}, r"make\(1\) raised RuntimeError: the licence server is unreachable \(an env factory is called as"),
+        ("torchrl.envs:PendulumEnv", {}, r"make\(1\) raised TypeError"),
     ],
 )
 def test_a_bad_factory_is_refused_naming_the_field(path, kwargs, why):
     with pytest.raises(EnvFactoryError, match=why) as err:
         check_env_factory(path, field="env.make", **kwargs)
     assert str(err.value).startswith("env.make"), str(err.value)
+
+
+def test_the_factorys_own_error_is_kept_as_the_cause():
+    with pytest.raises(EnvFactoryError) as err:
+        make_factory_env(f"{MOD}:raises", 4, first_index=0)
+    assert isinstance(err.value.__cause__, RuntimeError) and "make(4)" in str(err.value)
+
+
+def test_a_class_is_asked_for_first_index_by_its_init_not_by_torchrls_metaclass():
+    """EnvBase's metaclass ``__call__(*args, **kwargs)`` takes any keyword; before, a class named as
+    the factory (torchrl's PendulumEnv) was called with first_index= and failed in its __init__."""
+    from pgpe_rl.envs.examples import PointEnv
+    from pgpe_rl.envs.factory import takes_first_index
+    from tests.collectors._gym_workers import CountdownEnv
+
+    assert not takes_first_index(PointEnv) and takes_first_index(CountdownEnv)
+    env = make_factory_env("pgpe_rl.envs.examples:PointEnv", 3)
+    assert tuple(env.batch_size) == (3,)
+
+
+def test_a_serial_env_factory_passes_the_check():
+    """Before, the check's close() of a SerialEnv it never started raised "trying to close a closed
+    environment" (and on a bad env, hid the error that named the fault)."""
+    check_env_factory(f"{MOD}:serial")
 
 
 def test_a_worker_share_of_a_factory_without_first_index_is_refused():
