@@ -51,7 +51,11 @@ class GymSpaceError(ValueError):
 
 
 def _describe(space: Any) -> str:
-    return f"{type(space).__name__} {space}"
+    """The space as Gymnasium prints it (``Discrete(4)``, ``Box(-1.0, 1.0, (3,), float32)``: the type is
+    in it already); its type's name first only where its repr leaves it out."""
+    text = str(space)
+    name = type(space).__name__
+    return text if text.startswith(name) else f"{name} {text}"
 
 
 def _check_action_space(space: Any, field: str, env_id: str) -> None:

@@ -134,7 +134,7 @@ def test_bad_id_names_the_field_and_the_id():
 
 
 def test_discrete_env_is_refused_naming_the_field():
-    with pytest.raises(GymSpaceError, match=r"env\.id='CartPole-v1' has a discrete action space \(Discrete"):
+    with pytest.raises(GymSpaceError, match=r"env\.id='CartPole-v1' has a discrete action space \(Discrete\(2\)\); "):
         make_gym_env("CartPole-v1", 2)
     with pytest.raises(GymSpaceError, match=r"env\.id='MountainCar-v0' has a discrete action space"):
         check_gym_id("MountainCar-v0")
