@@ -82,7 +82,8 @@ class LearnedPolicy:
                 theta = self.theta.expand(episodes, -1)
                 return collector.collect(theta, gamma=float(self.cfg.env.gamma), update_normalizer=False).returns
         finally:
-            env.close()
+            if not env.is_closed:
+                env.close()
 
     def frames(self, seed: int = 0, horizon: int | None = None) -> np.ndarray:
         """One episode on ``gymnasium.make(env.id, render_mode="rgb_array")``, built as the run's
@@ -162,7 +163,8 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         clip = bool(cfg.env.clip_actions) if cfg.env.name in EPISODE_TASKS else False
         policy = episode_policy(env, features, 1, normalizer=normalizer, clip_actions=clip, policy=inner)
     finally:
-        env.close()
+        if not env.is_closed:  # a user's SerialEnv, built for its specs and never started, is
+            env.close()  # closed already, and torchrl's close() of it raises
     theta = eta[trial].to(policy.dtype)
     policy.set_theta(theta.reshape(1, -1))
     return LearnedPolicy(cfg, theta, policy, int(state["iteration"]), trials=int(eta.shape[0]), obs_dim=obs_dim)

@@ -132,8 +132,6 @@ def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, *
         except ValueError as err:
             raise EnvFactoryError(f"{field}={path!r}: {err}") from None
     finally:
-        try:
+        if not env.is_closed:  # a SerialEnv never started is closed already: close() would raise
             env.close()
-        except Exception:  # noqa: BLE001 - e.g. a SerialEnv never started ("trying to close a closed
-            pass  # environment"): it must not hide the error above, and an env that was checked is dropped
 

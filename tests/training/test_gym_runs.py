@@ -242,12 +242,18 @@ def test_your_own_torchrl_env_trains_from_the_cli_config(tmp_path):
 
 def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     """``SerialEnv(n, lambda: GymEnv("Pendulum-v1"))``: before, asking the env whether it is
-    deterministic sent torchrl's SerialEnv, not yet started, into endless recursion."""
+    deterministic sent torchrl's SerialEnv, not yet started, into endless recursion, and closing it
+    unstarted (the config check, ``load_policy``) raised "trying to close a closed environment"."""
     res = train(compose_cfg("env=torchrl", "env.make=tests.envs._factories:serial", "env.horizon=20", "trials=1",
                             "episodes=4", "eval_episodes=2", "iterations=2", "logger=none"), run_dir=str(tmp_path))
     assert res.mean_policy_return.shape == (3, 1) and bool(torch.isfinite(res.mean_policy_return).all())
     lengths = [v for tag, _, v in latest_checkpoint(str(tmp_path))["history"] if tag == "train/episode_length"]
     assert lengths == [20.0, 20.0]  # Pendulum-v1 never ends early: every slot runs the horizon
+    # pgpe-eval's load_policy builds the env for its specs and closes it (before: the same close error)
+    from pgpe_rl.learned import load_policy
+
+    returns = load_policy(str(tmp_path)).evaluate(episodes=2)
+    assert returns.shape == (2,) and bool(torch.isfinite(returns).all())
 
 
 def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(tmp_path):
