@@ -29,9 +29,10 @@ Methods:
   pgpe_rl's own API: ``pgpe_rl.train.train`` with ``env=gym env.id=<id> env.normalize_obs=true
   env.features=identity_bias`` (docs/gym.md), trials=1 per seed, episodes=P; their episodes and
   evaluation episodes are run by pgpe_rl's collector (its own env seeds: the same task and reset
-  distribution, other draws); they start from env=gym's start η₀ = 0, τ₀ = 0.3
-  (``env.default_tau0``/``default_eta0_std``, chosen on the tuning seeds; before it, the thesis'
-  η₀ ~ N(0, I), τ₀ = 1), the peers from Θ = 0 (each method's own perturbation); ``--set KEY=VALUE``
+  distribution, other draws); they start from env=gym's start η₀ = 0, τ₀ = 0.5·h_j/√ℓ per
+  coordinate (``env.tau0_action_fraction``, session 35; before it τ₀ = 0.3, chosen on the tuning
+  seeds, and before that the thesis' η₀ ~ N(0, I), τ₀ = 1), the peers from Θ = 0 (each method's
+  own perturbation); ``--set KEY=VALUE``
   adds an override to their runs (kept in the unit's spec); their evaluation also runs E episodes
   of θ ~ p(θ|ρ), not counted as training episodes;
 * ``iw_pgpe_ob_plus_mis`` (only with ``--methods``): IW-PGPE-OB+ with multiple importance weights

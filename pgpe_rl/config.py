@@ -291,6 +291,12 @@ class EnvConfig:
     # and τ₀ = 1 (§4.3) for its tasks; env=gym sets a smaller one (configs/env/gym.yaml, docs/gym.md).
     default_tau0: float = 1.0
     default_eta0_std: float = 1.0
+    # c of the start τ₀ = c·h_j/√ℓ for the linear policy's coordinates feeding action j (h_j its
+    # half-range, ℓ the features), at least algo.explore.tau_floor, where algo.explore.tau0 is null:
+    # every action's perturbation then spreads over c of its half-range, whatever ℓ and the action's
+    # units. null: default_tau0 everywhere (the thesis' tasks). env=gym / torchrl set 0.5; an
+    # unbounded action's coordinates and a non-linear policy keep default_tau0 (docs/gym.md).
+    tau0_action_fraction: Optional[float] = None
     # algo.restart.ties_are_progress where it is null (and restarts are on): off on the thesis'
     # tasks, on for env=gym / torchrl, whose returns are often capped (configs/env/gym.yaml)
     default_ties_are_progress: bool = False
@@ -532,6 +538,9 @@ def _validate_algo(c: DictConfig) -> None:
               f"below the floor algo.explore.tau_floor={x.tau_floor}: set {tau0_key} ≥ algo.explore.tau_floor")
     if not eta0_std >= 0:
         _fail(eta0_key, eta0_std, "must be ≥ 0")
+    f = c.env.tau0_action_fraction
+    if f is not None and not (math.isfinite(f) and f > 0):
+        _fail("env.tau0_action_fraction", f, "must be > 0 (the perturbed action's spread, a fraction of its half-range) or null")
     if x.growth is not None and not x.growth > 1:
         _fail("algo.explore.growth", x.growth, "must be > 1 or null")
     if not x.tau_max > 0:

@@ -186,6 +186,23 @@ def build_sharded_collector(cfg: DictConfig, family: str):
     )
 
 
+def _start_tau(cfg: DictConfig, env, ell: int, tau0: float) -> float | torch.Tensor:
+    """τ₀ of a PGPE run: ``tau0`` (``algo.explore.tau0`` or ``env.default_tau0``), or, where
+    ``algo.explore.tau0`` is null and ``env.tau0_action_fraction`` is set, c·h_j/√ℓ per coordinate
+    of the linear policy (:func:`pgpe_rl.trainers.episode_task.action_scaled_tau0`); a policy that
+    is not linear, or an env without action bounds, keeps ``tau0``."""
+    from pgpe_rl.collectors.torchrl_collect import action_bounds
+    from pgpe_rl.trainers.episode_task import action_scaled_tau0
+
+    c, x = cfg.env.tau0_action_fraction, cfg.algo.explore
+    if c is None or x.tau0 is not None or cfg.policy.kind != "linear":
+        return tau0
+    low, high = action_bounds(env)
+    if low is None:
+        return tau0
+    return action_scaled_tau0(c, low, high, ell, tau0, x.tau_floor)
+
+
 # ---------------------------------------------------------------------------- the run
 class _Run:
     """Everything built from one config: envs, features, ρ, the loss, the optimizers, the store,
@@ -228,6 +245,7 @@ class _Run:
         self.episode_task = None
         lr = a.optim.lr if a.optim.lr is not None else e.default_lr
         tau0, eta0_std = explore_start(cfg)
+        self.tau0: float | torch.Tensor = tau0  # PGPE: per coordinate with env.tau0_action_fraction
         init = _gen(cfg.seed, "init", 0)
         store = {"keep_trajectories": cfg.store.keep_trajectories, "memmap_dir": cfg.store.memmap_dir}
         if self.family == "pgpe":
@@ -245,6 +263,7 @@ class _Run:
                 )
             d = self.policy.param_dim
             eta0 = eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
+            tau0 = self.tau0 = _start_tau(cfg, self.train_env, self.ell, tau0)
             self.params = GaussianHyperPolicy(eta0, tau0, tau_floor=x.tau_floor)
             self.loss = PGPELoss(
                 self.params, baseline=a.baseline, symmetric=a.symmetric, weighting=a.weighting, truncation=a.truncation,
@@ -278,7 +297,8 @@ class _Run:
         norm = getattr(self.episode_task, "normalizer", None)
         if norm is not None and (cfg.policy.kind != "linear" or norm.clip is not None):
             norm = None
-        self.options = [] if self.em else iteration_options(cfg, self.params, norm, self.k)  # beyond the thesis, off by default
+        # beyond the thesis, off by default; a restart widens τ back to the run's own τ₀
+        self.options = [] if self.em else iteration_options(cfg, self.params, norm, self.k, tau0=self.tau0)
         self.eval_steps: list[int] = []
         self.eval_expected: list[torch.Tensor] = []
         self.eval_mean: list[torch.Tensor] = []

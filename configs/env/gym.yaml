@@ -17,14 +17,20 @@ env:
   kwargs: {}
   clip_actions: true
   normalize_obs: false
-  # The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0 and τ₀ = 0.3 on the
-  # normalised observations, as the peers start at Θ = 0 with a small perturbation (ARS ν = 0.03);
-  # the thesis' τ₀ = 1, η₀ ~ N(0, I) saturates the actions of a linear policy over ~18 features.
-  # Chosen on tuning seeds 0-2 of benchmarks/gym_suite.py's four tasks, by the suite's own order
-  # (median episodes, success, final return) summed over the tasks, among τ₀ = 1 with η₀ ~ N(0, I)
-  # and τ₀ = 0.3, 0.1 with η₀ = 0 (docs/gym.md has the numbers).
+  # The search's start (algo.explore.tau0 / eta0_std null take these): η₀ = 0, as the peers start
+  # at Θ = 0 with a small perturbation (ARS ν = 0.03); the thesis' τ₀ = 1, η₀ ~ N(0, I) saturates
+  # the actions of a linear policy over ~18 features. τ₀ = 0.3 was chosen on tuning seeds 0-2 of
+  # benchmarks/gym_suite.py's four tasks among 1, 0.3 and 0.1 (docs/gym.md); it is now the fallback
+  # of the rule below (an unbounded action, policy.kind=mlp).
   default_tau0: 0.3
   default_eta0_std: 0.0
+  # ... and τ₀ per coordinate = 0.5·h_j/√ℓ for the linear policy (h_j action j's half-range, ℓ the
+  # features; at least algo.explore.tau_floor), so every action's perturbation spreads over half its
+  # range on any task: 0.3 saturated the actions where ℓ is large (Ant-v5, ℓ = 106: its mean policy
+  # fell from ~990 to ~0). Chosen in session 35 on seven Gymnasium tasks outside the suite (seeds
+  # 200-201), after it tied 0.3 on the suite's tuning seeds (docs/gym.md). default_tau0 stays for an
+  # action without bounds and for policy.kind=mlp; algo.explore.tau0 set overrides both.
+  tau0_action_fraction: 0.5
   # algo.restart.ties_are_progress where null: a search that samples its best return again is not
   # restarted, so a solved task with a capped return (InvertedPendulum-v5's 1000) stays solved
   # (IW-PGPE-OB+'s restarts). On the 10 tuning seeds of benchmarks/gym_suite.py it changed only

@@ -19,9 +19,11 @@ env:
   kwargs: {}
   clip_actions: true
   normalize_obs: false
-  # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.3 per coordinate
+  # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.5·h_j/√ℓ per coordinate of the
+  # linear policy over bounded actions, 0.3 otherwise
   default_tau0: 0.3
   default_eta0_std: 0.0
+  tau0_action_fraction: 0.5
   # as configs/env/gym.yaml: a search sampling its best return again (a return cap) is not restarted
   default_ties_are_progress: true
 

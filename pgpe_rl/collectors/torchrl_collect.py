@@ -124,6 +124,21 @@ def _observation_dim(env: EnvBase) -> int:
     return int(shape[0])
 
 
+def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """(low, high) ``[k]`` float64 of one slot's action, from the env's action spec; (None, None)
+    where the spec has no bounds or none of them is finite (an unbounded Box)."""
+    action_spec = env.full_action_spec["action"]
+    k = int(action_spec.shape[-1])
+    space = getattr(action_spec, "space", None)
+    if not hasattr(space, "low"):
+        return None, None
+    low = space.low.reshape(-1, k)[0].to(torch.float64)
+    high = space.high.reshape(-1, k)[0].to(torch.float64)
+    if not bool(torch.isfinite(low).any() | torch.isfinite(high).any()):
+        return None, None
+    return low, high
+
+
 def episode_policy(
     env: EnvBase,
     feature_map: nn.Module,
@@ -159,13 +174,7 @@ def episode_policy(
         raise ValueError(f"the env's action spec must be continuous (a floating Box); got {action_spec}")
     k = int(action_spec.shape[-1])
     obs_dim = _observation_dim(env)
-    low = high = None
-    space = getattr(action_spec, "space", None)
-    if clip_actions and hasattr(space, "low"):
-        low = space.low.reshape(-1, k)[0].to(torch.float64)
-        high = space.high.reshape(-1, k)[0].to(torch.float64)
-        if not bool(torch.isfinite(low).any() | torch.isfinite(high).any()):
-            low = high = None  # an unbounded Box: nothing to clip
+    low, high = action_bounds(env) if clip_actions else (None, None)
     inner = LinearPolicy(feature_map, action_dim=k) if policy is None else policy
     return EpisodePolicy(
         inner,

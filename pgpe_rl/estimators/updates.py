@@ -168,7 +168,7 @@ def stagnation_restart(
     stale: torch.Tensor,
     returns: torch.Tensor,
     patience: int,
-    tau_restart: float,
+    tau_restart: float | torch.Tensor,
     reset_best: bool = False,
     low: torch.Tensor | None = None,
     allow: bool = True,
@@ -196,7 +196,8 @@ def stagnation_restart(
 
     Args:
         tau: ``[*B, d]``. best, stale: ``[*B]`` (float, int64). returns: ``[*B, N]``, the returns
-            of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0.
+            of this iteration's fresh episodes. patience: ≥ 1. tau_restart: > 0, a scalar or
+            one per coordinate (broadcast against τ).
             reset_best: forget the best where a trial restarts. low: ``[*B]`` or None (only a
             higher return is a rise). allow: whether a trial may restart this iteration.
 
@@ -205,7 +206,8 @@ def stagnation_restart(
     """
     if patience < 1:
         raise ValueError(f"restart patience must be ≥ 1; got {patience!r}")
-    if not tau_restart > 0:
+    restart_tau = torch.as_tensor(tau_restart, dtype=tau.dtype, device=tau.device)
+    if not bool((restart_tau > 0).all()):
         raise ValueError(f"the restart τ must be > 0; got {tau_restart!r}")
     new = returns.max(-1).values
     improved = new > best
@@ -214,7 +216,7 @@ def stagnation_restart(
     best = torch.maximum(best, new)
     stale = torch.where(improved, torch.zeros_like(stale), stale + 1)
     restarted = (stale >= patience) & allow
-    widened = torch.maximum(tau, torch.full_like(tau, tau_restart))
+    widened = torch.maximum(tau, restart_tau.expand_as(tau))
     tau = torch.where(restarted.unsqueeze(-1), widened, tau)
     stale = torch.where(restarted, torch.zeros_like(stale), stale)
     if reset_best:

@@ -23,6 +23,7 @@ seed per collection, so a run's bits do not depend on ``workers`` or ``backend``
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -30,7 +31,30 @@ from omegaconf import DictConfig
 
 from pgpe_rl._seeding import derive_seed
 
-__all__ = ["EpisodeTaskCollection", "eval_round", "remote_collection"]
+__all__ = ["EpisodeTaskCollection", "action_scaled_tau0", "eval_round", "remote_collection"]
+
+
+def action_scaled_tau0(fraction: float, low: torch.Tensor | None, high: torch.Tensor | None, ell: int,
+                       fallback: float, floor: float) -> torch.Tensor:
+    """τ₀ ``[ℓ·k]`` float64 of the linear policy a = Θᵀφ(s), Θ row-major ``[ℓ, k]`` (not in the thesis).
+
+    With ℓ features of about unit scale (normalised observations and a bias), a perturbation of
+    Θ's column j of scale τ moves action j by about τ√ℓ. τ₀ = c·h_j/√ℓ, h_j = (high_j − low_j)/2,
+    so that every action's perturbation spreads over the fraction c of its half-range, in any
+    action unit and for any number of features (HalfCheetah's ℓ = 18 and Ant's 106 alike), and at
+    least ``floor``. An action without two finite bounds keeps ``fallback`` for its column.
+
+    Args:
+        fraction: c > 0. low, high: ``[k]`` bounds, or None (no bounds: ``fallback`` everywhere).
+        ell: ℓ. fallback: the scalar τ₀ otherwise used. floor: the run's τ floor.
+    """
+    if low is None or high is None:
+        raise ValueError("action_scaled_tau0 needs the action's bounds (low, high)")
+    low, high = low.to(torch.float64), high.to(torch.float64)
+    half = (high - low) / 2.0
+    bounded = torch.isfinite(low) & torch.isfinite(high) & (half > 0)
+    per_action = torch.where(bounded, float(fraction) * half / math.sqrt(int(ell)), torch.full_like(half, float(fallback)))
+    return per_action.clamp_min(float(floor)).repeat(int(ell))
 
 
 def eval_round(per_trial: int, cap: int) -> int:

@@ -214,7 +214,7 @@ class Restarts:
 
     name = "restart"
 
-    def __init__(self, params: GaussianHyperPolicy, *, patience: int, tau0: float, fresh_eta: bool = False,
+    def __init__(self, params: GaussianHyperPolicy, *, patience: int, tau0: float | torch.Tensor, fresh_eta: bool = False,
                  keep_best: bool = False, eta0_std: float = 1.0, seed: int = 0, last_iteration: int | None = None,
                  normalizer: Any = None, action_dim: int | None = None, bias: bool = True,
                  ties_are_progress: bool = False, skip_late: bool = False):
@@ -316,11 +316,13 @@ class Restarts:
 
 
 def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGaussianPolicyParams,
-                      normalizer: Any = None, action_dim: int | None = None) -> list[IterationOption]:
+                      normalizer: Any = None, action_dim: int | None = None,
+                      tau0: float | torch.Tensor | None = None) -> list[IterationOption]:
     """The options ``cfg`` switches on, in the order they act: the further steps first, then τ's
     growth on a plateau, then the restarts (which judge the iteration's fresh returns).
     ``normalizer``/``action_dim``: the linear policy's observation normaliser, for the restarts'
-    kept search (:class:`Restarts`)."""
+    kept search (:class:`Restarts`); ``tau0``: the run's τ₀ where it is not the config's scalar
+    (``env.tau0_action_fraction``: one per coordinate), which a restart widens τ back to."""
     a = cfg.algo
     opts: list[IterationOption] = []
     if a.optim.updates_per_iteration > 1:
@@ -330,7 +332,8 @@ def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGauss
         opts.append(PlateauGrowth(a.explore.growth, a.explore.tau_max, on_policy=a.weighting == "none"))
     if pgpe and a.restart.patience is not None:
         r = a.restart
-        tau0, eta0_std = explore_start(cfg)
+        scalar_tau0, eta0_std = explore_start(cfg)
+        tau0 = scalar_tau0 if tau0 is None else tau0
         opts.append(Restarts(params, patience=r.patience, tau0=tau0, fresh_eta=r.fresh_eta, keep_best=r.keep_best,
                              eta0_std=eta0_std, seed=cfg.seed, last_iteration=cfg.iterations - 1,
                              normalizer=normalizer if r.keep_best else None, action_dim=action_dim,

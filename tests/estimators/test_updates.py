@@ -259,6 +259,22 @@ def test_stagnation_restart_widens_tau_after_patience_iterations_without_a_new_b
         stagnation_restart(tau, best, stale, seq[0], patience=0, tau_restart=1.0)
 
 
+def test_stagnation_restart_widens_to_a_tau_per_coordinate():
+    """env.tau0_action_fraction's τ₀ is one value per coordinate: a restart widens each
+    coordinate to its own, τ ← max(τ, τ₀) elementwise, only in the trial that restarts."""
+    from pgpe_rl.estimators import stagnation_restart
+
+    tau = torch.tensor([[0.05, 0.5, 0.05], [0.05, 0.05, 0.05]], dtype=D64)
+    tau0 = torch.tensor([0.3, 0.2, 0.1], dtype=D64)
+    best, stale = torch.tensor([5.0, 0.0], dtype=D64), torch.tensor([0, 0])
+    returns = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=D64)  # trial 0 below its best, trial 1 rises
+    out, _, stale, restarted = stagnation_restart(tau, best, stale, returns, patience=1, tau_restart=tau0)
+    assert restarted.tolist() == [True, False]
+    assert out.tolist() == [[0.3, 0.5, 0.1], [0.05, 0.05, 0.05]]
+    with pytest.raises(ValueError, match="the restart τ must be > 0"):
+        stagnation_restart(tau, best, stale, returns, patience=1, tau_restart=torch.tensor([0.3, 0.0, 0.1], dtype=D64))
+
+
 def test_stagnation_restart_not_allowed_keeps_tau_and_counts_on():
     from pgpe_rl.estimators import stagnation_restart
 

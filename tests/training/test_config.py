@@ -174,6 +174,10 @@ def test_a_bad_task_start_is_refused_naming_the_env_key():
     with pytest.raises(ConfigError, match=r"^env\.default_eta0_std=-1\.0: must be ≥ 0"):
         validate(compose_cfg("env.default_eta0_std=-1"))
     validate(compose_cfg("env.default_tau0=0.01", "algo.explore.tau0=0.5"))  # the algo's value is the one used
+    for bad in ("0", "-0.5"):
+        with pytest.raises(ConfigError, match=rf"^env\.tau0_action_fraction={float(bad)}: must be > 0 \(the perturbed action's spread"):
+            validate(compose_cfg("env=gym", f"env.tau0_action_fraction={bad}"))
+    validate(compose_cfg("env=gym", "env.tau0_action_fraction=null"))
 
 
 def test_the_cap_of_tau_growth_below_the_floor_is_refused():

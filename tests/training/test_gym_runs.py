@@ -8,6 +8,7 @@ cost on the unclipped action).
 
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -55,15 +56,47 @@ def test_episode_envs_evaluate_on_10_test_episodes_and_the_thesis_tasks_on_100(e
 
 
 def test_a_gym_run_starts_from_the_tasks_start_unless_the_algo_sets_one(tmp_path):
-    """env=gym's start (configs/env/gym.yaml: η₀ = 0, τ₀ = env.default_tau0, docs/gym.md), not the
-    thesis' η₀ ~ N(0, I), τ₀ = 1, which algo.explore still sets where asked."""
+    """env=gym's start (configs/env/gym.yaml, docs/gym.md): η₀ = 0 and τ₀ = 0.5·h/√ℓ per coordinate
+    of the linear policy (InvertedPendulum: h = 3, ℓ = 5), not the thesis' η₀ ~ N(0, I), τ₀ = 1,
+    which algo.explore still sets where asked; a network keeps env.default_tau0."""
     cfg = compose_cfg(*PENDULUM, "iterations=0")
-    assert (cfg.env.default_tau0, cfg.env.default_eta0_std) == (0.3, 0.0)
+    assert (cfg.env.default_tau0, cfg.env.default_eta0_std, cfg.env.tau0_action_fraction) == (0.3, 0.0, 0.5)
     res = train(cfg, run_dir=str(tmp_path / "task"))
     assert not res.params["eta"].any() and res.params["eta"].shape == (2, 5)
-    assert torch.equal(res.params["tau"], torch.full_like(res.params["tau"], 0.3))
+    assert torch.equal(res.params["tau"], torch.full_like(res.params["tau"], 0.5 * 3.0 / 5**0.5))
     res = train(compose_cfg(*PENDULUM, "iterations=0", "algo.explore.tau0=1", "algo.explore.eta0_std=1"), run_dir=str(tmp_path / "algo"))
     assert res.params["eta"].all() and torch.equal(res.params["tau"], torch.ones_like(res.params["tau"]))
+    res = train(compose_cfg(*PENDULUM, "iterations=0", "policy.kind=mlp"), run_dir=str(tmp_path / "mlp"))
+    assert torch.equal(res.params["tau"], torch.full_like(res.params["tau"], 0.3))
+    res = train(compose_cfg(*PENDULUM, "iterations=0", "env.tau0_action_fraction=null"), run_dir=str(tmp_path / "off"))
+    assert torch.equal(res.params["tau"], torch.full_like(res.params["tau"], 0.3))
+
+
+def test_a_restart_widens_tau_back_to_the_runs_own_start(tmp_path):
+    """IW-PGPE-OB+'s restarts take the run's τ₀ per coordinate, not env.default_tau0's scalar."""
+    from pgpe_rl.train import _Run
+
+    run = _Run(compose_cfg(*PENDULUM, "algo=iw_pgpe_ob_plus", "iterations=1"), str(tmp_path))
+    try:
+        start = run.params.tau.detach()
+        assert torch.equal(torch.as_tensor(run.option("restart").tau0).expand_as(start), start)
+        assert float(start.max()) != 0.3
+    finally:
+        run.close()
+
+
+def test_the_start_scales_each_actions_column_by_its_own_range():
+    """τ₀ = c·h_j/√ℓ for the coordinates feeding action j (Θ row-major [ℓ, k]), at least the floor;
+    an action without two finite bounds keeps the fallback τ₀ (the config's default_tau0)."""
+    from pgpe_rl.trainers.episode_task import action_scaled_tau0
+
+    low = torch.tensor([-2.0, 0.0, -math.inf, -0.01])
+    high = torch.tensor([2.0, 1.0, 1.0, 0.01])
+    tau = action_scaled_tau0(0.5, low, high, 4, fallback=0.3, floor=0.05)
+    assert tau.dtype == torch.float64 and tau.shape == (4 * 4,)
+    assert tau.reshape(4, 4).tolist() == [[0.5, 0.125, 0.3, 0.05]] * 4  # 0.5·2/2, 0.5·0.5/2, fallback, floor
+    with pytest.raises(ValueError, match="needs the action's bounds"):
+        action_scaled_tau0(0.5, None, None, 4, fallback=0.3, floor=0.05)
 
 
 @pytest.mark.parametrize("gym_id, d", [("Hopper-v5", 12 * 3), ("HalfCheetah-v5", 18 * 6), ("MountainCarContinuous-v0", 3),
