@@ -134,4 +134,3 @@ def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, *
     finally:
         if not env.is_closed:  # a SerialEnv never started is closed already: close() would raise
             env.close()
-
