@@ -19,11 +19,25 @@ import os
 import sys
 from typing import Any, Callable
 
-__all__ = ["EnvFactoryError", "check_env_factory", "load_env_factory", "make_factory_env"]
+__all__ = ["EnvFactoryError", "check_env_factory", "import_module_here", "load_env_factory", "make_factory_env"]
 
 
 class EnvFactoryError(ValueError):
     """An ``env.make`` that does not name an importable env factory, or whose env pgpe_rl cannot drive."""
+
+
+def import_module_here(module_name: str) -> Any:
+    """``importlib.import_module(module_name)``, and where the module is not found on ``sys.path``,
+    again with the working directory put first on it: a module beside where ``pgpe-train`` was
+    started (a console script's ``sys.path`` does not hold the working directory; Hydra keeps it).
+    Raises the ``ModuleNotFoundError`` of the last try."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name != module_name.split(".")[0] or os.getcwd() in sys.path:
+            raise  # the module itself was found, and a module it imports was not; or cwd was looked in
+        sys.path.insert(0, os.getcwd())
+        return importlib.import_module(module_name)
 
 
 def load_env_factory(path: str, *, field: str = "env.make") -> Callable[..., Any]:
@@ -36,16 +50,9 @@ def load_env_factory(path: str, *, field: str = "env.make") -> Callable[..., Any
     if not module_name or not attr:
         raise EnvFactoryError(f"{field}={path!r} must name an env factory as 'module:function'")
     try:
-        module = importlib.import_module(module_name)
+        module = import_module_here(module_name)
     except ModuleNotFoundError as err:
-        top = module_name.split(".")[0]
-        if err.name != top or os.getcwd() in sys.path:
-            raise EnvFactoryError(f"{field}={path!r}: cannot import {module_name!r} ({err})") from None
-        sys.path.insert(0, os.getcwd())  # a module beside where the CLI was started (Hydra keeps the cwd)
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as err2:
-            raise EnvFactoryError(f"{field}={path!r}: cannot import {module_name!r} ({err2})") from None
+        raise EnvFactoryError(f"{field}={path!r}: cannot import {module_name!r} ({err})") from None
     try:
         fn = getattr(module, attr)
     except AttributeError:

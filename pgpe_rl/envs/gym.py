@@ -85,6 +85,18 @@ def _check_action_space(space: Any, field: str, env_id: str) -> None:
 
 def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
     gym = require("gymnasium")
+    module_name, sep, _ = env_id.partition(":") if isinstance(env_id, str) else ("", "", "")
+    if sep:  # 'module:Name-v0': Gymnasium imports the module, whose import registers the id
+        from pgpe_rl.envs.factory import import_module_here
+
+        try:
+            import_module_here(module_name)  # also from the directory pgpe-train was started in
+        except ModuleNotFoundError as err:
+            raise GymSpaceError(
+                f"{field}={env_id!r}: cannot import module {module_name!r} ({err}); a 'module:Name-v0' id "
+                "imports the module that registers Name-v0 (installed, or in the directory pgpe-train "
+                "is started from)"
+            ) from err
     try:
         env = gym.make(env_id, **make_kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:

@@ -168,3 +168,46 @@ def test_a_missing_dependency_names_the_field_and_gives_the_mujoco_hint_only_for
     with pytest.raises(ModuleNotFoundError, match=rf"env.id='{env_id}' needs a package that is not installed") as info:
         make_gym_env(env_id, 1)
     assert ("gymnasium[mujoco]" in str(info.value)) is mujoco_hint
+
+
+_LOCAL_ENV_MODULE = '''
+import numpy as np, gymnasium as gym
+
+class Walk(gym.Env):
+    observation_space = gym.spaces.Box(-10.0, 10.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = np.array([2.0], np.float32)
+        return self.s.copy(), {}
+
+    def step(self, a):
+        self.s = self.s + a
+        return self.s.copy(), -float(abs(self.s[0])), bool(abs(self.s[0]) < 0.5), False, {}
+
+gym.register("PgpeTestLocalWalk-v0", entry_point=Walk, max_episode_steps=5)
+'''
+
+
+def test_a_module_colon_id_registered_by_a_module_in_the_working_directory_is_found(tmp_path, monkeypatch):
+    """Gymnasium's ``'module:Name-v0'`` ids import the module that registers the task; a console
+    script's ``sys.path`` does not hold the working directory, so a user's module beside where
+    ``pgpe-train`` runs was "a package that is not installed" before."""
+    (tmp_path / "pgpe_rl_test_local_gym.py").write_text(_LOCAL_ENV_MODULE, encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("sys.path", [p for p in __import__("sys").path if p not in ("", str(tmp_path))])
+    check_gym_id("pgpe_rl_test_local_gym:PgpeTestLocalWalk-v0")
+    env = make_gym_env("pgpe_rl_test_local_gym:PgpeTestLocalWalk-v0", 2, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([[-1.0], [0.0]], dtype=torch.float32)
+    out = env.step(td)["next"]
+    assert out["reward"].flatten().tolist() == [-1.0, -2.0] and out["done"].flatten().tolist() == [False, False]
+    env.close()
+
+
+def test_a_module_colon_id_whose_module_is_missing_names_the_field_and_the_module(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(GymSpaceError, match=r"env\.id='pgpe_rl_no_such_module:Walk-v0': cannot import module "
+                                             r"'pgpe_rl_no_such_module'"):
+        make_gym_env("pgpe_rl_no_such_module:Walk-v0", 1)
