@@ -5,5 +5,5 @@
 defaults:
   - iw_pgpe_ob_plus
   - _self_
-name: IW-PGPE-OB+ (MIS)
+name: IW-PGPE-OB+-MIS  # hyphens, no spaces: the name is part of the run directory (hydra.run.dir)
 proposal: mixture

@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
+from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
@@ -247,3 +248,11 @@ def test_multirun_over_seeds(tmp_path):
 def test_comparator_options_are_validated_in_process(overrides, message):
     with pytest.raises(ConfigError, match=message):
         validate(compose_cfg(*overrides))
+
+
+@pytest.mark.parametrize("algo", sorted(p.stem for p in (Path(__file__).parents[2] / "configs" / "algo").glob("*.yaml")))
+def test_every_algo_name_is_one_plain_path_component(algo):
+    """``algo.name`` is part of the run directory (``hydra.run.dir``); "IW-PGPE-OB+ (MIS)" made a
+    directory a shell needs quoting for."""
+    name = compose_cfg(f"algo={algo}").algo.name
+    assert re.fullmatch(r"[A-Za-z0-9+_.-]+", name), name
