@@ -18,6 +18,7 @@ The REINFORCE family's mean policy (the Gaussian policy's mean action) is not re
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -96,13 +97,30 @@ class LearnedPolicy:
         if e.name != "gym":
             raise ValueError(f"frames and save_animation render env=gym tasks; this run's env.name is {e.name!r}")
         steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
-        env = _make_one(e.id, "env.id", {"render_mode": "rgb_array", **steps, **env_kwargs(e)})
+        where = f"env.id={str(e.id)!r} cannot be rendered"
+        try:
+            with warnings.catch_warnings():  # a task not listing rgb_array may still render; frame() checks
+                warnings.filterwarnings("ignore", message=".*not in the possible render_modes")
+                env = _make_one(e.id, "env.id", {"render_mode": "rgb_array", **steps, **env_kwargs(e)})
+        except TypeError as err:  # an env whose __init__ takes no render_mode
+            raise ValueError(f"{where}: gymnasium.make(..., render_mode='rgb_array') raised TypeError: {err}") from err
+
+        def frame() -> np.ndarray:
+            image = env.render()
+            shape = getattr(image, "shape", None)
+            if shape is None or len(shape) != 3 or shape[-1] != 3:
+                modes = env.metadata.get("render_modes", [])
+                raise ValueError(f"{where}: its render() returned {type(image).__name__} "
+                                 f"{'' if shape is None else tuple(shape)}, not an RGB image [H, W, 3] "
+                                 f"(the task's render_modes: {modes})")
+            return image
+
         try:
             obs, _ = env.reset(seed=int(seed))
-            out = [env.render()]
+            out = [frame()]
             for _ in range(int(horizon or e.horizon)):
                 obs, _, terminated, truncated, _ = env.step(self(np.asarray(obs, dtype=np.float64)))
-                out.append(env.render())
+                out.append(frame())
                 if terminated or truncated:
                     break
         finally:

@@ -118,3 +118,51 @@ def test_the_console_script_prints_each_trials_mean_policy_return(point_run, cap
             main(argv)
         assert stop.value.code == 1 and why in capsys.readouterr().err
     assert not (tmp_path / "x.gif").exists()
+
+
+class _Drift:
+    """A 1-D drift task without rendering: its ``__init__`` takes no ``render_mode``."""
+
+    def __init__(self):
+        import gymnasium as gym
+
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, (1,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float64)
+
+    def reset(self, seed=None, options=None):
+        self.s = np.ones(1)
+        return self.s.copy(), {}
+
+    def step(self, a):
+        self.s = self.s + a
+        return self.s.copy(), -float(abs(self.s[0])), False, False, {}
+
+    def render(self):
+        return None
+
+
+def _drift_env(render_mode_kwarg: bool):
+    import gymnasium as gym
+
+    class Env(gym.Env):
+        metadata = {"render_modes": []}
+        __init__ = (lambda self, render_mode=None: _Drift.__init__(self)) if render_mode_kwarg else _Drift.__init__
+        reset, step, render = _Drift.reset, _Drift.step, _Drift.render
+
+    return Env
+
+
+@pytest.mark.parametrize(("takes_render_mode", "why"), [
+    (False, r"render_mode='rgb_array'\) raised TypeError: .*render_mode"),
+    (True, r"its render\(\) returned NoneType , not an RGB image \[H, W, 3\] \(the task's render_modes: \[\]\)"),
+])
+def test_a_task_that_cannot_render_gets_an_error_naming_the_id(tmp_path, takes_render_mode, why):
+    """pgpe-eval --gif / frames() on a user's task without an rgb_array render: a ValueError naming
+    env.id (pgpe-eval prints it and exits 1), not Gymnasium's raw TypeError or numpy's on None."""
+    gym = pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+    env_id = f"PgpeTestDrift{int(takes_render_mode)}-v0"
+    gym.register(env_id, entry_point=_drift_env(takes_render_mode), max_episode_steps=5)
+    train(compose_cfg("env=gym", f"env.id={env_id}", "env.horizon=5", "trials=1", "episodes=2", "eval_episodes=1",
+                      "iterations=1", *QUIET), run_dir=str(tmp_path))
+    with pytest.raises(ValueError, match=rf"env\.id='{env_id}' cannot be rendered: .*{why}"):
+        load_policy(tmp_path).frames(seed=0)
