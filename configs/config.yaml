@@ -30,7 +30,7 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_${env.name}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_${env.name}
-    subdir: seed${seed}
+    subdir: ${hydra.job.num}_seed${seed}   # the job number first: a sweep over any key gets one directory per job
   job:
     chdir: false
   callbacks:

@@ -682,8 +682,28 @@ def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None) -> tuple[DictCo
     run_dir = run_dir or cfg.out_dir
     if not run_dir:
         raise ValueError("no run directory: set out_dir (Hydra sets it to its output directory)")
+    if state is None:
+        check_new_run_dir(run_dir)
     os.makedirs(run_dir, exist_ok=True)
     return cfg, state, run_dir
+
+
+class RunDirectoryError(ValueError):
+    """A new run pointed at a directory that holds another run's checkpoints."""
+
+
+def check_new_run_dir(run_dir: str, field: str = "the run directory") -> None:
+    """Refuse to start a new run in ``run_dir`` if it holds a run's checkpoints: the new run would
+    overwrite them one by one, and where the old run went further, its newer checkpoints would stay
+    beside the new run's and be the ones ``resume`` and ``load_policy`` read."""
+    from pgpe_rl.checkpoint import _list
+
+    found = _list(run_dir) if os.path.isdir(os.path.join(run_dir, "checkpoints")) else []
+    if found:
+        raise RunDirectoryError(
+            f"{field} {run_dir} already holds a run (checkpoints of iterations {found[0][0]}-{found[-1][0]}); a new "
+            f"run does not write over it: continue it with resume={run_dir}, or give the new run another directory"
+        )
 
 
 class _Progress:
@@ -821,7 +841,7 @@ def _sweep_jobs(config: DictConfig) -> list[list[str]] | None:
 
 # what check_config raises for a bad config: a value (ConfigError), resume=<dir> without a
 # checkpoint, or with only unusable ones
-_REFUSED = (ConfigError, FileNotFoundError, CheckpointError)
+_REFUSED = (ConfigError, FileNotFoundError, CheckpointError, RunDirectoryError)
 
 
 def _refuse(err: Exception, job: list[str] | None = None) -> NoReturn:
@@ -847,6 +867,8 @@ class ValidateFirst(Callback):
         job = _job_config(config)
         try:
             check_config(job, keep_checkpoint=True)  # the run that follows takes the checkpoint read here
+            if not job.resume:
+                check_new_run_dir(str(job.out_dir or config.hydra.run.dir), "hydra.run.dir")
         except _REFUSED as err:
             _refuse(err)
         if job.resume:
@@ -858,10 +880,27 @@ class ValidateFirst(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         from hydra.core.global_hydra import GlobalHydra
 
+        from omegaconf import open_dict
+
         loader = GlobalHydra.instance().config_loader()
-        for job in _sweep_jobs(config) or []:
+        dirs: dict[str, list[str]] = {}
+        for num, job in enumerate(_sweep_jobs(config) or []):
             try:
-                check_config(_job_config(loader.load_sweep_config(config, job)))
+                sweep_cfg = loader.load_sweep_config(config, job)
+                job_cfg = _job_config(sweep_cfg)
+                check_config(job_cfg)
+                if not job_cfg.resume:
+                    with open_dict(sweep_cfg):
+                        sweep_cfg.hydra.job.num = num  # as Hydra's launcher sets it
+                    where = str(job_cfg.out_dir or os.path.join(sweep_cfg.hydra.sweep.dir, str(sweep_cfg.hydra.sweep.subdir)))
+                    if where in dirs:
+                        raise RunDirectoryError(
+                            f"hydra.sweep.subdir={OmegaConf.to_container(config.hydra.sweep)['subdir']!r} puts the jobs "
+                            f"{' '.join(dirs[where])} and {' '.join(job)} in one directory {where}: the second would "
+                            "overwrite the first; make it differ per job (e.g. with ${hydra.job.num})"
+                        )
+                    dirs[where] = job
+                    check_new_run_dir(where, "hydra.sweep.dir/subdir")
             except _REFUSED as err:
                 _refuse(err, job)
 

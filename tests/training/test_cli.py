@@ -15,6 +15,7 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
+from omegaconf import open_dict
 
 from pgpe_rl.config import register_configs
 from pgpe_rl.train import ValidateFirst, train
@@ -172,3 +173,51 @@ def test_resume_makes_no_new_directory_and_reports_the_runs_own_config(tmp_path)
     assert re.search(rf"^PGPE-OB on toy: .* \(2 trials\); run directory {re.escape(str(run_dir))}$", out, re.M), out
     # the same files, train.log (Hydra's job log, appended to on a resume) aside; no .hydra/
     assert [f for f in _tree(tmp_path) if f != "run/train.log"] == before
+
+
+def _files(root) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_new_run_is_refused_a_directory_that_holds_a_run_and_the_run_is_kept(tmp_path, capsys):
+    """Before, a second run into the same directory wrote its checkpoints over the first's, and the
+    first's later ones (here iteration 3) stayed beside them: resume and load_policy read those."""
+    from pgpe_rl.train import RunDirectoryError
+
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY, "iterations=3"), run_dir=str(run_dir))
+    before = _files(run_dir)
+    with pytest.raises(RunDirectoryError, match=rf"the run directory {re.escape(str(run_dir))} already holds a run "
+                                                r"\(checkpoints of iterations \d+-3\).*resume="):
+        train(compose_cfg(*TOY, "seed=1"), run_dir=str(run_dir))
+    err = _refused(capsys, *TOY, f"hydra.run.dir={run_dir}")  # the CLI: before Hydra writes .hydra/ there
+    assert f"RunDirectoryError: hydra.run.dir {run_dir} already holds a run" in err and "Nothing was written" in err, err
+    assert _files(run_dir) == before
+    train(compose_cfg(*TOY), run_dir=str(tmp_path / "empty_dir_is_fine"))
+
+
+def test_a_sweep_over_any_key_gets_one_directory_per_job(tmp_path, capsys):
+    """The sweep subdir was seed${seed}: a sweep over another key (algo.optim.lr=0.5,1) put both jobs in
+    seed0, the second overwriting the first. Now ${hydra.job.num}_seed${seed}; a subdir that still
+    maps two jobs to one directory is refused before the first job runs."""
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        hydra = GlobalHydra.instance().hydra
+        sweep = ["algo.optim.lr=0.5,1", *TOY, f"hydra.sweep.dir={tmp_path}"]
+        cfg = hydra.compose_config("config", sweep, run_mode=RunMode.MULTIRUN)
+        ValidateFirst().on_multirun_start(config=cfg)  # one directory per job: passes
+        loader = GlobalHydra.instance().config_loader()
+        dirs = []
+        for num, job in enumerate([["algo.optim.lr=0.5", *TOY], ["algo.optim.lr=1", *TOY]]):
+            job_cfg = loader.load_sweep_config(cfg, job)
+            with open_dict(job_cfg):
+                job_cfg.hydra.job.num = num
+            dirs.append(os.path.join(job_cfg.hydra.sweep.dir, str(job_cfg.hydra.sweep.subdir)))
+        assert dirs == [str(tmp_path / "0_seed0"), str(tmp_path / "1_seed0")]
+        clash = hydra.compose_config("config", [*sweep, "hydra.sweep.subdir=seed${seed}"], run_mode=RunMode.MULTIRUN)
+        with pytest.raises(SystemExit):
+            ValidateFirst().on_multirun_start(config=clash)
+    err = capsys.readouterr().err
+    assert "RunDirectoryError: hydra.sweep.subdir='seed${seed}' puts the jobs algo.optim.lr=0.5" in err, err
+    assert f"in one directory {tmp_path / 'seed0'}" in err and "${hydra.job.num}" in err, err
+    assert not list(tmp_path.iterdir())

@@ -210,7 +210,7 @@ def test_multirun_over_seeds(tmp_path):
     out, _ = p.communicate(timeout=900)
     assert p.returncode == 0, out
     for s in (0, 1):
-        run = sweep / f"seed{s}"
+        run = sweep / f"{s}_seed{s}"  # job s of the sweep seed=0,1
         assert (run / "checkpoints").is_dir() and (run / "learning_curve.png").exists(), sorted(os.listdir(sweep))
         assert f"seed: {s}" in (run / "config.yaml").read_text()
 

@@ -30,7 +30,7 @@ def _need(module: str, what: str):
 
 def _same_as_in_process(sweep, seeds, tmp_path, *extra):
     for s in seeds:
-        run = sweep / f"seed{s}"
+        run = sweep / f"{s}_seed{s}"  # job s of the sweep seed=0,1
         ckpt = latest_checkpoint(str(run))
         assert ckpt is not None and ckpt["iteration"] == 3, sorted(os.listdir(sweep))
         ref_dir = tmp_path / f"ref{s}"
