@@ -905,6 +905,10 @@ class ValidateFirst(Callback):
                 _refuse(err, job)
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def main() -> None:
     """Console script ``pgpe-train``: the Hydra app over the packaged ``configs/``. Every job's
     config is checked (:class:`ValidateFirst`, :func:`check_config`) before Hydra creates its
@@ -932,7 +936,7 @@ def main() -> None:
         run_cfg = _saved_config(res.run_dir) if cfg.resume else cfg
         first, last = res.expected_return[0].mean().item(), res.expected_return[-1].mean().item()
         print(f"{run_cfg.algo.name} on {run_cfg.env.name}: eval expected return {first:.3f} -> {last:.3f} "
-              f"({res.expected_return.shape[-1]} trials); run directory {res.run_dir}")
+              f"({_count(res.expected_return.shape[-1], 'trial')}); run directory {res.run_dir}")
 
     _app()
 
