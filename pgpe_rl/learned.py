@@ -10,13 +10,14 @@ that checkpoint (``env.normalize_obs``), and the clip to the action bounds (``en
     policy = load_policy("outputs/2026-12-24/09-00-00_iw_pgpe_ob_plus_gym", trial=0)
     action = policy(observation)            # numpy in, numpy out; torch in, torch out; [o] or [B, o]
     returns = policy.evaluate(episodes=10, seed=123)      # fresh episodes of the run's env
-    policy.save_animation("hopper.gif", seed=0)            # env=gym: one episode, rendered
+    policy.save_animation("hopper.gif", seed=0)            # env=gym or a reach task: one episode, rendered
 
 The REINFORCE family's mean policy (the Gaussian policy's mean action) is not rebuilt here.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from pathlib import Path
@@ -94,8 +95,13 @@ class LearnedPolicy:
         from pgpe_rl.envs.gym import _make_one
 
         e = self.cfg.env
+        if str(e.name).startswith("reach_"):  # the thesis' humanoid: MuJoCo's offscreen renderer
+            from pgpe_rl.trainers.video import reach_frames
+
+            inner = self.policy.policy
+            return reach_frames(e, inner.feature_map, self.theta, copy.deepcopy(inner), seed=seed, horizon=horizon)
         if e.name != "gym":
-            raise ValueError(f"frames and save_animation render env=gym tasks; this run's env.name is {e.name!r}")
+            raise ValueError(f"frames and save_animation render env=gym and the reach tasks; this run's env.name is {str(e.name)!r}")
         steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
         where = f"env.id={str(e.id)!r} cannot be rendered"
         try:
@@ -134,7 +140,11 @@ class LearnedPolicy:
         from pgpe_rl.envs.render import save_animation
 
         frames = self.frames(seed, horizon)
-        if fps is None:
+        if fps is None and str(self.cfg.env.name).startswith("reach_"):
+            from pgpe_rl.trainers.video import FPS
+
+            fps = float(FPS)  # real time: every 2nd 50 ms step is a frame
+        elif fps is None:
             import gymnasium
 
             fps = float(gymnasium.spec(self.cfg.env.id).kwargs.get("render_fps") or 0) or 30.0
@@ -190,7 +200,7 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
 
 def main(argv: list[str] | None = None) -> None:
     """Console script ``pgpe-eval RUN``: the mean policy θ = η of each trial of a run (or of one),
-    on fresh episodes of the run's env; ``--gif`` renders one episode of an ``env=gym`` task."""
+    on fresh episodes of the run's env; ``--gif`` renders one episode of an ``env=gym`` or reach task."""
     args = parser().parse_args(argv)
     _evaluate_run(args)
 
@@ -204,7 +214,7 @@ def parser():
     parser.add_argument("--trial", type=int, default=None, help="one trial (default: every trial)")
     parser.add_argument("--episodes", type=int, default=10, help="fresh episodes per trial (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="the env's seed (default 0)")
-    parser.add_argument("--gif", default=None, help="env=gym: write one episode of the trial (default 0) as a GIF")
+    parser.add_argument("--gif", default=None, help="env=gym or a reach task: write one episode of the trial (default 0) as a GIF")
     parser.add_argument("--every", type=int, default=2, help="with --gif: every k-th frame (default 2)")
     return parser
 
@@ -212,8 +222,9 @@ def parser():
 def _evaluate_run(args) -> None:
     try:
         first = load_policy(args.run, 0 if args.trial is None else args.trial)
-        if args.gif and first.cfg.env.name != "gym":
-            raise ValueError(f"--gif renders env=gym tasks; this run's env.name is {str(first.cfg.env.name)!r}")
+        name = str(first.cfg.env.name)
+        if args.gif and name != "gym" and not name.startswith("reach_"):
+            raise ValueError(f"--gif renders env=gym and the reach tasks; this run's env.name is {name!r}")
         trials = [args.trial] if args.trial is not None else range(first.trials)
         print(f"{first.cfg.algo.name} on {first.cfg.env.name}, checkpoint of iteration {first.iteration}: "
               f"return of the mean policy over {args.episodes} episodes (seed {args.seed})")

@@ -65,7 +65,7 @@ def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
         load_policy(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_policy(tmp_path)
-    with pytest.raises(ValueError, match="render env=gym tasks"):
+    with pytest.raises(ValueError, match="render env=gym and the reach tasks; this run.s env.name is .torchrl."):
         load_policy(point_run).frames()
     with pytest.raises(ValueError, match="episodes must be a positive int"):
         load_policy(point_run).evaluate(episodes=0)
@@ -111,7 +111,7 @@ def test_the_console_script_prints_each_trials_mean_policy_return(point_run, cap
     assert out[1:] == [f"trial {t}: {float(r.mean()):.3f} ± 0.000" for t, r in enumerate(want)]
     main([point_run, "--trial", "1", "--episodes", "1"])
     assert capsys.readouterr().out.splitlines()[1:] == [f"trial 1: {float(want[1][0]):.3f} ± 0.000"]
-    for argv, why in (([point_run, "--gif", str(tmp_path / "x.gif")], "--gif renders env=gym tasks"),
+    for argv, why in (([point_run, "--gif", str(tmp_path / "x.gif")], "--gif renders env=gym and the reach tasks; this run's env.name is 'torchrl'"),
                       ([str(tmp_path / "none")], "neither a run directory nor a checkpoint file"),
                       ([point_run, "--trial", "5"], "trial must be an int in [0, 2)")):
         with pytest.raises(SystemExit) as stop:
@@ -166,3 +166,30 @@ def test_a_task_that_cannot_render_gets_an_error_naming_the_id(tmp_path, takes_r
                       "iterations=1", *QUIET), run_dir=str(tmp_path))
     with pytest.raises(ValueError, match=rf"env\.id='{env_id}' cannot be rendered: .*{why}"):
         load_policy(tmp_path).frames(seed=0)
+
+
+def test_a_reach_runs_mean_policy_is_rendered_and_written_by_the_console_script(tmp_path, capsys):
+    """The reach tasks render through MuJoCo's offscreen renderer (the recipes' films): frames() of
+    trial t is the episode of that trial's η from the checkpoint, and ``pgpe-eval --gif`` writes it
+    (before, --gif refused every task but env=gym)."""
+    from PIL import Image
+
+    from pgpe_rl.train import build_env, build_features
+    from pgpe_rl.trainers.video import EVERY, reach_frames
+
+    train(compose_cfg("env=reach_2dof", "trials=2", "episodes=3", "eval_episodes=1", "iterations=1", *QUIET),
+          run_dir=str(tmp_path))
+    eta = latest_checkpoint(str(tmp_path))["loss"]["hyper_policy.eta"]
+    policy = load_policy(tmp_path, trial=1)
+    frames = policy.frames(seed=0)
+    env = build_env(policy.cfg.env, 1)
+    want = reach_frames(policy.cfg.env, build_features(policy.cfg.env, env), eta[1], None, seed=0)
+    env.close()
+    assert frames.shape == (policy.cfg.env.horizon // EVERY + 1, 120, 160, 3) and np.array_equal(frames, want)
+    assert not np.array_equal(frames, load_policy(tmp_path, trial=0).frames(seed=0))  # trial 0's η acts otherwise
+    from pgpe_rl.learned import main
+
+    main([str(tmp_path), "--trial", "1", "--episodes", "1", "--gif", str(tmp_path / "reach.gif")])
+    assert f"wrote {tmp_path / 'reach.gif'}" in capsys.readouterr().out
+    with Image.open(tmp_path / "reach.gif") as gif:
+        assert gif.size == (160, 120) and gif.n_frames >= 2

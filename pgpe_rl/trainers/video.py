@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["TAG", "WIDTH", "HEIGHT", "EVERY", "FPS", "video_due", "mean_policy_frames", "log_mean_policy_video"]
+__all__ = ["TAG", "WIDTH", "HEIGHT", "EVERY", "FPS", "video_due", "reach_frames", "mean_policy_frames", "log_mean_policy_video"]
 
 TAG = "video/mean_policy"
 WIDTH, HEIGHT = 160, 120
@@ -46,28 +46,35 @@ def _camera(env_name: str) -> str:
     return "side" if env_name == "reach_2dof" else "front"
 
 
-def mean_policy_frames(run: Any, trial: int = 0) -> np.ndarray:
-    """Frames ``[T//EVERY + 1, HEIGHT, WIDTH, 3]`` uint8 of one episode of ``trial``'s mean policy
-    of a :class:`pgpe_rl.train._Run` on a reach task (initial pose first)."""
+def reach_frames(env_cfg: Any, feature_map: torch.nn.Module, theta: torch.Tensor, policy: Any = None, *,
+                 seed: int = 0, horizon: int | None = None) -> np.ndarray:
+    """Frames ``[T//EVERY + 1, HEIGHT, WIDTH, 3]`` uint8 of one episode of the deterministic policy
+    θ ``[d]`` on the reach task of ``env_cfg`` (initial pose first), the env seeded with ``seed``;
+    ``policy``: the θ-policy (``None``: the linear a = Θᵀφ(s)), ``horizon``: T (``env.horizon``)."""
     from pgpe_rl.collectors import collect_linear
     from pgpe_rl.envs.render import episode_qpos, render_frames
     from pgpe_rl.train import build_env
 
-    c = run.cfg
+    with torch.random.fork_rng(devices=[]):  # whatever draws the episode makes, not the run's
+        env = build_env(env_cfg, 1)
+        try:
+            env.set_seed(int(seed))
+            batch = collect_linear(env, feature_map, theta.reshape(1, 1, -1), horizon=int(horizon or env_cfg.horizon),
+                                   gamma=env_cfg.gamma, policy=policy)
+            qpos = episode_qpos(env, batch.trajectories[0], episode=0)
+            return render_frames(env.model, qpos[::EVERY], width=WIDTH, height=HEIGHT, camera=_camera(str(env_cfg.name)))
+        finally:
+            env.close()
+
+
+def mean_policy_frames(run: Any, trial: int = 0) -> np.ndarray:
+    """Frames ``[T//EVERY + 1, HEIGHT, WIDTH, 3]`` uint8 of one episode of ``trial``'s mean policy
+    of a :class:`pgpe_rl.train._Run` on a reach task (initial pose first): :func:`reach_frames`."""
     if run.family == "pgpe":
         theta, policy = run.params.eta.detach()[trial], copy.deepcopy(run.policy)
     else:  # a = Mᵀφ(s), the linear policy of θ = M row-major (LinearPolicy's layout)
         theta, policy = run.params.mu.detach()[trial].flatten(), None
-    with torch.random.fork_rng(devices=[]):  # whatever draws the episode makes, not the run's
-        env = build_env(c.env, 1)
-        try:
-            env.set_seed(0)
-            batch = collect_linear(env, run.features, theta.reshape(1, 1, -1), horizon=c.env.horizon,
-                                   gamma=c.env.gamma, policy=policy)
-            qpos = episode_qpos(env, batch.trajectories[0], episode=0)
-            return render_frames(env.model, qpos[::EVERY], width=WIDTH, height=HEIGHT, camera=_camera(str(c.env.name)))
-        finally:
-            env.close()
+    return reach_frames(run.cfg.env, run.features, theta, policy, seed=0)
 
 
 def log_mean_policy_video(run: Any, logger: Any, step: int) -> None:
