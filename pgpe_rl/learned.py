@@ -12,7 +12,9 @@ that checkpoint (``env.normalize_obs``), and the clip to the action bounds (``en
     returns = policy.evaluate(episodes=10, seed=123)      # fresh episodes of the run's env
     policy.save_animation("hopper.gif", seed=0)            # env=gym or a reach task: one episode, rendered
 
-The REINFORCE family's mean policy (the Gaussian policy's mean action) is not rebuilt here.
+A run of the REINFORCE family ends with a Gaussian policy N(Mᵀφ(s), σ²) per trial; its learned
+policy is the mean action a = Mᵀφ(s), the linear policy of θ = M row-major (what that family's
+``eval/mean_policy_return`` scores).
 """
 
 from __future__ import annotations
@@ -170,9 +172,10 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
     else:
         raise FileNotFoundError(f"{run!r} is neither a run directory nor a checkpoint file")
     cfg = from_yaml(state["config_yaml"])
-    if cfg.algo.family != "pgpe":
-        raise ValueError(f"load_policy rebuilds the PGPE family's mean policy θ = η; this run's algo.family is {str(cfg.algo.family)!r}")
-    eta = state["loss"]["hyper_policy.eta"]
+    if cfg.algo.family == "pgpe":
+        eta = state["loss"]["hyper_policy.eta"]
+    else:  # the Gaussian policy's mean action a = Mᵀφ(s): θ = M row-major, as eval/mean_policy scores it
+        eta = state["loss"]["policy.mu"].flatten(-2)
     if isinstance(trial, bool) or not isinstance(trial, int) or not 0 <= trial < eta.shape[0]:
         raise ValueError(f"trial must be an int in [0, {eta.shape[0]}) (the run's trials); got {trial!r}")
     env = build_env(cfg.env, 1)

@@ -71,11 +71,22 @@ def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
         load_policy(point_run).evaluate(episodes=0)
 
 
-def test_the_reinforce_family_is_refused(tmp_path):
-    train(compose_cfg("env=toy", "algo=reinforce", "trials=1", "episodes=2", "eval_episodes=1", "iterations=1", *QUIET),
+@pytest.mark.parametrize("algo", ["reinforce_ob", "iw_reinforce_ob"])
+def test_a_reinforce_runs_mean_action_returns_what_the_run_scored_it(tmp_path, algo):
+    """The REINFORCE family's learned policy is the mean action a = Mᵀφ(s) (θ = M row-major); the
+    reach task is deterministic, so each trial's earns exactly the run's last eval/mean_policy return
+    (before, load_policy refused the family)."""
+    train(compose_cfg("env=reach_2dof", f"algo={algo}", "trials=2", "episodes=3", "eval_episodes=1", "iterations=2", *QUIET),
           run_dir=str(tmp_path))
-    with pytest.raises(ValueError, match="algo.family is 'reinforce'"):
-        load_policy(tmp_path)
+    ckpt = latest_checkpoint(str(tmp_path))
+    mu, scored = ckpt["loss"]["policy.mu"], ckpt["eval"]["mean_policy"][-1]
+    assert not torch.equal(mu[0], mu[1]) and abs(float(scored[0] - scored[1])) > 1e-3
+    for trial in range(2):
+        policy = load_policy(tmp_path, trial=trial)
+        assert torch.equal(policy.theta, mu[trial].flatten())
+        # the run scored it in the fused loop of the thesis' tasks, evaluate() through TorchRL's
+        # collector: the same episode up to the env's float32 rounding (~3e-8)
+        np.testing.assert_allclose(policy.evaluate(episodes=2, seed=5).numpy(), [float(scored[trial])] * 2, rtol=1e-6, atol=1e-6)
 
 
 def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
