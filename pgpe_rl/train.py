@@ -667,16 +667,64 @@ def check_config(cfg: DictConfig | TrainConfig, keep_checkpoint: bool = False) -
     return c
 
 
-def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None) -> tuple[DictConfig, dict[str, Any] | None, str]:
-    """The run's config (with ``resume``, the resumed run's own, validated), its checkpoint state
-    (None for a new run) and its directory; nothing is built or written but the directory."""
+def extend_resumed(cfg: DictConfig, state: dict[str, Any], changes: dict[str, Any] | None, run_dir: str = "<dir>") -> DictConfig:
+    """The resumed run's config ``cfg`` with the ``changes`` :data:`RESUME_OVERRIDES` allow (None or
+    empty: unchanged): ``iterations`` runs a finished run on to the new count (fewer than its
+    checkpoint has finished is refused), ``logger.progress`` only shows or hides the bar."""
+    if not changes:
+        return cfg
+    done = int(state["iteration"])
+    iterations = changes.get("iterations", cfg.iterations)
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < done:
+        raise ConfigError(
+            f"iterations={iterations!r}: the run resume={run_dir} has finished {done} iterations; "
+            f"with resume, iterations=N (N ≥ {done}) runs it on to N, and a smaller N would undo what it did"
+        )
+    cfg = cfg.copy()
+    for key, value in changes.items():
+        OmegaConf.update(cfg, key, value, merge=False)
+    validate(cfg)
+    return cfg
+
+
+#: What the command line may set beside ``resume=<dir>`` (a resumed run keeps the config it was
+#: started with): ``iterations``, to run a finished run on, and ``logger.progress``.
+RESUME_OVERRIDES = ("iterations", "logger.progress")
+
+
+def resume_overrides(overrides: Sequence[str]) -> dict[str, Any]:
+    """The :data:`RESUME_OVERRIDES` among a resumed run's command-line ``overrides``, as
+    ``{key: value}``; :class:`ConfigError` naming every other key, which a resumed run would not
+    apply (before, they were dropped without a word)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = [o for o in OverridesParser.create().parse_overrides([str(o) for o in overrides]) if o.key_or_group != "resume"]
+    other = [o.key_or_group for o in parsed if o.key_or_group not in RESUME_OVERRIDES]
+    if other:
+        raise ConfigError(
+            f"{', '.join(other)}: resume=<dir> continues the run with the config it was started with "
+            "(its config.yaml), so the command line's setting would not apply; drop it, or start a new run "
+            "(beside resume only iterations=N, to run a finished run on to N iterations, and logger.progress)"
+        )
+    return {o.key_or_group: o.value() for o in parsed}
+
+
+def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None, iterations: int | None = None,
+             progress: bool | None = None) -> tuple[DictConfig, dict[str, Any] | None, str]:
+    """The run's config (with ``resume``, the resumed run's own, validated, run on to
+    ``iterations`` if given), its checkpoint state (None for a new run) and its directory; nothing
+    is built or written but the directory."""
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg)
     validate(cfg)
     state = None
+    if (iterations is not None or progress is not None) and not cfg.resume:
+        raise ValueError("train(iterations=..., progress=...) change a resumed run (cfg.resume); a new run takes its config's")
     if cfg.resume:
         run_dir = cfg.resume
         state, cfg = _resume_state(run_dir)  # it continues as configured
+        changes = {"iterations": iterations, "logger.progress": progress}
+        cfg = extend_resumed(cfg, state, {k: v for k, v in changes.items() if v is not None}, run_dir)
         for stale in glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")):
             os.unlink(stale)  # a checkpoint write killed half-way
     run_dir = run_dir or cfg.out_dir
@@ -726,8 +774,16 @@ class _Progress:
             self.bar.close()
 
 
-def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: Sequence[int] = ()) -> TrainResult:
+def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: Sequence[int] = (),
+          iterations: int | None = None, progress: bool | None = None) -> TrainResult:
     """Run (or, with ``cfg.resume``, continue) one training run; returns its evaluation curves.
+
+    With ``cfg.resume`` the run keeps the config it was started with; ``iterations`` (≥ the
+    iterations its checkpoint has finished) runs it on to that many (``pgpe-train resume=<dir>
+    iterations=N``). It then takes the same steps as a run started with ``iterations=N``, but
+    for what a run does at its last iteration (``algo.restart.keep_best`` ends on the best search
+    there; ``algo.restart.skip_late`` holds restarts near it). ``progress`` (with ``cfg.resume``):
+    show or hide the progress bar, whatever the run was started with.
 
     Each iteration: collect → store → loss → step (:meth:`_Run.iterate`, where the options of
     :mod:`pgpe_rl.trainers.options` act after the step) → evaluate → log → checkpoint. Every
@@ -744,7 +800,7 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: 
     same config.
     pgpe_rl's own draws all come from generators of their own streams.
     """
-    cfg, state, run_dir = _prepare(cfg, run_dir)
+    cfg, state, run_dir = _prepare(cfg, run_dir, iterations, progress)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(_seed(int(cfg.seed), "torch_global"))
         return _train(cfg, state, run_dir, params_at)
@@ -764,9 +820,10 @@ def _train(cfg: DictConfig, state: dict[str, Any] | None, run_dir: str, params_a
         kept[0] = run.current_params()
     try:
         logger.log_hparams(_flat_hparams(cfg))  # once per (re)written set of event files
-        if state is None:  # the run's config, the initial policy's evaluation, checkpoint 0
+        if state is None or to_yaml(cfg) != state["config_yaml"]:  # new, or a resumed run run on (iterations=N)
             with open(os.path.join(run_dir, "config.yaml"), "w") as f:
                 f.write(to_yaml(cfg))
+        if state is None:  # the initial policy's evaluation, checkpoint 0
             logger.log(run.record_eval(0), step=0)
             save_checkpoint(run_dir, run.state(logger.history), iteration=0)
         progress = _Progress(cfg, start)
@@ -866,8 +923,11 @@ class ValidateFirst(Callback):
 
         job = _job_config(config)
         try:
-            check_config(job, keep_checkpoint=True)  # the run that follows takes the checkpoint read here
-            if not job.resume:
+            saved = check_config(job, keep_checkpoint=True)  # the run that follows takes the checkpoint read here
+            if job.resume:
+                changes = resume_overrides(OmegaConf.to_container(config.hydra.overrides.task, resolve=False))
+                extend_resumed(saved, _CHECKED[str(job.resume)][1], changes, str(job.resume))
+            else:
                 check_new_run_dir(str(job.out_dir or config.hydra.run.dir), "hydra.run.dir")
         except _REFUSED as err:
             _refuse(err)
@@ -931,7 +991,9 @@ def main() -> None:
         from hydra.core.hydra_config import HydraConfig
 
         run_dir = cfg.out_dir or HydraConfig.get().runtime.output_dir
-        res = train(cfg, run_dir=None if cfg.resume else run_dir)
+        changes = resume_overrides(HydraConfig.get().overrides.task) if cfg.resume else {}
+        res = train(cfg, run_dir=None if cfg.resume else run_dir, iterations=changes.get("iterations"),
+                    progress=changes.get("logger.progress"))
         # a resumed run has its own config, not the command line's defaults
         run_cfg = _saved_config(res.run_dir) if cfg.resume else cfg
         first, last = res.expected_return[0].mean().item(), res.expected_return[-1].mean().item()

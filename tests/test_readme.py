@@ -101,6 +101,10 @@ def test_command_is_valid(cmd):
 
         validate(OmegaConf.create(cfg) if isinstance(cfg, dict) else cfg)
         assert all(r.startswith("resume=outputs/") for r in resume)
+        if resume:  # what pgpe-train allows beside resume=<dir> (the rest it refuses)
+            from pgpe_rl.train import resume_overrides
+
+            resume_overrides(job)
         return
     if words[0] == "python" and words[1].startswith("recipes/"):
         script = os.path.join(REPO, words[1])

@@ -221,3 +221,19 @@ def test_a_sweep_over_any_key_gets_one_directory_per_job(tmp_path, capsys):
     assert "RunDirectoryError: hydra.sweep.subdir='seed${seed}' puts the jobs algo.optim.lr=0.5" in err, err
     assert f"in one directory {tmp_path / 'seed0'}" in err and "${hydra.job.num}" in err, err
     assert not list(tmp_path.iterdir())
+
+
+def test_a_setting_beside_resume_is_refused_unless_it_is_iterations_or_progress(tmp_path, capsys):
+    """A resumed run keeps the config it was started with; before, pgpe-train resume=<dir>
+    algo.optim.lr=0.3 ran the old lr and said nothing."""
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY), run_dir=str(run_dir))
+    err = _refused(capsys, f"resume={run_dir}", "algo.optim.lr=0.3", "seed=4")
+    assert "ConfigError: algo.optim.lr, seed: resume=<dir> continues the run with the config it was started with" in err, err
+    err = _refused(capsys, f"resume={run_dir}", "iterations=1")
+    assert f"iterations=1: the run resume={run_dir} has finished 2 iterations" in err, err
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        cfg = compose("config", overrides=[f"resume={run_dir}", "iterations=5", "logger.progress=false"],
+                      return_hydra_config=True)
+    ValidateFirst().on_run_start(config=cfg)  # passes: the run goes on to 5 iterations

@@ -126,3 +126,27 @@ def test_a_flipped_byte_in_the_newest_checkpoints_eta_falls_back_and_ends_bit_id
         res = train(compose_cfg(*args, f"resume={run_dir}"))
     assert torch.equal(res.params["eta"], ref.params["eta"]) and torch.equal(res.params["tau"], ref.params["tau"])
     assert torch.equal(latest_checkpoint(run_dir)["loss"]["hyper_policy.eta"], ref.params["eta"])
+
+
+def test_a_finished_run_resumed_with_more_iterations_goes_on_as_the_longer_run(tmp_path):
+    """``resume=<dir> iterations=N`` (train(..., iterations=N)) runs a finished run on: its ρ, its
+    evaluations and its logged history equal a run started with iterations=N, bit for bit, and its
+    config.yaml says N. Before, iterations=N beside resume was dropped without a word."""
+    import pytest
+
+    from pgpe_rl.config import ConfigError
+
+    args = ["env=toy", "trials=2", "episodes=4", "eval_episodes=4", "logger=none"]
+    ref = train(compose_cfg(*args, "iterations=5"), run_dir=str(tmp_path / "ref"))
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*args, "iterations=3"), run_dir=str(run_dir))
+    res = train(compose_cfg(f"resume={run_dir}"), iterations=5)
+    assert torch.equal(res.expected_return, ref.expected_return) and torch.equal(res.mean_policy_return, ref.mean_policy_return)
+    assert latest_checkpoint(str(run_dir))["history"] == latest_checkpoint(str(tmp_path / "ref"))["history"]
+    assert torch.equal(latest_checkpoint(str(run_dir))["loss"]["hyper_policy.eta"],
+                       latest_checkpoint(str(tmp_path / "ref"))["loss"]["hyper_policy.eta"])
+    assert "\niterations: 5\n" in (run_dir / "config.yaml").read_text()
+    with pytest.raises(ConfigError, match=rf"iterations=4: the run resume={run_dir} has finished 5 iterations"):
+        train(compose_cfg(f"resume={run_dir}"), iterations=4)
+    with pytest.raises(ValueError, match=r"change a resumed run"):
+        train(compose_cfg(*args), run_dir=str(tmp_path / "new"), iterations=5)
