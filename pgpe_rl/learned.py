@@ -20,6 +20,7 @@ policy is the mean action a = Mᵀφ(s), the linear policy of θ = M row-major (
 from __future__ import annotations
 
 import copy
+import math
 import os
 import warnings
 from pathlib import Path
@@ -30,7 +31,7 @@ import torch
 
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["LearnedPolicy", "load_policy", "main"]
+__all__ = ["LearnedPolicy", "load_policy", "policy_from_state", "main"]
 
 
 class LearnedPolicy:
@@ -50,6 +51,8 @@ class LearnedPolicy:
                  obs_dim: int | None = None) -> None:
         self.cfg, self.theta, self.policy, self.iteration, self.trials = cfg, theta, policy, iteration, trials
         self.obs_dim = obs_dim
+        self.render_fps: float | None = None  # the Gymnasium task's render_fps, once frames() has built it
+        self.frame_stride = 1  # the steps between two of frames()'s frames
 
     @torch.no_grad()
     def __call__(self, observation):
@@ -89,10 +92,16 @@ class LearnedPolicy:
             if not env.is_closed:
                 env.close()
 
-    def frames(self, seed: int = 0, horizon: int | None = None) -> np.ndarray:
+    def frames(self, seed: int = 0, horizon: int | None = None, *, every: int | None = 1,
+               size: tuple[int, int] | None = None, max_frames: int | None = None) -> np.ndarray:
         """One episode on ``gymnasium.make(env.id, render_mode="rgb_array")``, built as the run's
         slots are (:func:`pgpe_rl.envs.make_gym_env`'s ``env.kwargs``, time limit and flattened
-        observation): its frames ``[L + 1, H, W, 3]`` uint8, the reset's first (``env=gym`` only)."""
+        observation): its frames ``[L + 1, H, W, 3]`` uint8, the reset's first. ``every``: render
+        only every ``every``-th step (the first and the last always; ``None``: the stride that
+        plays the task's ``render_fps`` at ≤ 25 frames per second and, with ``max_frames``,
+        renders at most about that many over the horizon; kept in ``frame_stride``);
+        ``size``: ``(W, H)`` (a MuJoCo task renders at it, another is resized to it). A reach task: as the recipes' films
+        (:func:`pgpe_rl.trainers.video.reach_frames`; ``every`` and ``size`` are theirs)."""
         from pgpe_rl.config import env_kwargs
         from pgpe_rl.envs.gym import _make_one
 
@@ -104,12 +113,18 @@ class LearnedPolicy:
             return reach_frames(e, inner.feature_map, self.theta, copy.deepcopy(inner), seed=seed, horizon=horizon)
         if e.name != "gym":
             raise ValueError(f"frames and save_animation render env=gym and the reach tasks; this run's env.name is {str(e.name)!r}")
+        if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
+            raise ValueError(f"every must be a positive int or None; got {every!r}")
         steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
         where = f"env.id={str(e.id)!r} cannot be rendered"
+        kwargs = {"render_mode": "rgb_array", **steps, **env_kwargs(e)}
+        if size is not None and _is_mujoco(e.id):  # MujocoEnv renders at width × height
+            kwargs.setdefault("width", int(size[0]))
+            kwargs.setdefault("height", int(size[1]))
         try:
             with warnings.catch_warnings():  # a task not listing rgb_array may still render; frame() checks
                 warnings.filterwarnings("ignore", message=".*not in the possible render_modes")
-                env = _make_one(e.id, "env.id", {"render_mode": "rgb_array", **steps, **env_kwargs(e)})
+                env = _make_one(e.id, "env.id", kwargs)
         except TypeError as err:  # an env whose __init__ takes no render_mode
             raise ValueError(f"{where}: gymnasium.make(..., render_mode='rgb_array') raised TypeError: {err}") from err
 
@@ -121,14 +136,23 @@ class LearnedPolicy:
                 raise ValueError(f"{where}: its render() returned {type(image).__name__} "
                                  f"{'' if shape is None else tuple(shape)}, not an RGB image [H, W, 3] "
                                  f"(the task's render_modes: {modes})")
-            return image
+            return _resized(np.asarray(image, dtype=np.uint8), size)
 
+        fps = env.metadata.get("render_fps")  # a MuJoCo task sets it from its time step when built
+        self.render_fps = float(fps) if fps else None
+        if every is None:  # real time at ≤ 25 frames per second (Hopper's 125 fps: every 5th step)
+            every = max(1, math.ceil((self.render_fps or 25.0) / 25.0))
+            if max_frames:
+                every = max(every, math.ceil(int(horizon or e.horizon) / int(max_frames)))
+        self.frame_stride = every
         try:
             obs, _ = env.reset(seed=int(seed))
             out = [frame()]
-            for _ in range(int(horizon or e.horizon)):
+            for t in range(1, int(horizon or e.horizon) + 1):
                 obs, _, terminated, truncated, _ = env.step(self(np.asarray(obs, dtype=np.float64)))
-                out.append(frame())
+                end = terminated or truncated or t == int(horizon or e.horizon)
+                if t % every == 0 or end:
+                    out.append(frame())
                 if terminated or truncated:
                     break
         finally:
@@ -138,8 +162,8 @@ class LearnedPolicy:
     def save_animation(self, path: str | os.PathLike, seed: int = 0, *, fps: float | None = None,
                        every: int = 1, horizon: int | None = None, size: tuple[int, int] | None = None) -> Path:
         """:meth:`frames` as an animated GIF at ``path``, every ``every``-th frame, played in real
-        time by default (``fps``: the env's ``render_fps``), resized to ``size`` (W, H) if given."""
-        from pgpe_rl.envs.render import save_animation
+        time by default (``fps``: the task's ``render_fps``, else 30), resized to ``size`` (W, H) if given."""
+        from pgpe_rl.envs.render import MAX_GIF_FPS, save_animation
 
         frames = self.frames(seed, horizon)
         if fps is None and str(self.cfg.env.name).startswith("reach_"):
@@ -147,21 +171,32 @@ class LearnedPolicy:
 
             fps = float(FPS)  # real time: every 2nd 50 ms step is a frame
         elif fps is None:
-            import gymnasium
-
-            fps = float(gymnasium.spec(self.cfg.env.id).kwargs.get("render_fps") or 0) or 30.0
+            fps = self.render_fps or 30.0  # the task's own, as frames() found it
+            if fps / every > MAX_GIF_FPS:  # a GIF plays at most MAX_GIF_FPS: skip frames, keep real time
+                every = math.ceil(fps / MAX_GIF_FPS)
         return save_animation(frames, path, fps=fps / every, every=every, size=size)
+
+
+def _is_mujoco(env_id: str) -> bool:
+    import gymnasium
+
+    try:
+        return "mujoco" in str(gymnasium.spec(env_id).entry_point)
+    except Exception:  # an unknown id, a 'module:' id whose module is not imported yet: _make_one says why
+        return False
+
+
+def _resized(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    if size is None or (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(image).resize(tuple(int(v) for v in size), Image.Resampling.LANCZOS))
 
 
 def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
     """Trial ``trial``'s mean policy from ``run``: a run directory (its newest checkpoint) or a
     checkpoint file (``<run>/checkpoints/ckpt_*.pt``)."""
-    from pgpe_rl.collectors import episode_policy
-    from pgpe_rl.collectors.torchrl_collect import _observation_dim
-    from pgpe_rl.config import EPISODE_TASKS, from_yaml
-    from pgpe_rl.envs import ObservationNormalizer
-    from pgpe_rl.train import _worker_policy, build_env, build_features
-
     run = os.fspath(run)
     if os.path.isdir(run):
         state = latest_checkpoint(run)
@@ -171,6 +206,18 @@ def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
         state = load_checkpoint(run)
     else:
         raise FileNotFoundError(f"{run!r} is neither a run directory nor a checkpoint file")
+    return policy_from_state(state, trial)
+
+
+def policy_from_state(state: dict[str, Any], trial: int = 0) -> LearnedPolicy:
+    """Trial ``trial``'s mean policy from a checkpoint's ``state`` (:func:`load_policy`), of which
+    it reads ``config_yaml``, ``loss``, ``episode_task`` (the normaliser) and ``iteration``."""
+    from pgpe_rl.collectors import episode_policy
+    from pgpe_rl.collectors.torchrl_collect import _observation_dim
+    from pgpe_rl.config import EPISODE_TASKS, from_yaml
+    from pgpe_rl.envs import ObservationNormalizer
+    from pgpe_rl.train import _worker_policy, build_env, build_features
+
     cfg = from_yaml(state["config_yaml"])
     if cfg.algo.family == "pgpe":
         eta = state["loss"]["hyper_policy.eta"]

@@ -939,7 +939,6 @@ class ValidateFirst(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         from hydra.core.global_hydra import GlobalHydra
-
         from omegaconf import open_dict
 
         loader = GlobalHydra.instance().config_loader()

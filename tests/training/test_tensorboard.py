@@ -191,7 +191,7 @@ def test_reach_videos_do_not_change_the_run(tmp_path, algo):
     assert _tb_images(str(tmp_path / "off" / "tb")) == []
 
 
-def test_videos_every_k_iterations_and_the_last_on_reach_tasks_only(tmp_path):
+def test_videos_every_k_iterations_and_the_last_on_reach_and_gym_tasks_only(tmp_path):
     train(_reach_cfg("logger.video_every=2", "iterations=5"), str(tmp_path / "reach"))
     assert [e.step for e in _tb_images(str(tmp_path / "reach" / "tb"))] == [2, 4, 5]
     train(compose_cfg("env=toy", "trials=1", "episodes=2", "iterations=2", "eval_episodes=1", "logger.progress=false",
@@ -254,3 +254,48 @@ def test_video_every_is_validated():
     assert compose_cfg("logger=none").logger.video_every is None
     with pytest.raises(Exception, match="logger.video_every"):  # not an integer: refused while composing
         compose_cfg("logger.video_every=1.5")
+
+
+def _gym_cfg(*extra: str):
+    return compose_cfg("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=30", "env.normalize_obs=true", "trials=2",
+                       "episodes=4", "iterations=2", "eval_episodes=1", "logger.progress=false", "logger.plot=false",
+                       "logger.csv=false", *extra)
+
+
+def test_gym_videos_show_the_mean_policy_in_real_time_and_do_not_change_the_run(tmp_path):
+    """env=gym runs log the video too (before: reach tasks only): trial 0's mean policy as
+    load_policy rebuilds it from that iteration's checkpoint, rendered by Gymnasium at 160x160
+    every k-th step, k the smallest that plays the task's render_fps (InvertedPendulum: 25) at
+    ≤ 25 fps; the run's numbers are those of the same run without videos."""
+    pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+    from pgpe_rl.learned import load_policy
+
+    on = train(_gym_cfg("logger.video_every=1"), str(tmp_path / "on"))
+    off = train(_gym_cfg("logger.video_every=null"), str(tmp_path / "off"))
+    for key in on.params:
+        assert torch.equal(on.params[key], off.params[key]), key
+    assert torch.equal(on.mean_policy_return, off.mean_policy_return)
+    events = _tb_images(str(tmp_path / "on" / "tb"))
+    assert [e.step for e in events] == [1, 2] and all((e.width, e.height) == (160, 160) for e in events)
+    want = load_policy(tmp_path / "on").frames(seed=0, every=None, size=(160, 160))  # the checkpoint of iteration 2
+    got = _gif_frames(events[-1].encoded_image_string)
+    assert 2 <= len(got) <= len(want) and _tb_images(str(tmp_path / "off" / "tb")) == []
+    # the episode's last pose, up to the GIF's palette (a policy other than trial 0's ends elsewhere)
+    assert np.abs(got[-1].astype(int) - want[-1].astype(int)).mean() < 0.5  # measured 0.07; trial 1's: 2.0
+    other = load_policy(tmp_path / "on", trial=1).frames(seed=0, every=None, size=(160, 160))
+    assert np.abs(got[-1].astype(int) - other[-1].astype(int)).mean() > np.abs(got[-1].astype(int) - want[-1].astype(int)).mean()
+    with open(tmp_path / "on" / "videos" / "mean_policy" / "000002.gif", "rb") as f:
+        assert f.read() == events[-1].encoded_image_string
+
+
+def test_a_gym_task_that_cannot_render_is_skipped_with_a_warning(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+    import pgpe_rl.learned as learned
+
+    def broken(*args, **kwargs):
+        raise ValueError("env.id='InvertedPendulum-v5' cannot be rendered: no GL")
+
+    monkeypatch.setattr(learned.LearnedPolicy, "frames", broken)
+    with pytest.warns(RuntimeWarning, match=r"logger\.video_every=1: no video of the mean policy \(env\.id='InvertedPendulum-v5' cannot be rendered"):
+        res = train(_gym_cfg("logger.video_every=1"), str(tmp_path))
+    assert res.params and _tb_images(str(tmp_path / "tb")) == []
