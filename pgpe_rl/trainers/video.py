@@ -107,8 +107,9 @@ def gym_frames(run: Any, step: int) -> tuple[np.ndarray, float]:
 def log_mean_policy_video(run: Any, logger: Any, step: int) -> None:
     """After iteration ``step``: the mean policy's video, if :func:`video_due`. Without an
     offscreen OpenGL backend, or on a Gymnasium task that cannot render (no ``rgb_array``, a
-    renderer not installed), the video is skipped with a warning (the run goes on)."""
-    if not video_due(run.cfg, step):
+    renderer not installed: Pendulum-v1 without pygame), the run goes on without videos, after one
+    warning."""
+    if not video_due(run.cfg, step) or getattr(run, "videos_failed", False):
         return
     from pgpe_rl.envs.render import RenderError
 
@@ -121,6 +122,7 @@ def log_mean_policy_video(run: Any, logger: Any, step: int) -> None:
         if not (gym or isinstance(err, RenderError)):
             raise
         warnings.warn(f"logger.video_every={run.cfg.logger.video_every}: no video of the mean policy ({err}); "
-                      "logger.video_every=null switches the videos off", RuntimeWarning, stacklevel=2)
+                      "this run logs no more (logger.video_every=null switches the videos off)", RuntimeWarning, stacklevel=2)
+        run.videos_failed = True  # one warning per run: what failed once (a renderer not installed) fails again
         return
     logger.log_video(TAG, frames, step, fps=fps)

@@ -296,6 +296,7 @@ def test_a_gym_task_that_cannot_render_is_skipped_with_a_warning(tmp_path, monke
         raise ValueError("env.id='InvertedPendulum-v5' cannot be rendered: no GL")
 
     monkeypatch.setattr(learned.LearnedPolicy, "frames", broken)
-    with pytest.warns(RuntimeWarning, match=r"logger\.video_every=1: no video of the mean policy \(env\.id='InvertedPendulum-v5' cannot be rendered"):
+    with pytest.warns(RuntimeWarning, match=r"logger\.video_every=1: no video of the mean policy \(env\.id='InvertedPendulum-v5' cannot be rendered") as record:
         res = train(_gym_cfg("logger.video_every=1"), str(tmp_path))
     assert res.params and _tb_images(str(tmp_path / "tb")) == []
+    assert len([w for w in record if "no video" in str(w.message)]) == 1  # one warning, not one per iteration

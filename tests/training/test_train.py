@@ -91,7 +91,10 @@ def test_mlp_policy_trains(tmp_path):
 def test_gymnasium_env_through_torchrl_collector(tmp_path):
     """End-to-end on Pendulum-v1 (continuous actions) through TorchRL's Collector
     (``EpisodeCollector``; ``tests/training/test_gym_runs.py`` has the tasks that end early)."""
-    cfg = compose_cfg("env=gym_pendulum", "env.horizon=20", "trials=2", "episodes=4", "iterations=3", "eval_episodes=2", "logger.progress=false")
+    # no videos: Pendulum renders through pygame, which the test extra does not install (its
+    # warning is tests/training/test_tensorboard.py's)
+    cfg = compose_cfg("env=gym_pendulum", "env.horizon=20", "trials=2", "episodes=4", "iterations=3", "eval_episodes=2",
+                      "logger.progress=false", "logger.video_every=null")
     res = train(cfg, run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, 3)  # linear policy on the 3-D observation
     assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (4, 2)
