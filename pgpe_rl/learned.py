@@ -31,7 +31,7 @@ import torch
 
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["LearnedPolicy", "load_policy", "policy_from_state", "main"]
+__all__ = ["LearnedPolicy", "can_render", "load_policy", "policy_from_state", "main"]
 
 
 class LearnedPolicy:
@@ -103,7 +103,7 @@ class LearnedPolicy:
         ``size``: ``(W, H)`` (a MuJoCo task renders at it, another is resized to it). A reach task: as the recipes' films
         (:func:`pgpe_rl.trainers.video.reach_frames`; ``every`` and ``size`` are theirs)."""
         from pgpe_rl.config import env_kwargs
-        from pgpe_rl.envs.gym import _make_one
+        from pgpe_rl.envs.gym import _make_one, is_mujoco_task
 
         e = self.cfg.env
         if str(e.name).startswith("reach_"):  # the thesis' humanoid: MuJoCo's offscreen renderer
@@ -111,14 +111,14 @@ class LearnedPolicy:
 
             inner = self.policy.policy
             return reach_frames(e, inner.feature_map, self.theta, copy.deepcopy(inner), seed=seed, horizon=horizon)
-        if e.name != "gym":
+        if not can_render(e.name):
             raise ValueError(f"frames and save_animation render env=gym and the reach tasks; this run's env.name is {str(e.name)!r}")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 1):
             raise ValueError(f"every must be a positive int or None; got {every!r}")
         steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
         where = f"env.id={str(e.id)!r} cannot be rendered"
         kwargs = {"render_mode": "rgb_array", **steps, **env_kwargs(e)}
-        if size is not None and _is_mujoco(e.id):  # MujocoEnv renders at width × height
+        if size is not None and is_mujoco_task(e.id):  # MujocoEnv renders at width × height
             kwargs.setdefault("width", int(size[0]))
             kwargs.setdefault("height", int(size[1]))
         try:
@@ -177,13 +177,11 @@ class LearnedPolicy:
         return save_animation(frames, path, fps=fps / every, every=every, size=size)
 
 
-def _is_mujoco(env_id: str) -> bool:
-    import gymnasium
-
-    try:
-        return "mujoco" in str(gymnasium.spec(env_id).entry_point)
-    except Exception:  # an unknown id, a 'module:' id whose module is not imported yet: _make_one says why
-        return False
+def can_render(env_name: str) -> bool:
+    """Whether :meth:`LearnedPolicy.frames` renders a run of ``env.name``: an ``env=gym`` task
+    (Gymnasium's ``rgb_array``) or a reach task (MuJoCo's offscreen renderer)."""
+    name = str(env_name)
+    return name == "gym" or name.startswith("reach_")
 
 
 def _resized(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
@@ -272,9 +270,8 @@ def parser():
 def _evaluate_run(args) -> None:
     try:
         first = load_policy(args.run, 0 if args.trial is None else args.trial)
-        name = str(first.cfg.env.name)
-        if args.gif and name != "gym" and not name.startswith("reach_"):
-            raise ValueError(f"--gif renders env=gym and the reach tasks; this run's env.name is {name!r}")
+        if args.gif and not can_render(first.cfg.env.name):  # before the evaluation, not after it
+            raise ValueError(f"--gif renders env=gym and the reach tasks; this run's env.name is {str(first.cfg.env.name)!r}")
         trials = [args.trial] if args.trial is not None else range(first.trials)
         print(f"{first.cfg.algo.name} on {first.cfg.env.name}, checkpoint of iteration {first.iteration}: "
               f"return of the mean policy over {args.episodes} episodes (seed {args.seed})")

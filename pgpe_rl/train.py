@@ -744,9 +744,7 @@ def check_new_run_dir(run_dir: str, field: str = "the run directory") -> None:
     """Refuse to start a new run in ``run_dir`` if it holds a run's checkpoints: the new run would
     overwrite them one by one, and where the old run went further, its newer checkpoints would stay
     beside the new run's and be the ones ``resume`` and ``load_policy`` read."""
-    from pgpe_rl.checkpoint import _list
-
-    found = _list(run_dir) if os.path.isdir(os.path.join(run_dir, "checkpoints")) else []
+    found = _checkpoint_list(run_dir)  # [] without a checkpoints/ directory
     if found:
         raise RunDirectoryError(
             f"{field} {run_dir} already holds a run (checkpoints of iterations {found[0][0]}-{found[-1][0]}); a new "

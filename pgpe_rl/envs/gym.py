@@ -43,7 +43,7 @@ from torchrl.envs import EnvBase
 
 from pgpe_rl._optional import require
 
-__all__ = ["GymEpisodesEnv", "GymSpaceError", "make_gym_env", "check_gym_id"]
+__all__ = ["GymEpisodesEnv", "GymSpaceError", "make_gym_env", "check_gym_id", "is_mujoco_task"]
 
 
 class GymSpaceError(ValueError):
@@ -83,6 +83,16 @@ def _check_action_space(space: Any, field: str, env_id: str) -> None:
         )
 
 
+def is_mujoco_task(env_id: str) -> bool:
+    """Whether Gymnasium's registry has ``env_id`` as one of its MuJoCo tasks (its entry point);
+    False for an id it does not know yet (a ``module:`` id whose module is not imported)."""
+    gym = require("gymnasium")
+    try:
+        return "mujoco" in str(gym.spec(env_id).entry_point)
+    except Exception:  # NameNotFound and the like, or the import of a 'module:' id's module
+        return False
+
+
 def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
     gym = require("gymnasium")
     module_name, sep, _ = env_id.partition(":") if isinstance(env_id, str) else ("", "", "")
@@ -100,12 +110,8 @@ def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
     try:
         env = gym.make(env_id, **make_kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:
-        try:
-            entry = str(gym.spec(env_id).entry_point)
-        except gym.error.Error:
-            entry = ""
         hint = ("; Gymnasium's MuJoCo tasks need pip install -c constraints.txt 'gymnasium[mujoco]'"
-                if "mujoco" in entry else "")
+                if is_mujoco_task(env_id) else "")
         raise ModuleNotFoundError(f"{field}={env_id!r} needs a package that is not installed ({err}){hint}") from err
     except gym.error.Error as err:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         raise GymSpaceError(f"{field}={env_id!r} is not a Gymnasium id this install knows: {err}") from err

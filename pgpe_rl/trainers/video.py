@@ -46,9 +46,10 @@ def video_due(cfg: Any, step: int) -> bool:
     """Whether iteration ``step`` (1-based) logs a video: ``logger.video_every`` is set,
     TensorBoard is on, the task is a reach task or ``env=gym`` (of the PGPE family, whose runs
     :func:`pgpe_rl.learned.policy_from_state` rebuilds), and ``step`` is a multiple of it or the last."""
+    from pgpe_rl.learned import can_render
+
     k = cfg.logger.video_every
-    name = str(cfg.env.name)
-    if k is None or not cfg.logger.tensorboard or not (name.startswith("reach_") or name == "gym"):
+    if k is None or not cfg.logger.tensorboard or not can_render(cfg.env.name):
         return False
     return step % k == 0 or step == cfg.iterations
 
