@@ -24,6 +24,10 @@ same numbers for any thread count: two threads take one range from its two ends,
 serial, GIL-free call, and meet where their speeds put them (:func:`_pass`). Floating-point semantics are IEEE except that
 sums may be reassociated (``fastmath={"reassoc", "contract"}``: vectorised reductions and fused
 multiply-adds), so NaN and ±inf propagate as in torch, which the caller's input check relies on.
+No reassociated sum sits in a loop that also stores: LLVM vectorises such a loop behind a runtime
+check that the stored array lies apart from the ones read, and where the check fails (malloc put the
+scratch row just after an input row) the scalar loop sums in another order, which made the bits
+depend on where memory lay (``tests/estimators/test_fused_numba.py`` reads the IR for it).
 """
 
 from __future__ import annotations
@@ -53,10 +57,16 @@ def _kernel(fn=None):
     fn = _pass if fn is None else fn
     k = _KERNELS.get(fn.__name__)
     if k is None:
-        import numba
-
-        k = _KERNELS[fn.__name__] = numba.njit(nogil=True, cache=True, fastmath=_FLAGS, error_model="numpy")(fn)
+        k = _KERNELS[fn.__name__] = compile_kernel(fn)
     return k
+
+
+def compile_kernel(fn, cache: bool = True):
+    """``fn`` as numba compiles every kernel here (GIL-free, ``_FLAGS``, numpy's division);
+    ``cache=False`` keeps its LLVM IR inspectable (tests/estimators/test_fused_numba.py)."""
+    import numba
+
+    return numba.njit(nogil=True, cache=cache, fastmath=_FLAGS, error_model="numpy")(fn)
 
 
 def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, q1, back, claimed, log_w, sq, trunc,
@@ -101,9 +111,15 @@ def _pass(th, eta, tinv, tinv2, tsum, c_log, log_q, ret, log_c, clip, rows, q0, 
             for r in range(nr):
                 s_y = th.dtype.type(0.0)
                 s_q = th.dtype.type(0.0)
+                # z first, its sums in a loop of its own that stores nothing: a loop that stores
+                # and reduces is vectorised behind a runtime check that the stored row lies apart
+                # from the rows it reads, and where malloc put zb just after one of them, the
+                # check sent the sums to the scalar loop, another order: other bits, by address
+                # (tests/estimators/test_fused_numba.py)
                 for j in range(d):
-                    z = (th[t, i + r, j] - eta[t, j]) * tinv[t, j]
-                    zb[r, j] = z
+                    zb[r, j] = (th[t, i + r, j] - eta[t, j]) * tinv[t, j]
+                for j in range(d):
+                    z = zb[r, j]
                     y = z * z - one
                     s_y += y
                     s_q += (y + y * y) * tinv2[t, j]
