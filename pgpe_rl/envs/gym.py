@@ -32,6 +32,7 @@ Gymnasium's ``FlattenObservation``. The env writes ``"observation"``, ``"reward"
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from typing import Any
 
@@ -100,12 +101,12 @@ def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
         from pgpe_rl.envs.factory import import_module_here
 
         try:
-            import_module_here(module_name)  # also from the directory pgpe-train was started in
+            import_module_here(module_name)  # also from the current directory
         except ModuleNotFoundError as err:
             raise GymSpaceError(
                 f"{field}={env_id!r}: cannot import module {module_name!r} ({err}); a 'module:Name-v0' id "
-                "imports the module that registers Name-v0 (installed, or in the directory pgpe-train "
-                "is started from)"
+                "imports the module that registers Name-v0 (installed, or in the current directory: the "
+                f"one pgpe-train or pgpe-eval is started from; here {os.getcwd()!r})"
             ) from err
     try:
         env = gym.make(env_id, **make_kwargs)

@@ -209,5 +209,6 @@ def test_a_module_colon_id_registered_by_a_module_in_the_working_directory_is_fo
 def test_a_module_colon_id_whose_module_is_missing_names_the_field_and_the_module(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(GymSpaceError, match=r"env\.id='pgpe_rl_no_such_module:Walk-v0': cannot import module "
-                                             r"'pgpe_rl_no_such_module'"):
+                                             r"'pgpe_rl_no_such_module'") as err:
         make_gym_env("pgpe_rl_no_such_module:Walk-v0", 1)
+    assert f"here {str(tmp_path)!r}" in str(err.value)  # the directory it looked in
