@@ -393,8 +393,8 @@ class _PeerRestarts:
     """IW-PGPE-OB+'s restart rule around a peer's searcher, for one seed: after ``patience``
     iterations whose sampled returns beat none of the search's own best, the search restarts from
     a fresh centre ~ N(0, I) (the peer's own constructor, τ₀ again); the best ended search (the
-    mean return of the iteration it ended at) is kept and the run ends on it where the last search
-    has not done better. The library's own functions on a batch of one:
+    mean return of the iteration it ended at) is kept and the run ends on it where it scored
+    strictly higher than the last search. The library's own functions on a batch of one:
     ``pgpe_rl.estimators.stagnation_restart`` and ``keep_best_search``."""
 
     def __init__(self, patience: int, dim: int, seed: int):
@@ -492,8 +492,8 @@ def run_evotorch(task: Task, ev: Evaluator, eta0: torch.Tensor, lr: float, base_
 def _peer_result(ev: Evaluator, label: str, setting: str, restarters: list, final: torch.Tensor, curve: torch.Tensor,
                  wall: float, base_seed: int) -> Result:
     """A peer's Result from its curve ``[I+1, S]`` and final ``(centre, stdev)`` ``[2, S, d]``. With
-    restarts, each seed first goes back to its best ended search where the last search has not
-    done better, and the mean policy it ends on is evaluated (the curve's last point, a test
+    restarts, each seed first goes back to its best ended search where that scored strictly higher
+    than the last search, and the mean policy it ends on is evaluated (the curve's last point, a test
     episode as every one)."""
     iters, seeds = curve.shape[0] - 1, curve.shape[1]
     if restarters[0] is not None:

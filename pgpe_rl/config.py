@@ -212,7 +212,7 @@ class RestartConfig:
     # against its own best return, not the run's (the optimizer's state is kept)
     fresh_eta: bool = False
     # keep the best ended search (η, τ and the mean return of the iteration it ended at) and end
-    # the run on it where the last search has not done better (IPOP-CMA-ES returns its best too)
+    # the run on it where it beats the last search (a tie stays; IPOP-CMA-ES returns its best too)
     keep_best: bool = False
     # an iteration that samples the search's best return again (above the lowest it has sampled)
     # counts as a rise: a search on a return cap (InvertedPendulum's 1000) is not restarted off it.

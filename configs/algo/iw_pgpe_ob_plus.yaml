@@ -32,8 +32,8 @@ explore:
   tau_max: 8.0
 # A trial whose search has not found a better sampled return for 5 iterations restarts from a
 # fresh η ~ N(0, I) with τ ← max(τ, τ₀) (IPOP-CMA-ES's restarts, without the growing
-# population); the best ended search is kept and the run ends on it where the last search has
-# not done better. On reach-2dof a quarter to a half of the searches converge to a local optimum
+# population); the best ended search is kept and the run ends on it where it scored strictly
+# higher than the last search. On reach-2dof a quarter to a half of the searches converge to a local optimum
 # (the hand ~8 cm from the target, τ near its floor after ~15 iterations); chosen on 20
 # reach-2dof tuning seeds: P = 5 reached the threshold on 100 % (median 110 episodes) against
 # 75 % without restarts; P = 3, 4, 6 and 8: 100, 100, 100 and 90 % (medians 195, 150, 110, 110).

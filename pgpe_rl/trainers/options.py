@@ -186,8 +186,8 @@ class Restarts:
     ``fresh_eta`` the restart also re-draws η ~ N(0, eta0_std²) from the run's ``"restart"``
     stream (a new search, judged against its own best); with ``keep_best`` the best ended search
     (η, τ and the mean return of the iteration it ended at, ``keep_best_search``) is kept, and the
-    last iteration (``last_iteration``) ends each trial on it where the last search has not done
-    better.
+    last iteration (``last_iteration``) ends each trial on it where it scored strictly higher than
+    the last search (on a tie the trial stays on its last search).
 
     With ``ties_are_progress`` an iteration that samples the search's best return again, where
     that best is above the lowest return the search has sampled, counts as a rise

@@ -41,9 +41,14 @@ def test_map_is_identity_until_refresh_then_frozen(gen):
     norm.update(obs, mask)
     assert torch.equal(norm(s), s)  # update alone does not move the applied map
     moved = norm.refresh()
-    assert moved.shape == (1,) and moved.item() > 0
     states = obs[mask]
-    want = (s - states.mean(0)) / states.var(0, unbiased=False).sqrt()
+    std = states.var(0, unbiased=False).sqrt()
+    # how far the map moved from the identity (loc 0, scale 1): the largest over coordinates of
+    # |Δloc|/scale + |log(scale′/scale)|, what env.normalizer_clear_shift is compared with
+    per_coordinate = states.mean(0).abs() + std.log().abs()
+    assert moved.shape == (1,) and per_coordinate.amax() > per_coordinate.mean() * 1.01
+    torch.testing.assert_close(moved[0], per_coordinate.amax(), rtol=1e-12, atol=0)
+    want = (s - states.mean(0)) / std
     torch.testing.assert_close(norm(s), want, rtol=1e-12, atol=1e-12)
     before = norm(s)
     norm.update(obs2, mask2)

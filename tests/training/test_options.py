@@ -167,12 +167,12 @@ def test_restarts_with_ties_as_progress_leave_a_search_on_a_return_cap_and_resta
 
 
 # ---------------------------------------------------------------------------- Restarts
-def _restart_case(fresh_eta, keep_best, last_iteration=3, skip_late=False):
+def _restart_case(fresh_eta, keep_best, last_iteration=3, skip_late=False, last_returns=(1.0, 1.0)):
     hp = GaussianHyperPolicy(torch.tensor([[0.5], [-0.7]], dtype=D64), 0.05)
     opt = Restarts(hp, patience=2, tau0=1.0, fresh_eta=fresh_eta, keep_best=keep_best, eta0_std=1.0, seed=7,
                    last_iteration=last_iteration, skip_late=skip_late)
     # trial 0 beats its best every iteration; trial 1 not after its first: it restarts at iteration 2
-    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [4.5, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], [1.0, 1.0]]]
+    seq = [[[1.0, 0.0], [5.0, 4.0]], [[2.0, 0.0], [4.5, 1.0]], [[3.0, 0.0], [4.0, 4.9]], [[4.0, 0.0], list(last_returns)]]
     outs = [opt.after_step(_Stand(hp), _records(r, it), None, {}) for it, r in enumerate(seq)]
     return hp, opt, outs
 
@@ -216,6 +216,18 @@ def test_restarts_keep_best_end_each_trial_on_its_best_ended_search():
     assert outs[-1]["ended_on_best"].tolist() == [False, True]
     assert torch.equal(hp.eta.detach(), torch.tensor([[0.5], [-0.7]], dtype=D64))
     assert torch.equal(hp.tau.detach(), torch.tensor([[0.05], [0.05]], dtype=D64))
+
+
+def test_restarts_keep_best_a_tie_stays_on_the_last_search():
+    """Sent back only where the kept search scored strictly higher: trial 1's last search scores
+    mean(4, 4.9) = 4.45, its kept one the same, and it stays on the last (its fresh η, τ = τ₀),
+    as keep_best_search keeps the incumbent on a tie: neither replaces the other on equal scores."""
+    hp, opt, outs = _restart_case(fresh_eta=True, keep_best=True, last_returns=(4.0, 4.9))
+    assert opt.incumbent[0].tolist() == [-math.inf, 4.45]
+    assert outs[-1]["ended_on_best"].tolist() == [False, False]
+    fresh = torch.randn((2, 1), generator=derived_generator(7, "restart", 2), dtype=D64)
+    assert torch.equal(hp.eta.detach(), torch.tensor([[0.5], [fresh[1, 0].item()]], dtype=D64))
+    assert torch.equal(hp.tau.detach(), torch.tensor([[0.05], [1.0]], dtype=D64))
 
 
 def test_restarts_end_nowhere_before_the_last_iteration():
