@@ -287,8 +287,14 @@ def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
         raise ValueError(f"features_action must have shape [*B, N, ℓ, k] = {[*batch, n, ell, k]}; got {tuple(fa.shape)}")
     if asq.shape != (*batch, n, k):
         raise ValueError(f"action_sq must have shape [*B, N, k] = {[*batch, n, k]}; got {tuple(asq.shape)}")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps (T) must be an int >= 1; got {steps!r}")
+    if isinstance(steps, torch.Tensor):  # per trajectory: episodes that end early
+        if steps.shape != (*batch, n) or steps.dtype.is_floating_point or steps.dtype == torch.bool:
+            raise ValueError(f"steps (T per trajectory) must be an integer tensor of shape [*B, N] = {[*batch, n]}; "
+                             f"got {steps.dtype} {tuple(steps.shape)}")
+        if not bool((steps >= 1).all()):
+            raise ValueError(f"steps (T per trajectory) must be >= 1; got min {int(steps.min())}")
+    elif isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps (T) must be an int >= 1 or an integer tensor [*B, N]; got {steps!r}")
     if not bool((sigma > 0).all()):
         raise ValueError(f"sigma must be > 0 everywhere; got min {sigma.min().item()!r}")
     for name, x in (("gram", gram), ("features_action", fa), ("action_sq", asq)):
@@ -300,16 +306,20 @@ def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
     return n
 
 
-def _terms(stats, steps: int, mu: torch.Tensor, sigma: torch.Tensor) -> StatisticsTerms:
+def _terms(stats, steps: int | torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor) -> StatisticsTerms:
     gram, fa, asq = stats
+    t_n = steps  # per-trajectory T [*B, N]: [*B, N, 1] against the k columns
+    if isinstance(steps, torch.Tensor):
+        steps = steps.to(mu.dtype)
+        t_n = steps.unsqueeze(-1)
     mu_n = mu.unsqueeze(-3)  # [*B, 1, ℓ, k]
     resid_cross = fa - gram @ mu_n  # Σₜ φₜ (aₜ − Mᵀφₜ)ᵀ, [*B, N, ℓ, k]
     # Q = A − 2 MᵀB + MᵀGM = A − Mᵀ(B + (B − GM)), per column: [*B, N, k]
     q = asq - (mu_n * (fa + resid_cross)).sum(-2)
     sigma_n = sigma.unsqueeze(-2)  # [*B, 1, k]
     sigma2 = sigma_n.square()
-    log_prob = (-0.5 * q / sigma2 - steps * sigma_n.log()).sum(-1) - steps * mu.shape[-1] * _LOG_SQRT_2PI
-    return StatisticsTerms(log_prob, resid_cross / sigma2.unsqueeze(-2), (q - steps * sigma2) / (sigma2 * sigma_n))
+    log_prob = (-0.5 * q / sigma2 - t_n * sigma_n.log()).sum(-1) - steps * mu.shape[-1] * _LOG_SQRT_2PI
+    return StatisticsTerms(log_prob, resid_cross / sigma2.unsqueeze(-2), (q - t_n * sigma2) / (sigma2 * sigma_n))
 
 
 def statistics_terms(
@@ -325,7 +335,9 @@ def statistics_terms(
 
     Args:
         stats: (G, B, A) of :func:`trajectory_statistics`.
-        steps: T, the steps every trajectory has.
+        steps: T, the steps every trajectory has, or T per trajectory ``[*B, N]`` (an integer
+            tensor: episodes that end early, their steps after the end zero in the statistics'
+            inputs, so that the sums run over the steps taken).
         mu, sigma: see the module docstring.
         sample_log_prob: Σₜ log π(aₜ|sₜ; θ′) ``[*B, N]`` for the log-weights, or ``None``.
 

@@ -129,6 +129,43 @@ def test_autograd_of_the_log_likelihood_is_the_closed_form_score(gen):
     _close(g_sigma, (w[..., None] * terms.score_sigma).sum(-2))
 
 
+def test_per_trajectory_steps_are_the_sums_over_the_steps_taken(gen):
+    """Episodes that end early (env=gym): trajectory n took Lₙ ≤ T steps, its steps after the end
+    zero in φ and a. With steps = L ``[*B, N]`` every term is that of the trajectory cut at Lₙ:
+    the log-likelihood Σ_{t<Lₙ} log π (policy_log_prob over the steps taken), the scores
+    autograd's gradient of it, the log-weights against the behaviour policy's Σ_{t<Lₙ} log π′,
+    and b*; with every Lₙ = T the bits of steps = T. A padded step counted as taken would add
+    −log σ − ½ log 2π to the likelihood and −1/σ to the σ-score."""
+    a, f, mu, sigma, _, _ = _problem(gen, n=7, t=6)
+    length = torch.tensor([[6, 1, 3, 5, 2, 6, 4], [2, 6, 6, 1, 3, 3, 5]])
+    taken = torch.arange(6) < length.unsqueeze(-1)  # [*B, N, T]
+    a, f = a * taken.unsqueeze(-1), f * taken.unsqueeze(-1)
+    mu_b = mu + 0.3
+    sigma_b = sigma * 1.2
+    log_q = (policy_log_prob(a, f, mu_b, sigma_b) * taken).sum(-1)
+    returns = torch.randn(length.shape, generator=gen, dtype=D64)
+    stats = trajectory_statistics(a, f)
+    mu_g, sigma_g = mu.clone().requires_grad_(), sigma.clone().requires_grad_()
+    terms = statistics_terms(stats, length, mu_g, sigma_g, log_q)
+    want = (policy_log_prob(a, f, mu_g, sigma_g) * taken).sum(-1)
+    _close(terms.log_prob, want)
+    _close(terms.log_weights, want - log_q)
+    w = torch.randn(length.shape, generator=gen, dtype=D64)
+    g_mu, g_sigma = torch.autograd.grad((w * want).sum(), (mu_g, sigma_g))
+    _close((w[..., None, None] * terms.score_mu).sum(-3), g_mu)
+    _close((w[..., None] * terms.score_sigma).sum(-2), g_sigma)
+    # b* over the scores of the cut trajectories (as reinforce_optimal_baseline's formula)
+    q = terms.score_mu.detach().square().sum((-1, -2)) + terms.score_sigma.detach().square().sum(-1)
+    _close(statistics_optimal_baseline(stats, length, mu, sigma, returns), (q * returns).sum(-1) / q.sum(-1))
+    full = torch.full_like(length, 6)
+    for x, y in zip(statistics_terms(stats, full, mu, sigma, log_q), statistics_terms(stats, 6, mu, sigma, log_q)):
+        assert torch.equal(x, y)
+    with pytest.raises(ValueError, match=r"steps \(T per trajectory\) must be >= 1"):
+        statistics_terms(stats, length - 1, mu, sigma)
+    with pytest.raises(ValueError, match=r"must be an integer tensor of shape \[\*B, N\] = \[2, 7\]"):
+        statistics_terms(stats, length[:, :3], mu, sigma)
+
+
 class _LogProbClosedForm(torch.autograd.Function):
     """statistics_log_prob with the closed-form scores as its backward: gradcheck then tests the
     scores against finite differences of the log-likelihood."""
@@ -218,7 +255,7 @@ def test_errors_name_the_field(gen):
     with pytest.raises(ValueError, match=r"action_sq must have shape \[\*B, N, k\] = \[2, 7, 2\]"):
         statistics_terms((gram, fa, asq[:, :3]), 6, mu, sigma)
     for steps in (0, 2.0, True):
-        with pytest.raises(ValueError, match=r"steps \(T\) must be an int >= 1; got"):
+        with pytest.raises(ValueError, match=r"steps \(T\) must be an int >= 1 or an integer tensor \[\*B, N\]; got"):
             statistics_terms(stats, steps, mu, sigma)
     with pytest.raises(ValueError, match=r"sigma must be > 0 everywhere; got min -1\.0"):
         statistics_terms(stats, 6, mu, torch.full_like(sigma, -1.0))
