@@ -237,11 +237,13 @@ class _Run:
 
             eval_slots = eval_round(2 * self.e, self.n)
         self.eval_env = self.train_env if self.gym_remote else build_env(e, self.m * eval_slots)
-        self.eval_env_mean = build_env(e, self.m * self.mean_episodes) if self.family == "reinforce" else None
+        # the REINFORCE family's mean-action episodes; on a task whose episodes end early they run
+        # in the evaluation env's rounds (EpisodeTaskCollection.evaluate)
+        self.eval_env_mean = build_env(e, self.m * self.mean_episodes) if self.family == "reinforce" and e.name not in EPISODE_TASKS else None
         self.features = build_features(e, self.train_env)
         self.k = _action_dim(self.train_env)
         self.ell = int(self.features.out_features)
-        # env.name=gym: episodes that end early, through TorchRL's collector (PGPE family only)
+        # env.name=gym: episodes that end early, through TorchRL's collector
         self.episode_task = None
         lr = a.optim.lr if a.optim.lr is not None else e.default_lr
         tau0, eta0_std = explore_start(cfg)
@@ -275,6 +277,13 @@ class _Run:
             # what the loss and the options read of the window (not the trajectories it may hold)
             self.window_keys = list(dict.fromkeys([*self.loss.in_keys, "return", "iteration"]))
         else:
+            if e.name in EPISODE_TASKS:  # the Gaussian policy over θ = M row-major (validate: local)
+                from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
+
+                self.episode_task = EpisodeTaskCollection(
+                    cfg, self.train_env, self.eval_env, self.features,
+                    lambda k: LinearPolicy(self.features, action_dim=k, features_key="features"), gaussian=True,
+                )
             mu0 = eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
             self.params = LinearGaussianPolicyParams(mu0, tau0, sigma_floor=x.tau_floor)
             self.loss = _reinforce_update(a, self.params)
@@ -366,6 +375,8 @@ class _Run:
                 eta=hp.eta.detach(), tau=hp.tau.detach(), policy=self.policy,
             )
         pol = self.params
+        if self.episode_task is not None:
+            return self.episode_task.collect_gaussian(pol.mu.detach(), pol.sigma.detach(), it, _gen(c.seed, "action", it))
         if sharded is not None:
             return sharded.gaussian("train", pol.mu.detach(), pol.sigma.detach(), env_seeds=self.shard_seeds("env", it),
                                     action_seeds=self.shard_seeds("action", it), gamma=c.env.gamma, iteration=it)
@@ -473,6 +484,10 @@ class _Run:
             return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
         pol = self.params
         theta = pol.mu.flatten(-2).unsqueeze(-2).expand(self.m, self.e, self.ell * self.k)
+        if self.episode_task is not None:  # the Gaussian policy's E episodes, then its mean action's E
+            both = torch.cat([theta, theta], -2)
+            r = self.episode_task.evaluate(both, it, sigma=pol.sigma, generator=_gen(c.seed, "eval_action", it))
+            return r[..., : self.e].mean(-1), r[..., self.e :].mean(-1)
         if sharded is not None:
             r = sharded.gaussian("eval", pol.mu, pol.sigma, env_seeds=self.shard_seeds("eval_env", it),
                                  action_seeds=self.shard_seeds("eval_action", it), gamma=c.env.gamma, iteration=it).returns

@@ -89,6 +89,23 @@ def test_a_reinforce_runs_mean_action_returns_what_the_run_scored_it(tmp_path, a
         np.testing.assert_allclose(policy.evaluate(episodes=2, seed=5).numpy(), [float(scored[trial])] * 2, rtol=1e-6, atol=1e-6)
 
 
+def test_a_gym_reinforce_runs_mean_action_returns_what_the_run_scored_it(tmp_path):
+    """env=torchrl (episodes that end early, through TorchRL's collector) with IW-REINFORCE-OB: the
+    run's mean-action episodes run without the action noise, so on the deterministic Point env
+    each trial's a = Mᵀφ(s) earns exactly the run's last eval/mean_policy return, while the
+    Gaussian policy's own episodes (eval/expected_return) do not."""
+    train(compose_cfg("env=torchrl", "env.make=pgpe_rl.envs.examples:point", "env.horizon=20", "algo=iw_reinforce_ob",
+                      "trials=2", "episodes=6", "eval_episodes=2", "iterations=3", *QUIET), run_dir=str(tmp_path))
+    ckpt = latest_checkpoint(str(tmp_path))
+    mu, scored, expected = ckpt["loss"]["policy.mu"], ckpt["eval"]["mean_policy"][-1], ckpt["eval"]["expected"][-1]
+    assert not torch.equal(mu[0], mu[1])
+    for trial in range(2):
+        policy = load_policy(tmp_path, trial=trial)
+        assert torch.equal(policy.theta, mu[trial].flatten())
+        assert policy.evaluate(episodes=2, seed=3).tolist() == [float(scored[trial])] * 2
+        assert float(expected[trial]) != float(scored[trial])
+
+
 def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
     """InvertedPendulum with the normaliser: trial 1's action is clip(θᵀ[(s − μ₁)/σ₁; 1], ±3) with
     trial 1's row of the checkpoint's map, not trial 0's; one rendered episode as a GIF."""

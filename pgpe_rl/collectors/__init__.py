@@ -27,6 +27,7 @@ from pgpe_rl.collectors.torchrl_collect import (
     EpisodeIndex,
     collect_episodes,
     episode_batch,
+    gaussian_episode_batch,
     episode_policy,
 )
 
@@ -47,6 +48,7 @@ __all__ = [
     "collect_linear",
     "discounted_return",
     "episode_batch",
+    "gaussian_episode_batch",
     "episode_policy",
     "gaussian_batch",
     "linear_batch",

@@ -60,6 +60,7 @@ __all__ = [
     "EpisodeCollector",
     "EpisodeIndex",
     "collect_episodes",
+    "gaussian_episode_batch",
     "episode_batch",
     "episode_policy",
 ]
@@ -150,6 +151,7 @@ def episode_policy(
     normalizer: nn.Module | None = None,
     clip_actions: bool = True,
     policy: nn.Module | None = None,
+    gaussian: bool = False,
 ) -> EpisodePolicy:
     """The :class:`EpisodePolicy` for ``env``'s specs: observation dimension, action dimension,
     bounds (clipped to if ``clip_actions`` and the action spec is bounded) and dtype.
@@ -165,6 +167,8 @@ def episode_policy(
             policy: the same module, so the same map).
         clip_actions: clip a to the action spec's bounds.
         policy: a θ-policy other than ``LinearPolicy(feature_map)`` (e.g. an ``MLPPolicy``).
+        gaussian: REINFORCE's Gaussian policy around a = Θᵀφ(s) (:class:`EpisodePolicy`; the
+            default θ-policy then writes φ).
     """
     from pgpe_rl.envs.normalizer import ObservationNormalizer
     from pgpe_rl.policies.linear import LinearPolicy
@@ -175,7 +179,7 @@ def episode_policy(
     k = int(action_spec.shape[-1])
     obs_dim = _observation_dim(env)
     low, high = action_bounds(env) if clip_actions else (None, None)
-    inner = LinearPolicy(feature_map, action_dim=k) if policy is None else policy
+    inner = LinearPolicy(feature_map, action_dim=k, features_key="features" if gaussian else None) if policy is None else policy
     return EpisodePolicy(
         inner,
         num_episodes,
@@ -184,6 +188,7 @@ def episode_policy(
         action_low=low,
         action_high=high,
         action_dtype=action_spec.dtype,
+        gaussian=gaussian,
     )
 
 
@@ -234,6 +239,8 @@ class EpisodeCollector:
             )
         if isinstance(create_env, EnvBase) and remote:
             raise ValueError("worker processes or Ray actors need an env factory (each builds its own env), not an env")
+        if remote and policy.gaussian:
+            raise ValueError("a gaussian EpisodePolicy draws its action noise in this process: workers=1, backend='local'")
         self.policy, self.horizon, self.workers, self.backend = policy, horizon, workers, backend
         self._remote = remote
         self.num_episodes = num
@@ -320,6 +327,8 @@ class EpisodeCollector:
     def _flat(self, data: TensorDictBase) -> TensorDictBase:
         """A collector batch as ``[E, chunk]``, episodes in index order (a copy)."""
         keys = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done")]
+        if self.policy.gaussian:
+            keys += ["action_sample", "features"]
         if self._remote:
             keys.append("episode_index")
         data = data.select(*keys)
@@ -359,8 +368,13 @@ class EpisodeCollector:
         eta: torch.Tensor | None = None,
         tau: torch.Tensor | None = None,
         update_normalizer: bool = True,
+        gaussian: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> EpisodeBatch:
         """One episode per θ ``[*B, N, d]`` (prod(B)·N = E): :func:`episode_batch` of the frames.
+
+        ``gaussian`` = (M ``[*B, ℓ, k]``, σ ``[*B, k]``): the episodes ran REINFORCE's Gaussian
+        policy (θ = M row-major, the noise set on the policy by the caller): the records are
+        those of the REINFORCE family (:func:`gaussian_episode_batch`).
 
         ``update_normalizer``: add the collected states to the policy's normaliser's running
         statistics (its applied ``loc``/``scale`` change only at its ``refresh()``); pass
@@ -396,6 +410,8 @@ class EpisodeCollector:
             if normalizer.trials > 1:  # [*B, N, T, o] → [B, N·T, o]
                 obs, mask = obs.reshape(normalizer.trials, -1, obs.shape[-1]), mask.reshape(normalizer.trials, -1)
             normalizer.update(obs, mask)
+        if gaussian is not None:
+            return gaussian_episode_batch(data, batch, *gaussian, iteration=iteration)
         return batch
 
     def set_seed(self, seed: int) -> None:
@@ -523,6 +539,63 @@ def episode_batch(
         batch_size=(*full, horizon),
     )
     return EpisodeBatch(trajectories=trajectories, returns=returns, records=records)
+
+
+def gaussian_episode_batch(
+    data: TensorDictBase, batch: EpisodeBatch, mu: torch.Tensor, sigma: torch.Tensor, *, iteration: int = 0
+) -> EpisodeBatch:
+    """The REINFORCE family's records of episodes that may end early: ``data`` ``[E, t]`` from an
+    :class:`EpisodePolicy` with ``gaussian=True`` under (M ``[*B, ℓ, k]``, σ ``[*B, k]``), and
+    ``batch`` its :func:`episode_batch` (the returns, lengths and mask).
+
+    Each record holds ``features`` φ(s̃ₜ) ``[T, ℓ]`` and ``action`` the sampled, unclipped aₜ
+    ``[T, k]`` (the action the likelihood is of; the env applied its clip), both zero after the
+    episode's end, so the trajectory statistics (:func:`~pgpe_rl.estimators.reinforce.
+    trajectory_statistics`, float64) are the sums over the steps taken; its ``length`` Lₙ; and
+    ``sample_log_prob`` Σ_{t<Lₙ} log π(aₜ|sₜ; M, σ), from the statistics as the loss forms it (so
+    the log-weight of a record at the (M, σ) that drew it is 0 exactly); ``return``,
+    ``sampler_mu``, ``sampler_sigma``, ``iteration`` and the normaliser's ``obs_loc``/``obs_scale``
+    as the PGPE records hold them."""
+    from pgpe_rl.estimators.reinforce import statistics_terms, trajectory_statistics
+
+    records = batch.records
+    full = tuple(records.batch_size)
+    mask = records.get(("trajectory", "mask"))  # [*B, N, T]
+    horizon = mask.shape[-1]
+    num, steps = data.shape
+
+    def padded(x: torch.Tensor) -> torch.Tensor:
+        x = x.to(mu.dtype)
+        if steps < horizon:
+            x = torch.cat([x, x.new_zeros((num, horizon - steps, x.shape[-1]))], dim=1)
+        x = x.reshape(*full, horizon, x.shape[-1])
+        return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype))
+
+    features, action = padded(data.get("features")), padded(data.get("action_sample"))
+    stats = trajectory_statistics(action.to(torch.float64), features.to(torch.float64))
+    length = records.get("length")
+    log_q = statistics_terms(stats, length, mu.detach().to(torch.float64), sigma.detach().to(torch.float64)).log_prob
+    k = int(mu.shape[-1])
+    out = TensorDict(
+        {
+            "features": features,
+            "action": action,
+            "features_gram": stats.gram,
+            "features_action": stats.features_action,
+            "action_sq": stats.action_sq,
+            "length": length,
+            "return": records.get("return"),
+            "sample_log_prob": log_q.to(mu.dtype),
+            "sampler_mu": mu.detach().unsqueeze(-3).expand(*full, *mu.shape[-2:]),
+            "sampler_sigma": sigma.detach().unsqueeze(-2).expand(*full, k),
+            "iteration": torch.full(full, iteration, dtype=torch.int64),
+        },
+        batch_size=full,
+    )
+    for key in ("obs_loc", "obs_scale"):
+        if key in records.keys():
+            out.set(key, records.get(key))
+    return EpisodeBatch(trajectories=batch.trajectories, returns=batch.returns, records=out)
 
 
 def collect_episodes(

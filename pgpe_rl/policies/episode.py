@@ -20,6 +20,13 @@ Around the θ-policy (:class:`LinearPolicy` by default, anything with ``param_di
 The clip makes the action in the tensordict the action applied: an env that charges a cost on
 the action it receives (Gymnasium's MountainCarContinuous charges 0.1·a² on the unclipped a)
 charges it on what moved the system.
+
+With :meth:`EpisodePolicy.set_noise` the policy is REINFORCE's Gaussian policy (§2.3.1) rather
+than PGPE's deterministic one: each step draws a ~ N(Θₑᵀφ(s), diag σₑ²), written unclipped as
+``"action_sample"`` (the action the score and the likelihood are of) beside the clipped action
+applied and φ(s) as ``"features"``. The noise of a step is drawn for all E episodes at once from
+the generator given, row e for episode e, so a slot's draws do not depend on which slots are
+still running; σₑ = 0 runs episode e's mean action.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ class EpisodePolicy(TensorDictModuleBase):
         normalizer: an :class:`~pgpe_rl.envs.ObservationNormalizer` applied before φ, or ``None``.
         action_low, action_high: ``[k]`` bounds to clip the action to (``None``: no clip).
         action_dtype: dtype of the written action (``None``: ``dtype``).
+        gaussian: REINFORCE's Gaussian policy (module docstring): also write ``"action_sample"``
+            and ``"features"`` (the θ-policy must write φ as ``"features"``); the noise is set per
+            collection by :meth:`set_noise` (none set: σ = 0).
         observation_key, action_key, index_key: TensorDict keys.
     """
 
@@ -57,6 +67,7 @@ class EpisodePolicy(TensorDictModuleBase):
         action_low: torch.Tensor | None = None,
         action_high: torch.Tensor | None = None,
         action_dtype: torch.dtype | None = None,
+        gaussian: bool = False,
         observation_key: str = "observation",
         action_key: str = "action",
         index_key: str = "episode_index",
@@ -80,7 +91,8 @@ class EpisodePolicy(TensorDictModuleBase):
         self.action_dtype = dtype if action_dtype is None else action_dtype
         self.observation_key, self.action_key, self.index_key = observation_key, action_key, index_key
         self.in_keys = [observation_key]
-        self.out_keys = [action_key]
+        self.gaussian = bool(gaussian)
+        self.out_keys = [action_key, "action_sample", "features"] if gaussian else [action_key]
         self.register_buffer("theta", torch.zeros(num_episodes, int(policy.param_dim), dtype=dtype))
         if (action_low is None) != (action_high is None):
             raise ValueError("give both action_low and action_high, or neither")
@@ -92,6 +104,8 @@ class EpisodePolicy(TensorDictModuleBase):
                 raise ValueError(f"need action_low <= action_high of one shape; got {low} and {high}")
             self.register_buffer("action_low", low, persistent=False)
             self.register_buffer("action_high", high, persistent=False)
+        self.noise_sigma: torch.Tensor | None = None
+        self.noise_generator: torch.Generator | None = None
 
     @classmethod
     def linear(cls, feature_map: torch.nn.Module, action_dim: int, num_episodes: int, **kwargs) -> EpisodePolicy:
@@ -114,6 +128,25 @@ class EpisodePolicy(TensorDictModuleBase):
             raise ValueError("theta contains NaN or inf")
         self.theta.copy_(theta)
 
+    @torch.no_grad()
+    def set_noise(self, sigma: torch.Tensor | None, generator: torch.Generator | None = None) -> None:
+        """σ ``[E, k]`` (≥ 0, finite) of the Gaussian action noise and its generator for the next
+        collection (module docstring), or ``None``: the deterministic policy. In this process only
+        (the collectors' workers are not sent it)."""
+        if not self.gaussian:
+            raise ValueError("set_noise needs an EpisodePolicy made with gaussian=True")
+        if sigma is None:
+            self.noise_sigma, self.noise_generator = None, None
+            return
+        if generator is None:
+            raise ValueError("set_noise needs the generator of the action noise")
+        k = self.action_low.shape[-1] if self.clip else None
+        if sigma.ndim != 2 or sigma.shape[0] != self.num_episodes or (k is not None and sigma.shape[1] != k):
+            raise ValueError(f"sigma must have shape [E, k] with E = {self.num_episodes}; got {tuple(sigma.shape)}")
+        if not bool(torch.isfinite(sigma).all()) or bool((sigma < 0).any()):
+            raise ValueError("sigma must be finite and >= 0")
+        self.noise_sigma, self.noise_generator = sigma.to(self.dtype), generator
+
     def act(self, observation: torch.Tensor, index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Tensor-level forward: observation ``[n, o]`` and the episode of each row → action."""
         obs = observation.to(self.dtype)
@@ -135,12 +168,23 @@ class EpisodePolicy(TensorDictModuleBase):
         self.policy.set_theta(rows)
         out = dict(self.policy.act(obs))
         action = out[self.action_key] if self.action_key in out else out["action"]
+        extra = {}
+        if self.gaussian and "features" not in out:
+            raise TypeError("a gaussian EpisodePolicy needs a θ-policy that writes 'features' (LinearPolicy(features_key='features'))")
+        if self.noise_sigma is not None:
+            noise = torch.randn(self.noise_sigma.shape, generator=self.noise_generator, dtype=self.dtype)
+            sigma = self.noise_sigma
+            if index is not None:
+                noise, sigma = noise.index_select(0, index.reshape(-1)), sigma.index_select(0, index.reshape(-1))
+            action = action + sigma * noise
+        if self.gaussian:
+            extra = {"action_sample": action, "features": out["features"]}
         if self.clip:
             action = torch.minimum(torch.maximum(action, self.action_low), self.action_high)
-        return {self.action_key: action.to(self.action_dtype)}
+        return {self.action_key: action.to(self.action_dtype), **extra}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         index = tensordict.get(self.index_key, None)
-        out = self.act(tensordict.get(self.observation_key), index)
-        tensordict.set(self.action_key, out[self.action_key])
+        for key, value in self.act(tensordict.get(self.observation_key), index).items():
+            tensordict.set(key, value)
         return tensordict

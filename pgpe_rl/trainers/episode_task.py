@@ -77,7 +77,8 @@ def remote_collection(cfg: DictConfig) -> bool:
 
 
 class EpisodeTaskCollection:
-    """Training and evaluation collections of ``env.name=gym`` or ``torchrl`` for the PGPE family.
+    """Training and evaluation collections of ``env.name=gym`` or ``torchrl``: the PGPE family's
+    (θ per episode) or, with ``gaussian``, the REINFORCE family's gradient methods.
 
     Args:
         cfg: the run's config (``env``, ``trials``, ``episodes``, ``eval_episodes``, ``seed``,
@@ -90,10 +91,12 @@ class EpisodeTaskCollection:
         inner_policy: a function ``k → θ-policy`` (``LinearPolicy`` / ``MLPPolicy`` over φ).
         env_factory: with workers, ``env_factory(num_envs, first_index=i)`` builds a worker's env
             (picklable: :func:`pgpe_rl.train.build_env`'s partial).
+        gaussian: the REINFORCE family: the episodes run the Gaussian policy a ~ N(Mᵀφ(s), σ²)
+            (θ = M row-major; ``inner_policy`` must write φ as ``"features"``), in this process.
     """
 
     def __init__(self, cfg: DictConfig, train_env, eval_env, features: torch.nn.Module, inner_policy,
-                 env_factory=None) -> None:
+                 env_factory=None, gaussian: bool = False) -> None:
         from pgpe_rl.collectors import EpisodeCollector, episode_policy
 
         e, col = cfg.env, cfg.collector
@@ -103,15 +106,16 @@ class EpisodeTaskCollection:
         k = int(train_env.full_action_spec["action"].shape[-1])
         self.policy = episode_policy(
             train_env, features, self.m * self.n, normalize_obs=e.normalize_obs, trials=self.m,
-            clip_actions=e.clip_actions, policy=inner_policy(k),
+            clip_actions=e.clip_actions, policy=inner_policy(k), gaussian=gaussian,
         )
+        self.gaussian = gaussian
         # the evaluation applies the training map (the same normaliser module) and never updates it
         self.round = eval_round(2 * self.e, self.n)
         if not remote and tuple(eval_env.batch_size) != (self.m * self.round,):
             raise ValueError(f"the evaluation env must have M·c = {self.m * self.round} slots; got {tuple(eval_env.batch_size)}")
         self.eval_policy = episode_policy(
             eval_env, features, self.m * self.round, normalizer=self.policy.normalizer,
-            clip_actions=e.clip_actions, policy=inner_policy(k),
+            clip_actions=e.clip_actions, policy=inner_policy(k), gaussian=gaussian,
         )
         self.train_env, self.eval_env = train_env, eval_env
         if remote:
@@ -149,14 +153,31 @@ class EpisodeTaskCollection:
         self.train.set_seed(_env_seed(c.seed, "env", it))
         return self.train.collect(theta, gamma=c.env.gamma, iteration=it, eta=eta, tau=tau)
 
-    def evaluate(self, both: torch.Tensor, it: int) -> torch.Tensor:
+    def collect_gaussian(self, mu: torch.Tensor, sigma: torch.Tensor, it: int, generator: torch.Generator):
+        """The REINFORCE family's N episodes per trial of iteration ``it`` under (M ``[M, ℓ, k]``,
+        σ ``[M, k]``), the action noise from ``generator``; the records of
+        :func:`~pgpe_rl.collectors.gaussian_episode_batch`. The normaliser as :meth:`collect`."""
+        c = self.cfg
+        theta = mu.detach().flatten(-2).unsqueeze(-2).expand(self.m, self.n, -1)
+        self.policy.set_noise(sigma.detach().repeat_interleave(self.n, 0), generator)
+        self.train.set_seed(_env_seed(c.seed, "env", it))
+        return self.train.collect(theta, gamma=c.env.gamma, iteration=it, gaussian=(mu.detach(), sigma.detach()))
+
+    def evaluate(self, both: torch.Tensor, it: int, sigma: torch.Tensor | None = None,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
         """The returns ``[M, 2E]`` of θ ``[M, 2E, d]`` on fresh episodes, under the current map, in
-        rounds of c episodes per trial (round r's envs seeded from stream ``eval_env/r``)."""
+        rounds of c episodes per trial (round r's envs seeded from stream ``eval_env/r``). With
+        ``sigma`` ``[M, k]`` (the REINFORCE family) the first E episodes of each trial run the
+        Gaussian policy, their noise from ``generator``, and the last E its mean action."""
         c = self.cfg
         out = []
         for r, start in enumerate(range(0, both.shape[-2], self.round)):
             self.eval.set_seed(_env_seed(c.seed, f"eval_env/{r}", it))
             part = both[..., start : start + self.round, :]
+            if sigma is not None:  # σ where the episode's index is below E, 0 (the mean action) after
+                noisy = (torch.arange(start, start + part.shape[-2]) < self.e).to(sigma.dtype)
+                slot_sigma = sigma.detach().unsqueeze(-2) * noisy.unsqueeze(-1)  # [M, c, k]
+                self.eval_policy.set_noise(slot_sigma.reshape(-1, sigma.shape[-1]), generator)
             out.append(self.eval.collect(part, gamma=c.env.gamma, iteration=it, update_normalizer=False).returns)
         return torch.cat(out, -1)
 

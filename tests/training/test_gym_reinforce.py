@@ -1,0 +1,140 @@
+"""The REINFORCE family's gradient methods on a task whose episodes end early (``env=gym``):
+the Gaussian policy a ~ N(Mᵀφ(s), σ²) through TorchRL's collector, records of the steps taken
+(their statistics, their behaviour log-likelihood, their length), the evaluation of the
+Gaussian policy and of its mean action, and a resumed run's bits.
+
+Before, ``pgpe-train env=gym algo=reinforce_ob`` was refused ("wired for the PGPE family only")."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+pytest.importorskip("gymnasium", reason="the gym extra (part of the test extra) is not installed")
+
+from pgpe_rl.checkpoint import latest_checkpoint  # noqa: E402
+from pgpe_rl.distributions import LinearGaussianPolicyParams  # noqa: E402
+from pgpe_rl.envs.features import IdentityBiasFeatures  # noqa: E402
+from pgpe_rl.estimators import policy_log_prob  # noqa: E402
+from pgpe_rl.estimators.reinforce import trajectory_statistics  # noqa: E402
+from pgpe_rl.objectives import GaussianReinforceLoss  # noqa: E402
+from pgpe_rl.policies import LinearPolicy  # noqa: E402
+from pgpe_rl.policies.episode import EpisodePolicy  # noqa: E402
+from pgpe_rl.train import train  # noqa: E402
+
+from ._util import compose_cfg  # noqa: E402
+
+D64 = torch.float64
+PENDULUM = ("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=200", "trials=2", "episodes=6", "eval_episodes=2",
+            "logger.progress=false", "logger.plot=false", "logger.tensorboard=false")
+
+
+def test_the_gaussian_episode_policy_samples_around_the_mean_action_and_applies_its_clip():
+    """a = Θₑᵀφ(s) + σₑ ⊙ ε, ε the generator's [E, k] draw of the step (row e for episode e, also
+    where only some rows step), written unclipped as action_sample beside φ; the env's action is
+    its clip; σₑ = 0 is the mean action; without set_noise σ = 0."""
+    phi = IdentityBiasFeatures(2)
+    pol = EpisodePolicy(LinearPolicy(phi, action_dim=2, features_key="features"), 3, action_low=torch.full((2,), -1.0, dtype=D64),
+                        action_high=torch.full((2,), 1.0, dtype=D64), gaussian=True)
+    theta = torch.randn(3, 6, generator=torch.Generator().manual_seed(1), dtype=D64)
+    pol.set_theta(theta)
+    obs = torch.randn(3, 2, generator=torch.Generator().manual_seed(2), dtype=D64)
+    mean = (torch.cat([obs, torch.ones(3, 1, dtype=D64)], -1).unsqueeze(-2) @ theta.reshape(3, 3, 2)).squeeze(-2)
+    out = pol.act(obs)
+    assert torch.equal(out["action_sample"], mean) and torch.equal(out["features"][:, -1], torch.ones(3, dtype=D64))
+    sigma = torch.tensor([[0.5, 2.0], [0.0, 0.0], [1.0, 3.0]], dtype=D64)
+    pol.set_noise(sigma, torch.Generator().manual_seed(9))
+    out = pol.act(obs)
+    eps = torch.randn(3, 2, generator=torch.Generator().manual_seed(9), dtype=D64)
+    torch.testing.assert_close(out["action_sample"], mean + sigma * eps, rtol=0, atol=1e-15)
+    assert torch.equal(out["action_sample"][1], mean[1])  # σ = 0: the mean action
+    assert torch.equal(out["action"], out["action_sample"].clamp(-1.0, 1.0))
+    # rows 2 and 0 only (a worker's or a partial batch): the same step's draws, by episode
+    gen = torch.Generator().manual_seed(9)
+    pol.set_noise(sigma, gen)
+    part = pol.act(obs[[2, 0]], torch.tensor([2, 0]))
+    torch.testing.assert_close(part["action_sample"], (mean + sigma * eps)[[2, 0]], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match=r"sigma must have shape \[E, k\] with E = 3"):
+        pol.set_noise(sigma[:2], gen)
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        pol.set_noise(-sigma, gen)
+    plain = EpisodePolicy.linear(phi, 2, 3)
+    with pytest.raises(ValueError, match="gaussian=True"):
+        plain.set_noise(sigma, gen)
+    from pgpe_rl.collectors import EpisodeCollector
+
+    with pytest.raises(ValueError, match="draws its action noise in this process"):
+        EpisodeCollector(lambda num_envs, first_index=0: None, pol, horizon=5, workers=3)
+
+
+def test_reinforce_ob_trains_on_episodes_that_end_early_with_records_of_the_steps_taken(tmp_path):
+    """IW-REINFORCE-OB on InvertedPendulum (every episode falls before T = 200), the normaliser on.
+    Each stored record: φ and the sampled a zero after its length L (φ's bias column is 1 exactly
+    on the steps taken); its statistics the sums over those steps; its behaviour log-likelihood
+    Σ_{t<L} log π(aₜ|φₜ; M′, σ′) (policy_log_prob over the stored steps); and the loss at the
+    record's own (M′, σ′) gives it the log-weight 0 (the newest records' ESS is their count)."""
+    res = train(compose_cfg(*PENDULUM, "algo=iw_reinforce_ob", "env.normalize_obs=true", "iterations=3"),
+                run_dir=str(tmp_path))
+    assert res.params["mu"].shape == (2, 5, 1) and torch.isfinite(res.expected_return).all()
+    assert float(res.expected_return.min()) >= 1.0 and float(res.expected_return.max()) < 200
+    assert torch.isfinite(res.mean_policy_return).all()
+    ckpt = latest_checkpoint(str(tmp_path))
+    data = ckpt["store"]["data"]
+    length, f, a = data["length"], data["features"], data["action"]
+    assert int(length.max()) < 200 and int(length.min()) >= 1
+    taken = torch.arange(200) < length.unsqueeze(-1)
+    assert torch.equal(f[..., -1], taken.to(f.dtype))  # the bias feature: 1 on the steps taken, 0 after
+    assert not bool(a[~taken].any()) and bool(a[taken].abs().gt(0).all())
+    stats = trajectory_statistics(a, f)
+    for key, want in (("features_gram", stats.gram), ("features_action", stats.features_action), ("action_sq", stats.action_sq)):
+        torch.testing.assert_close(data[key], want, rtol=1e-12, atol=1e-12)
+    # the store's rows are [records, trials]: each record its own batch entry with N = 1
+    log_q = (policy_log_prob(a.unsqueeze(-3), f.unsqueeze(-3), data["sampler_mu"], data["sampler_sigma"])[..., 0, :]
+             * taken).sum(-1)
+    torch.testing.assert_close(data["sample_log_prob"], log_q, rtol=1e-10, atol=1e-9)
+    rows = data["iteration"][:, 0] == data["iteration"].max()
+    newest = TensorDict({k: v[rows].transpose(0, 1) for k, v in data.items() if k != "obs_loc" and k != "obs_scale"},
+                        batch_size=[2, int(rows.sum())])  # [trials, n]
+    loss = GaussianReinforceLoss(LinearGaussianPolicyParams(newest["sampler_mu"][:, 0].clone(), newest["sampler_sigma"][:, 0].clone()),
+                                 weighting="importance")
+    out = loss(newest)
+    assert float(out["max_log_weight"].abs().max()) == 0.0 and out["ess"].tolist() == [6.0, 6.0]
+    lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
+    assert len(lengths) == 3 and all(1 <= v < 200 for v in lengths)
+
+
+def test_the_loss_refuses_lengths_without_the_statistics():
+    td = _records()
+    td = td.exclude("features_gram", "features_action", "action_sq")
+    loss = GaussianReinforceLoss(LinearGaussianPolicyParams(torch.zeros(1, 2, 1, dtype=D64), 1.0))
+    with pytest.raises(KeyError, match="need the trajectory statistics"):
+        loss(td)
+
+
+def _records():
+    f = torch.ones(1, 3, 4, 2, dtype=D64)
+    a = torch.ones(1, 3, 4, 1, dtype=D64)
+    s = trajectory_statistics(a, f)
+    return TensorDict({"features": f, "action": a, "return": torch.zeros(1, 3, dtype=D64), "length": torch.tensor([[4, 2, 1]]),
+                       "features_gram": s.gram, "features_action": s.features_action, "action_sq": s.action_sq,
+                       "iteration": torch.zeros(1, 3, dtype=torch.int64)}, batch_size=[1, 3])
+
+
+def test_a_resumed_gym_reinforce_run_is_bit_identical(tmp_path):
+    """The action noise per collection from (seed, "action", iteration), the evaluation's from
+    (seed, "eval_action", iteration), the normaliser in the checkpoint."""
+    args = (*PENDULUM, "iterations=4", "checkpoint_every=2", "env.normalize_obs=true", "algo=reinforce_ob")
+    ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
+    cut = tmp_path / "cut"
+    train(compose_cfg(*args), run_dir=str(cut))
+    os.remove(cut / "checkpoints" / "ckpt_00000004.pt")
+    res = train(compose_cfg(*args, f"resume={cut}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
+    assert torch.equal(ref.expected_return, res.expected_return) and torch.equal(ref.mean_policy_return, res.mean_policy_return)
+    assert latest_checkpoint(str(tmp_path / "ref"))["history"] == latest_checkpoint(str(cut))["history"]
+    other = train(compose_cfg(*args, "seed=1"), run_dir=str(tmp_path / "seed1"))
+    assert not torch.equal(ref.params["mu"], other.params["mu"])
