@@ -52,6 +52,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from pgpe_rl.collectors.episodes import EpisodeBatch, check_finite_rollout, discounted_return, pgpe_records
+from pgpe_rl.estimators.reinforce import statistics_terms, trajectory_statistics
 from pgpe_rl.policies.episode import EpisodePolicy
 
 __all__ = [
@@ -548,16 +549,15 @@ def gaussian_episode_batch(
     :class:`EpisodePolicy` with ``gaussian=True`` under (M ``[*B, ℓ, k]``, σ ``[*B, k]``), and
     ``batch`` its :func:`episode_batch` (the returns, lengths and mask).
 
-    Each record holds ``features`` φ(s̃ₜ) ``[T, ℓ]`` and ``action`` the sampled, unclipped aₜ
-    ``[T, k]`` (the action the likelihood is of; the env applied its clip), both zero after the
-    episode's end, so the trajectory statistics (:func:`~pgpe_rl.estimators.reinforce.
-    trajectory_statistics`, float64) are the sums over the steps taken; its ``length`` Lₙ; and
-    ``sample_log_prob`` Σ_{t<Lₙ} log π(aₜ|sₜ; M, σ), from the statistics as the loss forms it (so
-    the log-weight of a record at the (M, σ) that drew it is 0 exactly); ``return``,
-    ``sampler_mu``, ``sampler_sigma``, ``iteration`` and the normaliser's ``obs_loc``/``obs_scale``
-    as the PGPE records hold them."""
-    from pgpe_rl.estimators.reinforce import statistics_terms, trajectory_statistics
-
+    φ(s̃ₜ) and the sampled, unclipped aₜ (the action the likelihood is of; the env applied its
+    clip), zero after the episode's end, go to the batch's ``trajectories`` (``features`` ``[T, ℓ]``,
+    ``action_sample`` ``[T, k]``). Each record holds their statistics (:func:`~pgpe_rl.estimators.
+    reinforce.trajectory_statistics`, float64: the sums over the steps taken) instead of the T
+    steps (at T = 1000 the steps of a record are ~120 KB, its statistics ~1.5 KB: the reuse window
+    of IW-REINFORCE-OB keeps every iteration); its ``length`` Lₙ; ``sample_log_prob``
+    Σ_{t<Lₙ} log π(aₜ|sₜ; M, σ), from the statistics as the loss forms it (so the log-weight of a
+    record at the (M, σ) that drew it is 0 exactly); ``return``, ``sampler_mu``, ``sampler_sigma``,
+    ``iteration`` and the normaliser's ``obs_loc``/``obs_scale`` as the PGPE records hold them."""
     records = batch.records
     full = tuple(records.batch_size)
     mask = records.get(("trajectory", "mask"))  # [*B, N, T]
@@ -578,8 +578,6 @@ def gaussian_episode_batch(
     k = int(mu.shape[-1])
     out = TensorDict(
         {
-            "features": features,
-            "action": action,
             "features_gram": stats.gram,
             "features_action": stats.features_action,
             "action_sq": stats.action_sq,
@@ -595,7 +593,10 @@ def gaussian_episode_batch(
     for key in ("obs_loc", "obs_scale"):
         if key in records.keys():
             out.set(key, records.get(key))
-    return EpisodeBatch(trajectories=batch.trajectories, returns=batch.returns, records=out)
+    trajectories = batch.trajectories.clone(False)
+    trajectories.set("features", features)
+    trajectories.set("action_sample", action)
+    return EpisodeBatch(trajectories=trajectories, returns=batch.returns, records=out)
 
 
 def collect_episodes(

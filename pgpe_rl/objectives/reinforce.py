@@ -52,9 +52,10 @@ class GaussianReinforceLoss(SampleReuseLoss):
     float64 whatever the policy's dtype (the error of this form: the module docstring of
     :mod:`pgpe_rl.estimators.reinforce`). The statistics are trusted to be those of the records'
     ``features`` and ``action``; records without them take the trajectory form. Records of
-    episodes that end early (``env=gym``) also hold their ``length`` Lₙ (int, ≤ T), their steps
-    after the end zero in ``features`` and ``action``: every term is then that of the steps taken
-    (``statistics_terms`` with T per record), which needs the statistics.
+    episodes that end early (``env=gym``; :func:`pgpe_rl.collectors.gaussian_episode_batch`) hold
+    their ``length`` Lₙ and the statistics of the steps taken, and no ``features`` or ``action``
+    (not read where ``length`` is present): every term is that of the steps taken
+    (``statistics_terms`` with T per record).
     Output: ``loss_reinforce`` = −Σ_trials 1/n Σₙ cₙ Σₜ log π(aₜ|sₜ; M, σ) with the coefficients
     cₙ = wₙ (Rₙ − b) computed without gradient, so −∇ loss is exactly the estimator; and the
     diagnostics of :class:`pgpe_rl.objectives.PGPELoss`.
@@ -131,15 +132,19 @@ class GaussianReinforceLoss(SampleReuseLoss):
             td = newest_iteration(td, keys.iteration, batch)
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
         stats = self._statistics(td, batch, ell, k)
+        length = td.get(keys.length, None)  # episodes that ended early: T per record, statistics only
+        if length is None:
+            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        elif stats is None:
+            raise KeyError(f"records with a per-record {keys.length!r} (episodes that end early) need the trajectory "
+                           "statistics (features_gram, features_action, action_sq)")
+        else:
+            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
         mu, sigma = pol.mu, pol.sigma
         log_q = None
         if self.weighting == "importance":
             log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
-        if stats is None and td.get(keys.length, None) is not None:
-            raise KeyError(f"records with a per-record {keys.length!r} (episodes that end early) need the trajectory "
-                           "statistics (features_gram, features_action, action_sq): the trajectory form sums all T steps")
         if stats is None:  # the trajectory form: four passes over the T steps
             with torch.no_grad():
                 mu_d, sigma_d = mu.detach(), sigma.detach()
@@ -149,9 +154,7 @@ class GaussianReinforceLoss(SampleReuseLoss):
         else:  # the statistics form: one pass of O(ℓ²k), differentiable in (M, σ) through log_prob
             check_returns(returns, batch, returns.shape[-1])
             f64 = torch.float64
-            steps = features.shape[-2]
-            if td.get(keys.length, None) is not None:  # episodes that ended early: T per record
-                steps = read_per_record(td, keys.length, batch, (), "length", torch.int64)
+            steps = features.shape[-2] if length is None else read_per_record(td, keys.length, batch, (), "length", torch.int64)
             terms = statistics_terms(stats, steps, mu.to(f64), sigma.to(f64), None if log_q is None else log_q.to(f64))
             logp = terms.log_prob.to(dt)
             s_mu, s_sigma = terms.score_mu.detach().to(dt), terms.score_sigma.detach().to(dt)

@@ -70,12 +70,50 @@ def test_the_gaussian_episode_policy_samples_around_the_mean_action_and_applies_
         EpisodeCollector(lambda num_envs, first_index=0: None, pol, horizon=5, workers=3)
 
 
-def test_reinforce_ob_trains_on_episodes_that_end_early_with_records_of_the_steps_taken(tmp_path):
-    """IW-REINFORCE-OB on InvertedPendulum (every episode falls before T = 200), the normaliser on.
-    Each stored record: φ and the sampled a zero after its length L (φ's bias column is 1 exactly
-    on the steps taken); its statistics the sums over those steps; its behaviour log-likelihood
-    Σ_{t<L} log π(aₜ|φₜ; M′, σ′) (policy_log_prob over the stored steps); and the loss at the
-    record's own (M′, σ′) gives it the log-weight 0 (the newest records' ESS is their count)."""
+def test_the_records_of_episodes_that_end_early_are_the_statistics_of_the_steps_taken():
+    """The collector on InvertedPendulum (every episode falls before T = 200) under (M, σ): the
+    batch's φ and sampled a are zero after each episode's length L (φ's bias column is 1 exactly
+    on the steps taken); each record holds their statistics (the sums over those steps), not the
+    steps; its behaviour log-likelihood is Σ_{t<L} log π(aₜ|φₜ; M, σ) (policy_log_prob over the
+    steps taken); and the loss at the (M, σ) that drew the records gives each the log-weight 0,
+    so their ESS is their count."""
+    from pgpe_rl.collectors import EpisodeCollector, episode_policy
+    from pgpe_rl.envs import make_gym_env
+
+    env = make_gym_env("InvertedPendulum-v5", 6, dtype=D64, seed=0)
+    pol = episode_policy(env, IdentityBiasFeatures(4), 6, gaussian=True, trials=2, normalize_obs=True)
+    collector = EpisodeCollector(env, pol, horizon=200)
+    gen = torch.Generator().manual_seed(4)
+    mu = 0.3 * torch.randn(2, 5, 1, generator=gen, dtype=D64)
+    sigma = torch.tensor([[0.4], [0.9]], dtype=D64)
+    pol.set_noise(sigma.repeat_interleave(3, 0), gen)
+    collector.set_seed(3)
+    batch = collector.collect(mu.flatten(-2).unsqueeze(-2).expand(2, 3, 5), gamma=1.0, gaussian=(mu, sigma))
+    collector.shutdown()
+    rec, traj = batch.records, batch.trajectories
+    assert "features" not in rec.keys() and "action" not in rec.keys()
+    length, f, a = rec["length"], traj["features"], traj["action_sample"]
+    assert f.shape == (2, 3, 200, 5) and int(length.max()) < 200 and int(length.min()) >= 1
+    taken = torch.arange(200) < length.unsqueeze(-1)
+    assert torch.equal(f[..., -1], taken.to(D64))  # the bias feature: 1 on the steps taken, 0 after
+    assert not bool(a[~taken].any()) and bool(a[taken].abs().gt(0).all())
+    # the env got the clip of the sample (InvertedPendulum's action bound is 3)
+    assert torch.equal(traj["action"][taken], a[taken].clamp(-3.0, 3.0).to(traj["action"].dtype))
+    stats = trajectory_statistics(a, f)
+    for key, want in (("features_gram", stats.gram), ("features_action", stats.features_action), ("action_sq", stats.action_sq)):
+        torch.testing.assert_close(rec[key], want, rtol=1e-12, atol=1e-12)
+    log_q = (policy_log_prob(a, f, mu, sigma) * taken).sum(-1)
+    torch.testing.assert_close(rec["sample_log_prob"], log_q, rtol=1e-10, atol=1e-9)
+    loss = GaussianReinforceLoss(LinearGaussianPolicyParams(mu.clone(), sigma.clone()), weighting="importance")
+    out = loss(rec)
+    assert float(out["max_log_weight"].abs().max()) == 0.0
+    torch.testing.assert_close(out["ess"], torch.full((2,), 3.0, dtype=D64), rtol=1e-12, atol=0)
+
+
+def test_iw_reinforce_ob_trains_on_episodes_that_end_early(tmp_path):
+    """From the CLI's config, the normaliser on: the stored records carry their length and the
+    statistics only (the window keeps every iteration: no per-step entries), and the evaluation
+    scores the Gaussian policy and its mean action."""
     res = train(compose_cfg(*PENDULUM, "algo=iw_reinforce_ob", "env.normalize_obs=true", "iterations=3"),
                 run_dir=str(tmp_path))
     assert res.params["mu"].shape == (2, 5, 1) and torch.isfinite(res.expected_return).all()
@@ -83,25 +121,10 @@ def test_reinforce_ob_trains_on_episodes_that_end_early_with_records_of_the_step
     assert torch.isfinite(res.mean_policy_return).all()
     ckpt = latest_checkpoint(str(tmp_path))
     data = ckpt["store"]["data"]
-    length, f, a = data["length"], data["features"], data["action"]
-    assert int(length.max()) < 200 and int(length.min()) >= 1
-    taken = torch.arange(200) < length.unsqueeze(-1)
-    assert torch.equal(f[..., -1], taken.to(f.dtype))  # the bias feature: 1 on the steps taken, 0 after
-    assert not bool(a[~taken].any()) and bool(a[taken].abs().gt(0).all())
-    stats = trajectory_statistics(a, f)
-    for key, want in (("features_gram", stats.gram), ("features_action", stats.features_action), ("action_sq", stats.action_sq)):
-        torch.testing.assert_close(data[key], want, rtol=1e-12, atol=1e-12)
-    # the store's rows are [records, trials]: each record its own batch entry with N = 1
-    log_q = (policy_log_prob(a.unsqueeze(-3), f.unsqueeze(-3), data["sampler_mu"], data["sampler_sigma"])[..., 0, :]
-             * taken).sum(-1)
-    torch.testing.assert_close(data["sample_log_prob"], log_q, rtol=1e-10, atol=1e-9)
-    rows = data["iteration"][:, 0] == data["iteration"].max()
-    newest = TensorDict({k: v[rows].transpose(0, 1) for k, v in data.items() if k != "obs_loc" and k != "obs_scale"},
-                        batch_size=[2, int(rows.sum())])  # [trials, n]
-    loss = GaussianReinforceLoss(LinearGaussianPolicyParams(newest["sampler_mu"][:, 0].clone(), newest["sampler_sigma"][:, 0].clone()),
-                                 weighting="importance")
-    out = loss(newest)
-    assert float(out["max_log_weight"].abs().max()) == 0.0 and out["ess"].tolist() == [6.0, 6.0]
+    rows = data["length"].shape[0]  # the iterations since the normaliser's last clearing, 6 records each
+    assert rows % 6 == 0 and data["length"].shape == (rows, 2) and int(data["length"].max()) < 200
+    assert all(v.shape[:2] == (rows, 2) and v.ndim <= 4 for v in data.values())
+    assert data["features_gram"].shape == (rows, 2, 5, 5) and "features" not in data
     lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
     assert len(lengths) == 3 and all(1 <= v < 200 for v in lengths)
 
