@@ -108,7 +108,6 @@ class EpisodeTaskCollection:
             train_env, features, self.m * self.n, normalize_obs=e.normalize_obs, trials=self.m,
             clip_actions=e.clip_actions, policy=inner_policy(k), gaussian=gaussian,
         )
-        self.gaussian = gaussian
         # the evaluation applies the training map (the same normaliser module) and never updates it
         self.round = eval_round(2 * self.e, self.n)
         if not remote and tuple(eval_env.batch_size) != (self.m * self.round,):
