@@ -250,19 +250,21 @@ class _Run:
         self.tau0: float | torch.Tensor = tau0  # PGPE: per coordinate with env.tau0_action_fraction
         init = _gen(cfg.seed, "init", 0)
         store = {"keep_trajectories": cfg.store.keep_trajectories, "memmap_dir": cfg.store.memmap_dir}
+        if e.name in EPISODE_TASKS:  # θ per episode (PGPE), or the Gaussian policy over θ = M row-major
+            from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
+
+            gaussian = self.family == "reinforce"  # in this process only (validate)
+            self.episode_task = EpisodeTaskCollection(
+                cfg, self.train_env, self.eval_env, self.features,
+                (lambda k: LinearPolicy(self.features, action_dim=k, features_key="features")) if gaussian
+                else (lambda k: _worker_policy(cfg.policy, self.features, k)),
+                env_factory=functools.partial(_episode_worker_env, e), gaussian=gaussian,
+            )
         if self.family == "pgpe":
             if cfg.policy.kind == "mlp":
                 self.policy = MLPPolicy(self.features, list(cfg.policy.hidden), action_dim=self.k, action_scale=cfg.policy.action_scale)
             else:
                 self.policy = LinearPolicy(self.features, action_dim=self.k)
-            if e.name in EPISODE_TASKS:
-                from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
-
-                self.episode_task = EpisodeTaskCollection(
-                    cfg, self.train_env, self.eval_env, self.features,
-                    lambda k: _worker_policy(cfg.policy, self.features, k),
-                    env_factory=functools.partial(_episode_worker_env, e),
-                )
             d = self.policy.param_dim
             eta0 = eta0_std * torch.randn(self.m, d, generator=init, dtype=DTYPE)
             tau0 = self.tau0 = _start_tau(cfg, self.train_env, self.ell, tau0)
@@ -277,13 +279,6 @@ class _Run:
             # what the loss and the options read of the window (not the trajectories it may hold)
             self.window_keys = list(dict.fromkeys([*self.loss.in_keys, "return", "iteration"]))
         else:
-            if e.name in EPISODE_TASKS:  # the Gaussian policy over θ = M row-major (validate: local)
-                from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
-
-                self.episode_task = EpisodeTaskCollection(
-                    cfg, self.train_env, self.eval_env, self.features,
-                    lambda k: LinearPolicy(self.features, action_dim=k, features_key="features"), gaussian=True,
-                )
             mu0 = eta0_std * torch.randn(self.m, self.ell, self.k, generator=init, dtype=DTYPE)
             self.params = LinearGaussianPolicyParams(mu0, tau0, sigma_floor=x.tau_floor)
             self.loss = _reinforce_update(a, self.params)

@@ -457,6 +457,16 @@ def _check_sampler(theta: torch.Tensor, eta: torch.Tensor | None, tau: torch.Ten
         raise ValueError(f"eta and tau must have shape [*B, d] = {list(want)}; got {tuple(eta.shape)} and {tuple(tau.shape)}")
 
 
+def _padded(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Frames ``x`` ``[E, t, ...]`` (t ≤ T) as ``[E, T, ...]``: zero after each episode's end
+    (``mask`` ``[E, T]``, the steps taken), whatever the env wrote there."""
+    num, horizon = mask.shape
+    if x.shape[1] < horizon:
+        x = torch.cat([x, x.new_zeros((num, horizon - x.shape[1], *x.shape[2:]))], dim=1)
+    m = mask.reshape(num, horizon, *([1] * (x.ndim - 2)))
+    return torch.where(m, x, torch.zeros((), dtype=x.dtype))
+
+
 def episode_batch(
     data: TensorDictBase,
     theta: torch.Tensor,
@@ -495,21 +505,14 @@ def episode_batch(
     last = torch.where(ended, done.to(torch.uint8).argmax(-1), torch.full_like(ended, steps - 1, dtype=torch.int64))
     length = last + 1
     mask = torch.arange(horizon).expand(num, horizon) < length.unsqueeze(-1)
-
-    def padded(x: torch.Tensor) -> torch.Tensor:
-        if steps < horizon:
-            x = torch.cat([x, x.new_zeros((num, horizon - steps, *x.shape[2:]))], dim=1)
-        m = mask.reshape(num, horizon, *([1] * (x.ndim - 2)))
-        return torch.where(m, x, torch.zeros((), dtype=x.dtype))
-
-    obs = padded(data.get("observation"))
-    action = padded(data.get("action"))
-    reward = padded(data.get(("next", "reward")).reshape(num, steps))
+    obs = _padded(data.get("observation"), mask)
+    action = _padded(data.get("action"), mask)
+    reward = _padded(data.get(("next", "reward")).reshape(num, steps), mask)
     clean = TensorDict(
         {
             "observation": obs,
             "action": action,
-            "next": {"observation": padded(data.get(("next", "observation"))), "reward": reward.unsqueeze(-1)},
+            "next": {"observation": _padded(data.get(("next", "observation")), mask), "reward": reward.unsqueeze(-1)},
         },
         batch_size=(num, horizon),
     )
@@ -561,17 +564,9 @@ def gaussian_episode_batch(
     records = batch.records
     full = tuple(records.batch_size)
     mask = records.get(("trajectory", "mask"))  # [*B, N, T]
-    horizon = mask.shape[-1]
-    num, steps = data.shape
-
-    def padded(x: torch.Tensor) -> torch.Tensor:
-        x = x.to(mu.dtype)
-        if steps < horizon:
-            x = torch.cat([x, x.new_zeros((num, horizon - steps, x.shape[-1]))], dim=1)
-        x = x.reshape(*full, horizon, x.shape[-1])
-        return torch.where(mask.unsqueeze(-1), x, torch.zeros((), dtype=x.dtype))
-
-    features, action = padded(data.get("features")), padded(data.get("action_sample"))
+    flat_mask = mask.reshape(-1, mask.shape[-1])
+    features, action = (_padded(data.get(key).to(mu.dtype), flat_mask).reshape(*mask.shape, -1)
+                        for key in ("features", "action_sample"))
     stats = trajectory_statistics(action.to(torch.float64), features.to(torch.float64))
     length = records.get("length")
     log_q = statistics_terms(stats, length, mu.detach().to(torch.float64), sigma.detach().to(torch.float64)).log_prob

@@ -141,6 +141,7 @@ class GaussianReinforceLoss(SampleReuseLoss):
                            "statistics (features_gram, features_action, action_sq)")
         else:
             returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+            length = read_per_record(td, keys.length, batch, (), "length", torch.int64)
         mu, sigma = pol.mu, pol.sigma
         log_q = None
         if self.weighting == "importance":
@@ -154,7 +155,7 @@ class GaussianReinforceLoss(SampleReuseLoss):
         else:  # the statistics form: one pass of O(ℓ²k), differentiable in (M, σ) through log_prob
             check_returns(returns, batch, returns.shape[-1])
             f64 = torch.float64
-            steps = features.shape[-2] if length is None else read_per_record(td, keys.length, batch, (), "length", torch.int64)
+            steps = features.shape[-2] if length is None else length
             terms = statistics_terms(stats, steps, mu.to(f64), sigma.to(f64), None if log_q is None else log_q.to(f64))
             logp = terms.log_prob.to(dt)
             s_mu, s_sigma = terms.score_mu.detach().to(dt), terms.score_sigma.detach().to(dt)

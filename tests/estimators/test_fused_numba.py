@@ -6,14 +6,11 @@ from __future__ import annotations
 
 import re
 
-import pytest
 import torch
 
+from pgpe_rl.estimators import _fused_numba  # numba is a dependency (pyproject.toml)
 from pgpe_rl.estimators._fused import fused_iw_pgpe_ob
 from tests.estimators.test_fused import D64, _reuse
-
-pytest.importorskip("numba")
-_fused_numba = pytest.importorskip("pgpe_rl.estimators._fused_numba")
 
 
 def test_no_vectorised_sum_of_the_compiled_kernels_waits_on_a_runtime_alias_check(gen, monkeypatch):
