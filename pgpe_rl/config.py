@@ -651,10 +651,6 @@ def _validate_run(c: DictConfig) -> None:
                 _fail("env.max_episode_steps", e.max_episode_steps, "is Gymnasium's time limit; on env=torchrl an "
                       "episode ends at the env's done or at env.horizon")
         if a.family != "pgpe":
-            if a.update_rule != "gradient":
-                _fail("algo.update_rule", a.update_rule, f"{name} (episodes that end early) runs the REINFORCE family's "
-                      "gradient methods (REINFORCE, -MB, -OB, IW-REINFORCE-OB); eNAC, RWR and R³ need every "
-                      "episode's T steps")
             for key, value, local in (("workers", c.collector.workers, 1), ("backend", str(c.collector.backend), "local")):
                 if value != local:
                     _fail(f"collector.{key}", value, f"{name}: the REINFORCE family's action noise is drawn in this "

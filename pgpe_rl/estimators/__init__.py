@@ -37,7 +37,7 @@ from pgpe_rl.estimators.importance import (
     self_normalize_log_weights,
     truncate_log_weights,
 )
-from pgpe_rl.estimators.nac import DEFAULT_RIDGE, enac_gradient, enac_regression, flat_trajectory_scores
+from pgpe_rl.estimators.nac import DEFAULT_RIDGE, enac_gradient, enac_regression, flat_trajectory_scores, statistics_enac_gradient
 from pgpe_rl.estimators.pgpe import (
     RhoGradient,
     pgpe_gradient,
@@ -58,7 +58,7 @@ from pgpe_rl.estimators.reinforce import (
     trajectory_log_weights,
     trajectory_scores,
 )
-from pgpe_rl.estimators.rwr import RewardTransform, rwr_return_log_weights, rwr_update
+from pgpe_rl.estimators.rwr import RewardTransform, rwr_return_log_weights, rwr_update, statistics_rwr_update
 from pgpe_rl.estimators.scores import (
     hyper_log_prob,
     hyper_log_prob_terms,
@@ -135,6 +135,8 @@ __all__ = [
     "reinforce_variance_bounds",
     "rwr_return_log_weights",
     "rwr_update",
+    "statistics_enac_gradient",
+    "statistics_rwr_update",
     "scaled_advantage_coefficients",
     "score_gradient",
     "score_surrogate",

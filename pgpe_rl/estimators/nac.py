@@ -31,16 +31,22 @@ For a well-posed system this moves g by O(λ) relatively; for a singular one it 
 O(λ), the minimum-norm least-squares solution (the pseudo-inverse, what e.g. the ``mips`` eNAC
 falls back to). Only g is penalised, never the constant J. Where C = 0 (N = 1, or all ψ equal) or
 all returns are equal, g = 0 exactly (no step, see :func:`pgpe_rl.estimators.normalized_step_size`).
+
+**Episodes that end early** (``env=gym``): ψₙ sums the scores of the Lₙ steps taken. It comes from
+the trajectory statistics (G, B, A) of those steps and Lₙ (:func:`statistics_enac_gradient`,
+ψₙ = [vec((B − GM)/σ²), (Q − Lₙσ²)/σ³] of :mod:`pgpe_rl.estimators.reinforce`); the regression is
+the same.
 """
 
 from __future__ import annotations
 
 import torch
 
-from pgpe_rl.estimators._checks import check_finite, check_log_weights
-from pgpe_rl.estimators.reinforce import PolicyGradient, _validate, trajectory_scores
+from pgpe_rl.estimators._checks import check_finite, check_log_weights, check_returns
+from pgpe_rl.estimators.importance import truncate_log_weights
+from pgpe_rl.estimators.reinforce import PolicyGradient, _validate, statistics_terms, trajectory_scores
 
-__all__ = ["DEFAULT_RIDGE", "flat_trajectory_scores", "enac_regression", "enac_gradient"]
+__all__ = ["DEFAULT_RIDGE", "flat_trajectory_scores", "enac_regression", "enac_gradient", "statistics_enac_gradient"]
 
 #: λ of the relative ridge λ (tr C / p) I on the eNAC system (see the module docstring).
 DEFAULT_RIDGE = 1e-6
@@ -157,3 +163,42 @@ def enac_gradient(
     ell, k = mu.shape[-2:]
     g, baseline = enac_regression(flat_trajectory_scores(action, features, mu, sigma), returns, log_weights, ridge)
     return PolicyGradient(g[..., : ell * k].unflatten(-1, (ell, k)), g[..., ell * k :]), baseline
+
+
+def statistics_enac_gradient(
+    stats,
+    steps: int | torch.Tensor,
+    mu: torch.Tensor,
+    sigma: torch.Tensor,
+    returns: torch.Tensor,
+    sample_log_prob: torch.Tensor | None = None,
+    truncation: float | None = None,
+    ridge: float = DEFAULT_RIDGE,
+) -> tuple[PolicyGradient, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """:func:`enac_gradient` from the trajectory statistics (§2.3.2, §4.3.2): for episodes that
+    end early, ψₙ = Σ_{t<Lₙ} ∇θ log π(aₜⁿ|sₜⁿ) from (G, B, A) of the steps taken and Lₙ, and the
+    trajectory log-weights Σ_{t<Lₙ} log π(aₜ|sₜ; θ) − ``sample_log_prob``, truncated at log c.
+
+    Args:
+        stats: (G, B, A) of :func:`~pgpe_rl.estimators.reinforce.trajectory_statistics` over the
+            steps taken.
+        steps: T, or T per trajectory ``[*B, N]`` (an integer tensor).
+        mu, sigma, returns: as :func:`enac_gradient`.
+        sample_log_prob: Σ_{t<Lₙ} log π(aₜ|sₜ; θ′) ``[*B, N]`` for importance weights, or ``None``
+            (w ≡ 1).
+        truncation: c of w ← min{w, c} (TIW-eNAC: 2), or ``None``.
+        ridge: see :func:`enac_regression`.
+
+    Returns:
+        ``(g, J, log_weights or None, truncated or None)``: g as a PolicyGradient, J ``[*B]``, the
+        (truncated) log-weights and which were truncated ``[*B, N]``.
+    """
+    ell, k = mu.shape[-2:]
+    terms = statistics_terms(stats, steps, mu, sigma, sample_log_prob)
+    check_returns(returns, mu.shape[:-2], terms.log_prob.shape[-1])
+    log_w = truncated = None
+    if terms.log_weights is not None:
+        log_w, truncated = truncate_log_weights(terms.log_weights, truncation)
+    scores = torch.cat([terms.score_mu.flatten(-2), terms.score_sigma], dim=-1)
+    g, baseline = enac_regression(scores, returns, log_w, ridge)
+    return PolicyGradient(g[..., : ell * k].unflatten(-1, (ell, k)), g[..., ell * k :]), baseline, log_w, truncated

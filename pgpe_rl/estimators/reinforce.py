@@ -269,6 +269,19 @@ def _check_finite_fast(name: str, x: torch.Tensor) -> None:
         check_finite(name, x)
 
 
+def check_steps(steps, batch: torch.Size, n: int) -> None:
+    """T: an int ≥ 1, or T per trajectory, an integer tensor ``[*B, N]`` of entries ≥ 1 (episodes
+    that end early)."""
+    if isinstance(steps, torch.Tensor):
+        if steps.shape != (*batch, n) or steps.dtype.is_floating_point or steps.dtype == torch.bool:
+            raise ValueError(f"steps (T per trajectory) must be an integer tensor of shape [*B, N] = {[*batch, n]}; "
+                             f"got {steps.dtype} {tuple(steps.shape)}")
+        if not bool((steps >= 1).all()):
+            raise ValueError(f"steps (T per trajectory) must be >= 1; got min {int(steps.min())}")
+    elif isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps (T) must be an int >= 1 or an integer tensor [*B, N]; got {steps!r}")
+
+
 def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
     if mu.ndim < 2 or sigma.shape != (*mu.shape[:-2], mu.shape[-1]):
         raise ValueError(
@@ -287,14 +300,7 @@ def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
         raise ValueError(f"features_action must have shape [*B, N, ℓ, k] = {[*batch, n, ell, k]}; got {tuple(fa.shape)}")
     if asq.shape != (*batch, n, k):
         raise ValueError(f"action_sq must have shape [*B, N, k] = {[*batch, n, k]}; got {tuple(asq.shape)}")
-    if isinstance(steps, torch.Tensor):  # per trajectory: episodes that end early
-        if steps.shape != (*batch, n) or steps.dtype.is_floating_point or steps.dtype == torch.bool:
-            raise ValueError(f"steps (T per trajectory) must be an integer tensor of shape [*B, N] = {[*batch, n]}; "
-                             f"got {steps.dtype} {tuple(steps.shape)}")
-        if not bool((steps >= 1).all()):
-            raise ValueError(f"steps (T per trajectory) must be >= 1; got min {int(steps.min())}")
-    elif isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps (T) must be an int >= 1 or an integer tensor [*B, N]; got {steps!r}")
+    check_steps(steps, batch, n)
     if not bool((sigma > 0).all()):
         raise ValueError(f"sigma must be > 0 everywhere; got min {sigma.min().item()!r}")
     for name, x in (("gram", gram), ("features_action", fa), ("action_sq", asq)):

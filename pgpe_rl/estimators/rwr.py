@@ -41,6 +41,9 @@ log(wᵛ u) = ν log w + log u.
 **Singular systems.** Σₙ uₙ Σₜ φφᵀ is singular when the weight sits on few episodes whose states
 do not span the features (the 12 wide kernels of mountain car are nearly collinear along one
 trajectory). As for eNAC, a relative ridge λ (tr A/ℓ) I is added (λ = 1e-6 by default).
+
+**Episodes that end early** (``env=gym``): :func:`statistics_rwr_update` regresses the steps each
+episode took from its trajectory statistics, and divides σ̂²'s sum by Σₙ sₙ Lₙ instead of T.
 """
 
 from __future__ import annotations
@@ -51,8 +54,9 @@ import torch
 
 from pgpe_rl.estimators._checks import check_finite, check_log_weights
 from pgpe_rl.estimators.nac import DEFAULT_RIDGE, _normalized_weights
+from pgpe_rl.estimators.reinforce import check_steps
 
-__all__ = ["RewardTransform", "rwr_return_log_weights", "rwr_update"]
+__all__ = ["RewardTransform", "rwr_return_log_weights", "rwr_update", "statistics_rwr_update"]
 
 RewardTransform = Literal["shift", "exp", "none"]
 
@@ -141,18 +145,87 @@ def rwr_update(
         # (eigh of an inf system does not converge); only then are the inputs read a second time
         check_finite("features", features)
         check_finite("action", action)
-    scale = torch.diagonal(gram, dim1=-2, dim2=-1).sum(-1) / ell
-    live = scale > 0
-    lam = ridge * torch.where(live, scale, torch.ones_like(scale))
-    eye = torch.eye(ell, dtype=features.dtype, device=features.device)
-    system = torch.where(live[..., None, None], gram + lam[..., None, None] * eye, eye.expand_as(gram))
-    factor, info = torch.linalg.cholesky_ex(system)
-    if bool((info != 0).any()):
-        mu = torch.linalg.pinv(system, hermitian=True) @ cross
-    else:
-        mu = torch.cholesky_solve(cross, factor)
+    mu = _m_step_mean(gram, cross, ridge)
     resid = action - features @ mu.unsqueeze(-3)  # [*B, N, T, k]
     var = (s[..., None] * resid.square().sum(-2)).sum(-2)  # Σₙ sₙ Σₜ (a − M̂ᵀφ)², [*B, k]
     if sigma_per_step:
         var = var / t_len
+    return mu, var.sqrt()
+
+
+def _m_step_mean(gram: torch.Tensor, cross: torch.Tensor, ridge: float) -> torch.Tensor:
+    """M̂ = (Σₙ sₙ Σₜ φφᵀ + λ')⁻¹ Σₙ sₙ Σₜ φaᵀ with the relative ridge λ' = λ tr(·)/ℓ, from the
+    weighted sums ``gram`` ``[*B, ℓ, ℓ]`` and ``cross`` ``[*B, ℓ, k]``; M̂ = 0 where the Gram is 0."""
+    ell = gram.shape[-1]
+    scale = torch.diagonal(gram, dim1=-2, dim2=-1).sum(-1) / ell
+    live = scale > 0
+    lam = ridge * torch.where(live, scale, torch.ones_like(scale))
+    eye = torch.eye(ell, dtype=gram.dtype, device=gram.device)
+    system = torch.where(live[..., None, None], gram + lam[..., None, None] * eye, eye.expand_as(gram))
+    factor, info = torch.linalg.cholesky_ex(system)
+    if bool((info != 0).any()):
+        return torch.linalg.pinv(system, hermitian=True) @ cross
+    return torch.cholesky_solve(cross, factor)
+
+
+def statistics_rwr_update(
+    stats,
+    steps: int | torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    ridge: float = DEFAULT_RIDGE,
+    sigma_per_step: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`rwr_update` from the trajectory statistics (§2.3.4): episodes that end early
+    (``env=gym``) regress the Lₙ steps they took.
+
+    With sₙ the normalised episode weights, G = Σₙ sₙ Gₙ and C = Σₙ sₙ Bₙ (the statistics'
+    Σₜ φφᵀ and Σₜ φaᵀ),
+
+        M̂ = (G + λ')⁻¹ C,
+        σ̂ⱼ² = Σₙ sₙ Qₙⱼ(M̂) / Σₙ sₙ Lₙ,   Σₙ sₙ Qₙⱼ(M̂) = Σₙ sₙ Aₙⱼ − 2 M̂ⱼᵀCⱼ + M̂ⱼᵀ G M̂ⱼ,
+
+    the maximiser of Σₙ sₙ Σ_{t<Lₙ} log π(aₜⁿ|sₜⁿ; M, σ): ∂/∂σⱼ = Σₙ sₙ (Qₙⱼ/σⱼ³ − Lₙ/σⱼ) = 0. With
+    every Lₙ = T it is :func:`rwr_update`'s σ̂² (Σₙ sₙ = 1); ``sigma_per_step=False`` drops the
+    division (the printed formula). The residual sum is a difference of terms of size A (the
+    cancellation of :mod:`pgpe_rl.estimators.reinforce`'s statistics form): pass float64; a
+    negative result of rounding is set to 0.
+
+    Args:
+        stats: (G, B, A) per trajectory, ``[*B, N, ℓ, ℓ]``, ``[*B, N, ℓ, k]``, ``[*B, N, k]``.
+        steps: T, or T per trajectory ``[*B, N]`` (an integer tensor, every entry ≥ 1).
+        log_weights, ridge, sigma_per_step: as :func:`rwr_update`.
+
+    Returns:
+        ``(mu [*B, ℓ, k], sigma [*B, k])``.
+    """
+    if len(stats) != 3:
+        raise ValueError(f"stats must be (gram, features_action, action_sq); got {len(stats)} entries")
+    gram_n, cross_n, asq_n = stats
+    if gram_n.ndim < 3 or gram_n.shape[-1] != gram_n.shape[-2]:
+        raise ValueError(f"gram must have shape [*B, N, ℓ, ℓ]; got {tuple(gram_n.shape)}")
+    batch, n, ell = gram_n.shape[:-3], gram_n.shape[-3], gram_n.shape[-1]
+    k = asq_n.shape[-1]
+    if cross_n.shape != (*batch, n, ell, k) or asq_n.shape != (*batch, n, k):
+        raise ValueError(
+            f"features_action must have shape [*B, N, ℓ, k] and action_sq [*B, N, k] = {[*batch, n, ell, '·']}, "
+            f"{[*batch, n, '·']}; got {tuple(cross_n.shape)} and {tuple(asq_n.shape)}"
+        )
+    if n == 0:
+        raise ValueError("no records (N = 0)")
+    if not ridge >= 0:
+        raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
+    check_steps(steps, batch, n)
+    for name, x in (("gram", gram_n), ("features_action", cross_n), ("action_sq", asq_n)):
+        check_finite(name, x)
+    if log_weights is not None:
+        check_log_weights(log_weights, batch, n)
+    s = _normalized_weights(log_weights, asq_n[..., 0])  # [*B, N]
+    gram = (s[..., None, None] * gram_n).sum(-3)
+    cross = (s[..., None, None] * cross_n).sum(-3)
+    mu = _m_step_mean(gram, cross, ridge)
+    sq = (s[..., None] * asq_n).sum(-2)  # Σₙ sₙ Aₙ, [*B, k]
+    var = (sq - (mu * (2.0 * cross - gram @ mu)).sum(-2)).clamp(min=0.0)
+    if sigma_per_step:
+        length = (s * steps.to(s.dtype)).sum(-1) if isinstance(steps, torch.Tensor) else steps
+        var = var / (length.unsqueeze(-1) if isinstance(length, torch.Tensor) else length)
     return mu, var.sqrt()

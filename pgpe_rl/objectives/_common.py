@@ -9,6 +9,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from pgpe_rl.estimators import effective_sample_size
+from pgpe_rl.estimators.reinforce import TrajectoryStatistics
 
 __all__ = [
     "RecordKeysLoss",
@@ -264,3 +265,32 @@ def read_gaussian_records(
     action = read_per_record(td, keys.action, batch, (t_len, k), "action", dtype)
     returns = read_per_record(td, keys.returns, batch, (), "return", dtype)
     return features, action, returns
+
+
+def read_statistics(td: TensorDictBase, keys, batch: torch.Size, ell: int, k: int) -> TrajectoryStatistics | None:
+    """The records' trajectory statistics (``features_gram`` Σₜ φₜφₜᵀ ``[ℓ, ℓ]``,
+    ``features_action`` Σₜ φₜaₜᵀ ``[ℓ, k]``, ``action_sq`` Σₜ aₜ⊙aₜ ``[k]``) in float64 as a
+    :class:`~pgpe_rl.estimators.reinforce.TrajectoryStatistics`, or ``None`` when they hold none
+    (``keys``: a loss's ``tensor_keys``)."""
+    names = {keys.features_gram: (ell, ell), keys.features_action: (ell, k), keys.action_sq: (k,)}
+    present = [key for key in names if td.get(key, None) is not None]
+    if not present:
+        return None
+    if len(present) != len(names):
+        missing = [key for key in names if key not in present]
+        raise KeyError(f"records hold the trajectory statistics {present} but not {missing}: all three or none")
+    return TrajectoryStatistics(*(
+        read_per_record(td, key, batch, shape, str(key), torch.float64) for key, shape in names.items()
+    ))
+
+
+def read_length(td: TensorDictBase, keys, batch: torch.Size, stats) -> torch.Tensor | None:
+    """The records' per-record ``length`` Lₙ (episodes that end early, ``int64 [*B, n]``), or
+    ``None`` where they hold none (fixed-length records); a length needs the statistics ``stats``
+    of :func:`read_statistics` (such records keep no per-step entries)."""
+    if td.get(keys.length, None) is None:
+        return None
+    if stats is None:
+        raise KeyError(f"records with a per-record {keys.length!r} (episodes that end early) need the trajectory "
+                       "statistics (features_gram, features_action, action_sq)")
+    return read_per_record(td, keys.length, batch, (), "length", torch.int64)

@@ -18,6 +18,7 @@ from pgpe_rl.estimators import (
     effective_sample_size,
     enac_regression,
     flat_trajectory_scores,
+    statistics_enac_gradient,
     trajectory_log_weights,
     truncate_log_weights,
 )
@@ -27,7 +28,9 @@ from pgpe_rl.objectives._common import (
     check_reuse_options,
     newest_iteration,
     read_gaussian_records,
+    read_length,
     read_per_record,
+    read_statistics,
 )
 
 __all__ = ["EpisodicNACLoss"]
@@ -49,6 +52,12 @@ class EpisodicNACLoss(RecordKeysLoss):
     reported as ``baseline``; the other outputs are the diagnostics of
     :class:`pgpe_rl.objectives.GaussianReinforceLoss`.
 
+    Records of episodes that end early (``env=gym``; :func:`pgpe_rl.collectors.gaussian_episode_batch`)
+    hold their ``length`` Lₙ and the trajectory statistics of the steps taken, and no ``features``
+    or ``action``: ψₙ and the log-weights are then those of the steps taken, in float64
+    (:func:`pgpe_rl.estimators.statistics_enac_gradient`). Fixed-length records are read step by step
+    as before, statistics or not (the thesis' results, bit for bit).
+
     Args:
         policy: holds M ``[*B, ℓ, k]`` and σ ``[*B, k]``.
         weighting: ``"none"`` (newest iteration only), ``"naive"`` (all records, w ≡ 1) or
@@ -66,6 +75,10 @@ class EpisodicNACLoss(RecordKeysLoss):
         returns: NestedKey = "return"
         sample_log_prob: NestedKey = "sample_log_prob"
         iteration: NestedKey = "iteration"
+        features_gram: NestedKey = "features_gram"
+        features_action: NestedKey = "features_action"
+        action_sq: NestedKey = "action_sq"
+        length: NestedKey = "length"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_enac", "baseline", "ess", "max_log_weight", "max_weight", "frac_truncated", "grad_norm", "n_records"]
@@ -102,24 +115,44 @@ class EpisodicNACLoss(RecordKeysLoss):
         td = newest_iteration(tensordict, keys.iteration, batch) if self.weighting == "none" else tensordict
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        stats = read_statistics(td, keys, batch, ell, k) if td.get(keys.length, None) is not None else None
+        length = read_length(td, keys, batch, stats)
+        if length is None:
+            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        else:  # episodes that ended early: the statistics of the steps taken (the records hold no steps)
+            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
         with torch.no_grad():
             mu_d, sigma_d = pol.mu.detach(), pol.sigma.detach()
             log_w = None
             zeros = torch.zeros(batch, dtype=dt, device=mu_d.device)
             ess = torch.full(batch, float(returns.shape[-1]), dtype=dt, device=mu_d.device)
             max_lw, frac = zeros, zeros
+            log_q = None
             if self.weighting == "importance":
                 log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
-                log_w = trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
-                log_w, truncated = truncate_log_weights(log_w, self.truncation)
-                ess, max_lw, frac = effective_sample_size(log_w), log_w.amax(-1), truncated.to(dt).mean(-1)
+            if length is not None:
+                f64 = torch.float64
+                g, baseline, log_w, truncated = statistics_enac_gradient(
+                    stats, length, mu_d.to(f64), sigma_d.to(f64), returns.to(f64),
+                    None if log_q is None else log_q.to(f64), self.truncation, self.ridge,
+                )
+                g = PolicyGradient(g.mu.to(dt), g.sigma.to(dt))
+                baseline = baseline.to(dt)
+                if log_w is not None:
+                    log_w = log_w.to(dt)
             else:
-                _validate(action, features, mu_d, sigma_d, returns)  # trajectory_log_weights does it above
-            # = enac_gradient, without a second validation pass over the records
-            scores = flat_trajectory_scores(action, features, mu_d, sigma_d)
-            flat, baseline = enac_regression(scores, returns, log_w, self.ridge)
-            g = PolicyGradient(flat[..., : ell * k].unflatten(-1, (ell, k)), flat[..., ell * k :])
+                if log_q is not None:
+                    log_w, truncated = truncate_log_weights(
+                        trajectory_log_weights(action, features, mu_d, sigma_d, log_q), self.truncation
+                    )
+                else:
+                    _validate(action, features, mu_d, sigma_d, returns)  # trajectory_log_weights does it above
+                # = enac_gradient, without a second validation pass over the records
+                scores = flat_trajectory_scores(action, features, mu_d, sigma_d)
+                flat, baseline = enac_regression(scores, returns, log_w, self.ridge)
+                g = PolicyGradient(flat[..., : ell * k].unflatten(-1, (ell, k)), flat[..., ell * k :])
+            if log_w is not None:
+                ess, max_lw, frac = effective_sample_size(log_w), log_w.amax(-1), truncated.to(dt).mean(-1)
         surrogate = (g.mu * pol.mu).sum((-1, -2)) + (g.sigma * pol.sigma).sum(-1)  # [*B]
         return TensorDict(
             {

@@ -25,8 +25,15 @@ from pgpe_rl.estimators import (
     trajectory_scores,
 )
 from pgpe_rl.estimators._checks import check_returns
-from pgpe_rl.estimators.reinforce import TrajectoryStatistics, statistics_terms
-from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_gaussian_records, read_per_record
+from pgpe_rl.estimators.reinforce import statistics_terms
+from pgpe_rl.objectives._common import (
+    SampleReuseLoss,
+    newest_iteration,
+    read_gaussian_records,
+    read_length,
+    read_per_record,
+    read_statistics,
+)
 
 __all__ = ["GaussianReinforceLoss"]
 
@@ -109,20 +116,6 @@ class GaussianReinforceLoss(SampleReuseLoss):
             keys.append(k.sample_log_prob)
         return keys
 
-    def _statistics(self, td: TensorDictBase, batch: torch.Size, ell: int, k: int) -> TrajectoryStatistics | None:
-        """The records' trajectory statistics in float64, or ``None`` when they hold none."""
-        keys = self.tensor_keys
-        names = {keys.features_gram: (ell, ell), keys.features_action: (ell, k), keys.action_sq: (k,)}
-        present = [key for key in names if td.get(key, None) is not None]
-        if not present:
-            return None
-        if len(present) != len(names):
-            missing = [key for key in names if key not in present]
-            raise KeyError(f"records hold the trajectory statistics {present} but not {missing}: all three or none")
-        return TrajectoryStatistics(*(
-            read_per_record(td, key, batch, shape, str(key), torch.float64) for key, shape in names.items()
-        ))
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         pol, keys = self.policy, self.tensor_keys
@@ -132,16 +125,12 @@ class GaussianReinforceLoss(SampleReuseLoss):
             td = newest_iteration(td, keys.iteration, batch)
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        stats = self._statistics(td, batch, ell, k)
-        length = td.get(keys.length, None)  # episodes that ended early: T per record, statistics only
+        stats = read_statistics(td, keys, batch, ell, k)
+        length = read_length(td, keys, batch, stats)  # episodes that ended early: T per record, statistics only
         if length is None:
             features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
-        elif stats is None:
-            raise KeyError(f"records with a per-record {keys.length!r} (episodes that end early) need the trajectory "
-                           "statistics (features_gram, features_action, action_sq)")
         else:
             returns = read_per_record(td, keys.returns, batch, (), "return", dt)
-            length = read_per_record(td, keys.length, batch, (), "length", torch.int64)
         mu, sigma = pol.mu, pol.sigma
         log_q = None
         if self.weighting == "importance":

@@ -20,11 +20,20 @@ from pgpe_rl.estimators import (
     effective_sample_size,
     rwr_return_log_weights,
     rwr_update,
+    statistics_rwr_update,
     trajectory_log_weights,
     truncate_log_weights,
 )
+from pgpe_rl.estimators.reinforce import statistics_terms
 from pgpe_rl.estimators.rwr import RewardTransform
-from pgpe_rl.objectives._common import check_reuse_options, newest_iteration, read_gaussian_records, read_per_record
+from pgpe_rl.objectives._common import (
+    check_reuse_options,
+    newest_iteration,
+    read_gaussian_records,
+    read_length,
+    read_per_record,
+    read_statistics,
+)
 
 __all__ = ["RewardWeightedRegression"]
 
@@ -57,6 +66,12 @@ class RewardWeightedRegression(nn.Module):
     reward weights; see :mod:`pgpe_rl.estimators.rwr`). Nothing is written if the update is not
     finite (a ``FloatingPointError`` is raised).
 
+    Records of episodes that end early (``env=gym``; :func:`pgpe_rl.collectors.gaussian_episode_batch`)
+    hold their ``length`` Lₙ and the trajectory statistics of the steps taken, and no ``features``
+    or ``action``: the regression and the importance weights are then those of the steps taken,
+    in float64 (:func:`pgpe_rl.estimators.statistics_rwr_update`). Fixed-length records are read
+    step by step as before.
+
     Args:
         policy: holds M ``[*B, ℓ, k]`` and σ ``[*B, k]``.
         weighting: ``"none"``, ``"naive"`` or ``"importance"``.
@@ -76,6 +91,10 @@ class RewardWeightedRegression(nn.Module):
         returns: NestedKey = "return"
         sample_log_prob: NestedKey = "sample_log_prob"
         iteration: NestedKey = "iteration"
+        features_gram: NestedKey = "features_gram"
+        features_action: NestedKey = "features_action"
+        action_sq: NestedKey = "action_sq"
+        length: NestedKey = "length"
 
     def __init__(
         self,
@@ -127,7 +146,12 @@ class RewardWeightedRegression(nn.Module):
         td = newest_iteration(records, keys.iteration, batch) if self.weighting == "none" else records
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        stats = read_statistics(td, keys, batch, ell, k) if td.get(keys.length, None) is not None else None
+        length = read_length(td, keys, batch, stats)
+        if length is None:
+            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
+        else:  # episodes that ended early: the statistics of the steps taken (the records hold no steps)
+            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
         mu0, sigma0 = pol.mu.detach().clone(), pol.sigma.detach().clone()
         log_u, reference = rwr_return_log_weights(returns, self.transform, self.beta)
         zeros = torch.zeros(batch, dtype=dt, device=mu0.device)
@@ -135,12 +159,20 @@ class RewardWeightedRegression(nn.Module):
         log_total = log_u
         if self.weighting == "importance":
             log_q = read_per_record(td, keys.sample_log_prob, batch, (), "sample_log_prob", dt)
-            log_w = trajectory_log_weights(action, features, mu0, sigma0, log_q)
+            if length is None:
+                log_w = trajectory_log_weights(action, features, mu0, sigma0, log_q)
+            else:
+                f64 = torch.float64
+                log_w = statistics_terms(stats, length, mu0.to(f64), sigma0.to(f64), log_q.to(f64)).log_weights.to(dt)
             log_w, truncated = truncate_log_weights(log_w, self.truncation)
             max_lw, frac = log_w.amax(-1), truncated.to(dt).mean(-1)
             # ν = 0 must not turn an excluded record (log w = −inf) into weight 1: −inf · 0 = NaN
             log_total = log_u + torch.where(torch.isneginf(log_w), log_w, self.flatten * log_w)
-        mu, sigma = rwr_update(action, features, log_total, self.ridge, self.sigma_per_step)
+        if length is None:
+            mu, sigma = rwr_update(action, features, log_total, self.ridge, self.sigma_per_step)
+        else:
+            mu, sigma = statistics_rwr_update(stats, length, log_total.to(torch.float64), self.ridge, self.sigma_per_step)
+            mu, sigma = mu.to(dt), sigma.to(dt)
         if not (bool(torch.isfinite(mu).all()) and bool(torch.isfinite(sigma).all())):
             raise FloatingPointError("the reward-weighted regression is not finite; the policy was not updated")
         # All returns equal: no information in the reward weights; the trial keeps (M, σ) bit

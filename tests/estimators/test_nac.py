@@ -13,9 +13,11 @@ from pgpe_rl.estimators import (
     flat_trajectory_scores,
     policy_log_prob,
     reinforce_gradient,
+    statistics_enac_gradient,
     trajectory_log_weights,
     truncate_log_weights,
 )
+from pgpe_rl.estimators.reinforce import trajectory_statistics
 
 from ..conftest import standard_error_check
 
@@ -34,9 +36,10 @@ def _problem(gen, batch=(3,), n=24, t=5, ell=3, k=2, off_policy=True):
     return a, f, mu, sigma, r, log_q
 
 
-def _naive_enac(a, f, mu, sigma, r, w):
-    """Per trial: ψₙ by autograd of Σₜ log N(aₜ; Mᵀφₜ, σ²) one episode at a time, then the
-    w-weighted least squares of R on [ψ, 1] by numpy's lstsq (minimum norm)."""
+def _naive_enac(a, f, mu, sigma, r, w, lengths=None):
+    """Per trial: ψₙ by autograd of Σ_{t<Lₙ} log N(aₜ; Mᵀφₜ, σ²) one episode at a time (Lₙ = T
+    without ``lengths``), then the w-weighted least squares of R on [ψ, 1] by numpy's lstsq
+    (minimum norm)."""
     batch, n = r.shape
     ell, k = mu.shape[-2:]
     gs, js = [], []
@@ -45,8 +48,9 @@ def _naive_enac(a, f, mu, sigma, r, w):
         for i in range(n):
             m = mu[b].clone().requires_grad_(True)
             s = sigma[b].clone().requires_grad_(True)
-            dist = torch.distributions.Normal(f[b, i] @ m, s)
-            dist.log_prob(a[b, i]).sum().backward()
+            end = a.shape[-2] if lengths is None else int(lengths[b, i])
+            dist = torch.distributions.Normal(f[b, i, :end] @ m, s)
+            dist.log_prob(a[b, i, :end]).sum().backward()
             rows.append(torch.cat([m.grad.reshape(-1), s.grad]).numpy())
         x = np.concatenate([np.stack(rows), np.ones((n, 1))], 1)
         sw = np.sqrt(w[b].numpy())[:, None]
@@ -77,6 +81,71 @@ def test_matches_naive_weighted_least_squares(gen, weighted):
     got = torch.cat([g2.mu.flatten(-2), g2.sigma], -1)
     assert ((got - want).norm(dim=-1) / want.norm(dim=-1)).max() < 1e-4
     torch.testing.assert_close(b2, j, rtol=1e-4, atol=1e-5)
+
+
+def _early_ending(gen, batch=(3,), n=30, t=8, ell=3, k=2):
+    """Episodes of behaviour policies near (M, σ) that end after Lₙ ∈ [1, T] steps, their steps
+    after the end zero (as :func:`pgpe_rl.collectors.gaussian_episode_batch` pads them), and
+    Σ_{t<Lₙ} log π′ by torch's Normal over the steps taken."""
+    mu = torch.randn(*batch, ell, k, generator=gen, dtype=D64)
+    sigma = 0.5 + torch.rand(*batch, k, generator=gen, dtype=D64)
+    mu_b = mu + 0.3 * torch.randn(mu.shape, generator=gen, dtype=D64)
+    sigma_b = 1.3 * sigma
+    lengths = torch.randint(1, t + 1, (*batch, n), generator=gen)
+    lengths[..., 0] = t
+    taken = (torch.arange(t) < lengths[..., None]).to(D64)  # [*B, N, T]
+    f = torch.randn(*batch, n, t, ell, generator=gen, dtype=D64) * taken[..., None]
+    a = (f @ mu_b.unsqueeze(-3) + sigma_b[..., None, None, :] * torch.randn(*batch, n, t, k, generator=gen, dtype=D64))
+    a = a * taken[..., None]
+    dist = torch.distributions.Normal(f @ mu_b.unsqueeze(-3), sigma_b[..., None, None, :])
+    log_q = (dist.log_prob(a).sum(-1) * taken).sum(-1)
+    r = -(a - 0.5).square().sum((-1, -2)) + torch.randn(*batch, n, generator=gen, dtype=D64)
+    return a, f, mu, sigma, r, log_q, lengths, taken
+
+
+def test_early_ending_episodes_regress_the_scores_of_the_steps_taken(gen):
+    """TIW-eNAC on episodes that end early (``env=gym``): from the statistics of the steps taken and
+    Lₙ, g and J equal the naive weighted regression on ψₙ = ∇θ Σ_{t<Lₙ} log π by autograd, each
+    weighted by min{Π_{t<Lₙ} π/π′, 2} from torch's Normal. (A padded step counted as taken adds
+    −1/σ to ψ's σ part; a length of T for every episode fails this test.)"""
+    a, f, mu, sigma, r, log_q, lengths, taken = _early_ending(gen)
+    dist = torch.distributions.Normal(f @ mu.unsqueeze(-3), sigma[..., None, None, :])
+    want_lw = ((dist.log_prob(a).sum(-1) * taken).sum(-1) - log_q).clamp(max=np.log(2.0))
+    stats = trajectory_statistics(a, f)
+    g, j, lw, truncated = statistics_enac_gradient(stats, lengths, mu, sigma, r, log_q, truncation=2.0, ridge=0.0)
+    assert truncated.any() and not truncated.all()
+    torch.testing.assert_close(lw, want_lw, rtol=0, atol=1e-9)
+    g_mu, g_sigma, want_j = _naive_enac(a, f, mu, sigma, r, want_lw.exp(), lengths)
+    torch.testing.assert_close(g.mu, g_mu, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(g.sigma, g_sigma, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(j, want_j, rtol=1e-8, atol=1e-8)
+    # without weights: eNAC, w ≡ 1
+    g0, j0, lw0, t0 = statistics_enac_gradient(stats, lengths, mu, sigma, r, ridge=0.0)
+    assert lw0 is None and t0 is None
+    g_mu0, g_sigma0, want_j0 = _naive_enac(a, f, mu, sigma, r, torch.ones_like(r), lengths)
+    torch.testing.assert_close(g0.mu, g_mu0, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(g0.sigma, g_sigma0, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(j0, want_j0, rtol=1e-8, atol=1e-8)
+
+
+def test_the_statistics_form_at_a_fixed_length_is_the_trajectory_form(gen):
+    """Every Lₙ = T (an int or a tensor of T): the statistics form gives enac_gradient's g and J
+    with TIW-eNAC's truncated trajectory weights, to rounding."""
+    a, f, mu, sigma, r, log_q = _problem(gen)
+    lw, _ = truncate_log_weights(trajectory_log_weights(a, f, mu, sigma, log_q), 2.0)
+    want, want_j = enac_gradient(a, f, mu, sigma, r, lw)
+    stats = trajectory_statistics(a, f)
+    t = a.shape[-2]
+    for steps in (t, torch.full(r.shape, t)):
+        g, j, got_lw, _ = statistics_enac_gradient(stats, steps, mu, sigma, r, log_q, truncation=2.0)
+        torch.testing.assert_close(got_lw, lw, rtol=0, atol=1e-10)
+        torch.testing.assert_close(g.mu, want.mu, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(g.sigma, want.sigma, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(j, want_j, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="returns"):
+        statistics_enac_gradient(stats, t, mu, sigma, r[..., :-1])
+    with pytest.raises(ValueError, match="steps"):
+        statistics_enac_gradient(stats, torch.zeros(r.shape, dtype=torch.long), mu, sigma, r)
 
 
 def test_weights_are_relative(gen):

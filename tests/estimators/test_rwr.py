@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgpe_rl.estimators import policy_log_prob, rwr_return_log_weights, rwr_update
+from pgpe_rl.estimators import policy_log_prob, rwr_return_log_weights, rwr_update, statistics_rwr_update
+from pgpe_rl.estimators.reinforce import trajectory_statistics
 
 from ..conftest import standard_error_check
 
@@ -58,6 +59,57 @@ def test_update_maximises_the_em_bound_only_with_the_per_step_sigma(gen):
     s1 = rwr_update(a, f, u.log(), sigma_per_step=True)[1]
     s2 = rwr_update(a, f, u.log(), sigma_per_step=False)[1]
     torch.testing.assert_close(s2.square(), f.shape[-2] * s1.square(), rtol=1e-12, atol=0)
+
+
+def test_early_ending_episodes_maximise_the_em_bound_over_the_steps_taken(gen):
+    """Episodes that end after Lₙ ≤ T steps (their later steps zero, as the collector pads them):
+    from the statistics of the steps taken, the update is the stationary point of
+    Σₙ uₙ Σ_{t<Lₙ} log π(aₜⁿ|sₜⁿ; θ) (autograd of torch's Normal over the steps taken, ridge 0),
+    i.e. σ̂² divides by Σₙ uₙ Lₙ (by T it fails), and M̂ is numpy's lstsq on the rows taken."""
+    a, f, u = _records(gen, n=10, t=9)
+    n, t, ell = f.shape[-3:]
+    lengths = torch.randint(1, t + 1, u.shape, generator=gen)
+    lengths[..., 0] = t
+    taken = (torch.arange(t) < lengths[..., None]).to(D64)
+    a, f = a * taken[..., None], f * taken[..., None]
+    mu, sigma = statistics_rwr_update(trajectory_statistics(a, f), lengths, u.log(), ridge=0.0)
+    for b in range(3):
+        rows = taken[b].reshape(-1) > 0
+        sw = np.sqrt(np.repeat(u[b].numpy(), t))[rows.numpy(), None]
+        x, y = f[b].reshape(n * t, ell)[rows].numpy(), a[b].reshape(n * t, -1)[rows].numpy()
+        np.testing.assert_allclose(mu[b].numpy(), np.linalg.lstsq(sw * x, sw * y, rcond=None)[0], rtol=1e-9, atol=1e-11)
+    mu, sigma = mu.clone().requires_grad_(True), sigma.clone().requires_grad_(True)
+    dist = torch.distributions.Normal(f @ mu.unsqueeze(-3), sigma[..., None, None, :])
+    (u * (dist.log_prob(a).sum(-1) * taken).sum(-1)).sum().backward()
+    torch.testing.assert_close(mu.grad, torch.zeros_like(mu), rtol=0, atol=1e-9)
+    torch.testing.assert_close(sigma.grad, torch.zeros_like(sigma), rtol=0, atol=1e-9)
+    # the printed formula: Σₙ uₙ Qₙ / Σₙ uₙ without the 1/L
+    _, printed = statistics_rwr_update(trajectory_statistics(a, f), lengths, u.log(), ridge=0.0, sigma_per_step=False)
+    mean_length = (u * lengths).sum(-1) / u.sum(-1)
+    torch.testing.assert_close(printed.square(), mean_length[:, None] * sigma.detach().square(), rtol=1e-10, atol=0)
+
+
+def test_the_statistics_form_at_a_fixed_length_is_the_step_form(gen):
+    """Every Lₙ = T (an int or a tensor of T): rwr_update's (M̂, σ̂) from the statistics, to
+    rounding, with weights, without, and with a record excluded."""
+    a, f, u = _records(gen)
+    stats = trajectory_statistics(a, f)
+    lw = u.log().clone()
+    lw[..., 3] = -torch.inf
+    for log_w in (u.log(), None, lw):
+        want = rwr_update(a, f, log_w)
+        for steps in (a.shape[-2], torch.full(u.shape, a.shape[-2])):
+            got = statistics_rwr_update(stats, steps, log_w)
+            torch.testing.assert_close(got[0], want[0], rtol=1e-10, atol=1e-12)
+            torch.testing.assert_close(got[1], want[1], rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="steps"):
+        statistics_rwr_update(stats, torch.ones(u.shape))
+    with pytest.raises(ValueError, match="action_sq"):
+        statistics_rwr_update((stats[0], stats[1], stats[2][..., :1]), 6)
+    with pytest.raises(ValueError, match="log_weights"):
+        statistics_rwr_update(stats, 6, lw[..., :-1])
+    with pytest.raises(ValueError, match="gram"):
+        statistics_rwr_update((stats[0] * torch.nan, stats[1], stats[2]), 6)
 
 
 def test_weights_are_relative_and_zero_weights_drop_records(gen):

@@ -112,7 +112,8 @@ def test_rwr_option_errors_name_the_field_and_value(gen):
         RewardWeightedRegression(pol, transform="exp", beta=0.0)
     with pytest.raises(ValueError, match=r"^ridge must be ≥ 0; got -1\.0$"):
         RewardWeightedRegression(pol, ridge=-1.0)
-    accepted = r"\['action', 'features', 'iteration', 'returns', 'sample_log_prob'\]"
+    accepted = (r"\['action', 'action_sq', 'features', 'features_action', 'features_gram', 'iteration', 'length', "
+                r"'returns', 'sample_log_prob'\]")
     with pytest.raises(ValueError, match=rf"^'rewards' is not a key of RewardWeightedRegression; accepted: {accepted}$"):
         RewardWeightedRegression(pol).set_keys(rewards="x")
 

@@ -1,9 +1,11 @@
-"""The REINFORCE family's gradient methods on a task whose episodes end early (``env=gym``):
-the Gaussian policy a ~ N(Mᵀφ(s), σ²) through TorchRL's collector, records of the steps taken
-(their statistics, their behaviour log-likelihood, their length), the evaluation of the
-Gaussian policy and of its mean action, and a resumed run's bits.
+"""The REINFORCE family on a task whose episodes end early (``env=gym``): the Gaussian policy
+a ~ N(Mᵀφ(s), σ²) through TorchRL's collector, records of the steps taken (their statistics, their
+behaviour log-likelihood, their length), read by every method of the family (REINFORCE, -OB,
+IW-REINFORCE-OB, eNAC, TIW-eNAC, RWR, R³), the evaluation of the Gaussian policy and of its mean
+action, and a resumed run's bits.
 
-Before, ``pgpe-train env=gym algo=reinforce_ob`` was refused ("wired for the PGPE family only")."""
+Before session 37 ``pgpe-train env=gym algo=reinforce_ob`` was refused ("wired for the PGPE family
+only"); before session 38 eNAC, TIW-eNAC, RWR and R³ were ("need every episode's T steps")."""
 
 from __future__ import annotations
 
@@ -18,9 +20,9 @@ pytest.importorskip("gymnasium", reason="the gym extra (part of the test extra) 
 from pgpe_rl.checkpoint import latest_checkpoint  # noqa: E402
 from pgpe_rl.distributions import LinearGaussianPolicyParams  # noqa: E402
 from pgpe_rl.envs.features import IdentityBiasFeatures  # noqa: E402
-from pgpe_rl.estimators import policy_log_prob  # noqa: E402
-from pgpe_rl.estimators.reinforce import trajectory_statistics  # noqa: E402
-from pgpe_rl.objectives import GaussianReinforceLoss  # noqa: E402
+from pgpe_rl.estimators import policy_log_prob, statistics_enac_gradient, statistics_rwr_update  # noqa: E402
+from pgpe_rl.estimators.reinforce import statistics_terms, trajectory_statistics  # noqa: E402
+from pgpe_rl.objectives import EpisodicNACLoss, GaussianReinforceLoss, RewardWeightedRegression  # noqa: E402
 from pgpe_rl.policies import LinearPolicy  # noqa: E402
 from pgpe_rl.policies.episode import EpisodePolicy  # noqa: E402
 from pgpe_rl.train import train  # noqa: E402
@@ -108,6 +110,32 @@ def test_the_records_of_episodes_that_end_early_are_the_statistics_of_the_steps_
     out = loss(rec)
     assert float(out["max_log_weight"].abs().max()) == 0.0
     torch.testing.assert_close(out["ess"], torch.full((2,), 3.0, dtype=D64), rtol=1e-12, atol=0)
+    _the_natural_and_em_updates_read_the_steps_taken(rec, a, f, length, mu, sigma)
+
+
+def _the_natural_and_em_updates_read_the_steps_taken(rec, a, f, length, mu, sigma):
+    """TIW-eNAC's loss and R³'s update on these records, at a policy other than the one that drew
+    them: −∇loss is statistics_enac_gradient's g, and the update statistics_rwr_update's, both over
+    the batch's steps taken and each record's length (a loss that took T = 200 for every record
+    would differ), with the weights Σ_{t<L} log π − log π′ truncated at 2."""
+    mu2, sigma2 = mu + 0.02, 0.8 * sigma
+    stats = trajectory_statistics(a, f)
+    log_w = statistics_terms(stats, length, mu2, sigma2, rec["sample_log_prob"]).log_weights
+    assert bool((log_w > 0.7).any()) and bool((log_w < 0.69).any())  # some truncated at log 2, some not
+    params = LinearGaussianPolicyParams(mu2.clone().requires_grad_(True), sigma2.clone().requires_grad_(True))
+    out = EpisodicNACLoss(params, weighting="importance", truncation=2.0)(rec)
+    out["loss_enac"].backward()
+    want, want_j, want_lw, _ = statistics_enac_gradient(stats, length, mu2, sigma2, rec["return"], rec["sample_log_prob"], 2.0)
+    torch.testing.assert_close(-params.mu.grad, want.mu, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(-params.sigma.grad, want.sigma, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["baseline"], want_j, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["max_log_weight"], want_lw.amax(-1), rtol=0, atol=1e-12)
+    params = LinearGaussianPolicyParams(mu2.clone(), sigma2.clone())
+    RewardWeightedRegression(params, weighting="importance", truncation=2.0).step(rec)
+    u = rec["return"] - rec["return"].amin(-1, keepdim=True)  # the "shift" transform
+    want_mu, want_sigma = statistics_rwr_update(stats, length, u.log() + want_lw)
+    torch.testing.assert_close(params.mu, want_mu, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(params.sigma, want_sigma.clamp_min(params.sigma_floor), rtol=1e-10, atol=1e-12)
 
 
 def test_iw_reinforce_ob_trains_on_episodes_that_end_early(tmp_path):
@@ -129,12 +157,30 @@ def test_iw_reinforce_ob_trains_on_episodes_that_end_early(tmp_path):
     assert len(lengths) == 3 and all(1 <= v < 200 for v in lengths)
 
 
-def test_the_loss_refuses_lengths_without_the_statistics():
+@pytest.mark.parametrize("algo", [("algo=tiw_enac",), ("algo=tiw_enac", "algo.weighting=none", "algo.truncation=null"),
+                                  ("algo=rwr",), ("algo=r3",)], ids=["tiw_enac", "enac", "rwr", "r3"])
+def test_the_natural_and_em_methods_train_on_episodes_that_end_early(tmp_path, algo):
+    """eNAC, TIW-eNAC, RWR and R³ from the CLI's config, the normaliser on: finite evaluations that
+    stay below the 200-step cap, the updates move (M, σ), the store keeps lengths and statistics."""
+    res = train(compose_cfg(*PENDULUM, *algo, "env.normalize_obs=true", "iterations=3"), run_dir=str(tmp_path))
+    assert torch.isfinite(res.expected_return).all() and torch.isfinite(res.mean_policy_return).all()
+    assert float(res.expected_return.min()) >= 1.0 and float(res.expected_return.max()) < 200
+    ckpt = latest_checkpoint(str(tmp_path))
+    data = ckpt["store"]["data"]  # empty where the normaliser's last refresh cleared the store (RWR's window of 1)
+    assert "features" not in data and (not data or int(data["length"].max()) < 200)
+    lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
+    assert len(lengths) == 3 and all(1 <= v < 200 for v in lengths)
+    assert bool(res.params["mu"].abs().gt(0).any())  # from M = 0
+
+
+def test_the_losses_refuse_lengths_without_the_statistics():
     td = _records()
     td = td.exclude("features_gram", "features_action", "action_sq")
-    loss = GaussianReinforceLoss(LinearGaussianPolicyParams(torch.zeros(1, 2, 1, dtype=D64), 1.0))
-    with pytest.raises(KeyError, match="need the trajectory statistics"):
-        loss(td)
+    params = LinearGaussianPolicyParams(torch.zeros(1, 2, 1, dtype=D64), 1.0)
+    for update in (GaussianReinforceLoss(params), EpisodicNACLoss(params).forward,
+                   RewardWeightedRegression(params).step):
+        with pytest.raises(KeyError, match="need the trajectory statistics"):
+            update(td)
 
 
 def _records():
@@ -146,10 +192,12 @@ def _records():
                        "iteration": torch.zeros(1, 3, dtype=torch.int64)}, batch_size=[1, 3])
 
 
-def test_a_resumed_gym_reinforce_run_is_bit_identical(tmp_path):
+@pytest.mark.parametrize("algo", ["reinforce_ob", "tiw_enac", "r3"])
+def test_a_resumed_gym_reinforce_run_is_bit_identical(tmp_path, algo):
     """The action noise per collection from (seed, "action", iteration), the evaluation's from
-    (seed, "eval_action", iteration), the normaliser in the checkpoint."""
-    args = (*PENDULUM, "iterations=4", "checkpoint_every=2", "env.normalize_obs=true", "algo=reinforce_ob")
+    (seed, "eval_action", iteration), the normaliser in the checkpoint; for the gradient, natural
+    and EM updates."""
+    args = (*PENDULUM, "iterations=4", "checkpoint_every=2", "env.normalize_obs=true", f"algo={algo}")
     ref = train(compose_cfg(*args), run_dir=str(tmp_path / "ref"))
     cut = tmp_path / "cut"
     train(compose_cfg(*args), run_dir=str(cut))

@@ -148,8 +148,6 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
     [
         (("env.id=NoSuchTask-v0",), "env.id='NoSuchTask-v0'", "is not a Gymnasium id"),
         (("env.id=CartPole-v1",), "env.id='CartPole-v1'", "Discrete"),
-        (("algo=tiw_enac",), "algo.update_rule='natural'", "eNAC, RWR and R³ need every episode's T steps"),
-        (("algo=r3",), "algo.update_rule='em'", "eNAC, RWR and R³ need every episode's T steps"),
         (("algo=reinforce_ob", "collector.workers=2"), "collector.workers=2", "action noise is drawn in this process"),
         (("algo=reinforce_ob", "collector.backend=ray"), "collector.backend='ray'", "leave collector.workers=1 and collector.backend=local"),
         (("collector.workers=3",), "collector.workers=3", "must divide trials·episodes = 100"),
@@ -329,7 +327,6 @@ def test_env_kwargs_reach_gymnasium_make_and_the_factory(tmp_path):
          "takes no first_index"),
         (("env.make=tests.envs._factories:countdown", "+env.kwargs.size=3"), "env.make=",
          "does not take the keywords {'size': 3} (env.kwargs)"),
-        (("algo=rwr",), "algo.update_rule='em'", "eNAC, RWR and R³ need every episode's T steps"),
         (("env.features=cartpole_kernels",), "env.features='cartpole_kernels'", "auto | identity | identity_bias"),
         (("env.max_episode_steps=5",), "env.max_episode_steps=5", "Gymnasium's time limit"),
     ],
