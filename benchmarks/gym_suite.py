@@ -37,7 +37,8 @@ Methods:
   of θ ~ p(θ|ρ), not counted as training episodes;
 * ``iw_pgpe_ob_plus_mis`` (only with ``--methods``): IW-PGPE-OB+ with multiple importance weights
   (``algo=iw_pgpe_ob_plus_mis``: each record weighed against the mixture of the window's
-  samplers, the balance heuristic), a measured variant that the ratio never picks (:data:`MEASURED`);
+  samplers, the balance heuristic), a measured variant that the ratio never picks (:data:`MEASURED`),
+  as any other pgpe_rl ``algo=`` name given to ``--methods`` (the REINFORCE family's comparators);
 * ``ars`` — ARS V2-t written here from the paper's Algorithm 2 (:func:`ars_v2t`): N = P/2
   antithetic directions δ_k, the b best by max(r₊, r₋), M ← M + α/(b σ_R) Σ_top (r₊ − r₋) δ_k with
   σ_R the standard deviation of the 2b returns used (no step when σ_R = 0), M₀ = 0, the running
@@ -112,7 +113,14 @@ TASKS = {
 OURS = ("iw_pgpe_ob", "iw_pgpe_ob_plus")
 #: pgpe_rl variants measured beside the table's methods but never picked as "ours best" (they were
 #: not chosen on other seeds): IW-PGPE-OB+ with multiple importance weights (algo.proposal=mixture).
+#: Any other pgpe_rl method given to ``--methods`` (an ``algo=`` name: the REINFORCE family's
+#: ``reinforce_ob``, ``iw_reinforce_ob``, ``tiw_enac``, ``rwr``, ``r3``, …) is measured the same way.
 MEASURED = ("iw_pgpe_ob_plus_mis",)
+
+
+def is_peer(method: str) -> bool:
+    """A peer library's method (ARS V2-t, evotorch at a learning rate), not pgpe_rl's."""
+    return method == "ars" or method.startswith("evotorch")
 #: evotorch's centre learning rates (ClipUp's max speed is evotorch's default for each)
 EVOTORCH_LRS = (0.005, 0.01125, 0.02, 0.05)
 
@@ -502,11 +510,9 @@ def aggregate(results: list[dict], tasks: dict[str, Task], seeds: list[int], tun
         t = {"threshold": task.threshold, "population": task.population, "budget": task.budget, "methods": sums}
         ours = peer = None
         for m, s in sums.items():
-            if m in MEASURED:
-                continue
             if m in OURS and _better(s, sums.get(ours)):
                 ours = m
-            if m not in OURS and _better(s, sums.get(peer)):
+            if is_peer(m) and _better(s, sums.get(peer)):
                 peer = m
         if ours and peer:
             a, b = sums[ours]["median"], sums[peer]["median"]

@@ -117,6 +117,7 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
         unit("evotorch", s, 100, lr=0.01)  # better on the reported seeds: must not be picked
         unit("iw_pgpe_ob_plus", s, 100)
         unit("iw_pgpe_ob_plus_mis", s, 50)  # a measured variant (suite.MEASURED), better: never "ours best"
+        unit("tiw_enac", s, 20)  # another pgpe_rl method, better still: neither "ours best" nor a peer
     monkeypatch.setattr("sys.argv", ["gym_suite.py", "--tasks", "InvertedPendulum-v5", "--seeds", "100-101",
                                      "--tune-seeds", "0-1", "--report", str(tmp_path)])
     suite.main()
@@ -125,3 +126,4 @@ def test_report_keeps_the_lr_chosen_on_the_tuning_seeds(suite, tmp_path, monkeyp
     assert "chosen on the tuning seeds [0, 1]: InvertedPendulum-v5: 0.05" in text
     assert "| InvertedPendulum-v5 | iw_pgpe_ob_plus | evotorch_lr0.05 | 0.50 |" in text
     assert "| InvertedPendulum-v5 | 10 | 10 | 300 | iw_pgpe_ob_plus_mis | 50 |" in text  # measured, listed
+    assert "| tiw_enac | 20 |" in text
