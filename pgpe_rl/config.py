@@ -670,6 +670,9 @@ def _validate_run(c: DictConfig) -> None:
                           "(each worker runs an equal share of the slots)")
         if e.features not in ("auto", "identity", "identity_bias"):
             _fail("env.features", e.features, f"{name} takes auto | identity | identity_bias")
+        if a.family == "reinforce" and a.update_rule == "em" and e.normalize_obs and e.features == "identity":
+            _fail("env.features", e.features, "the EM update (RWR, R³) under env.normalize_obs re-expresses its fitted "
+                  "policy in each new map, which needs the bias feature: use identity_bias (or auto)")
         if e.max_episode_steps is not None and e.max_episode_steps < 1:
             _fail("env.max_episode_steps", e.max_episode_steps, "must be ≥ 1 or null")
         if not e.normalizer_clear_shift > 0:

@@ -410,12 +410,31 @@ class _Run:
         trial's map moved more than ``env.normalizer_clear_shift``, the stored records (θ that
         meant another policy) are dropped. Returns ``normalizer_shift`` [M] (zeros without a
         normaliser)."""
+        norm = self.episode_task.normalizer
+        old = None if norm is None or not self.em else (norm.loc.clone(), norm.scale.clone())
         moved = self.episode_task.refresh()
         if moved is None:
             return {"normalizer_shift": torch.zeros(self.m, dtype=DTYPE)}
+        if old is not None:
+            self.remap_em_policy(*old, norm.loc, norm.scale)
         if float(moved.max()) > self.cfg.env.normalizer_clear_shift:
             self.store.empty()
         return {"normalizer_shift": moved}
+
+    @torch.no_grad()
+    def remap_em_policy(self, old_loc, old_scale, new_loc, new_scale) -> None:
+        """RWR and R³ under a normaliser: the EM update is the weighted maximum-likelihood fit of
+        the records' actions on their features, i.e. a policy of the map those records ran under.
+        After the map moves, M is re-expressed exactly in the new one (W′ = diag(σ′/σ) W,
+        b′ = b + Wᵀ(μ′ − μ)/σ, :func:`~pgpe_rl.envs.remap_linear_theta`), so the fitted policy
+        acts as it was fitted; σ, the action noise, does not depend on the map. (Applied as is,
+        M̂ fitted on identity-mapped states of InvertedPendulum, std ~0.05, acts on states scaled
+        ~20× larger after the first refresh: the mean policy then fell within ~4 steps, session 38.)"""
+        from pgpe_rl.envs import remap_linear_theta
+
+        mu = self.params.mu
+        theta = remap_linear_theta(mu.flatten(-2), old_loc, old_scale, new_loc, new_scale, mu.shape[-1])[0]
+        mu.copy_(theta.unflatten(-1, mu.shape[-2:]))
 
     def gradient(self, window) -> dict[str, torch.Tensor]:
         """The loss of ``window`` at the current ρ, backpropagated into ρ's ``.grad``."""

@@ -173,6 +173,24 @@ def test_the_natural_and_em_methods_train_on_episodes_that_end_early(tmp_path, a
     assert bool(res.params["mu"].abs().gt(0).any())  # from M = 0
 
 
+@pytest.mark.parametrize("algo", ["rwr", "r3"])
+def test_the_em_fit_acts_as_fitted_after_the_normaliser_moves(tmp_path, algo):
+    """RWR's and R³'s M̂ is fitted on the features of the map the records ran under (at the first
+    iteration the identity: the normaliser has seen nothing); the refresh after the update moves
+    the map (InvertedPendulum's states have std ~0.05), and M is re-expressed in the new one. So the
+    evaluation after the update, under the new map, scores the same policy as a run without a
+    normaliser: the same returns. Applied as is, M̂ acted on states ~20× larger: the mean policy fell
+    in ~4 steps where it stood ~18 (seed 100)."""
+    args = (*PENDULUM, f"algo={algo}", "iterations=1", "trials=1", "episodes=10", "eval_episodes=3", "seed=100")
+    plain = train(compose_cfg(*args, "env.normalize_obs=false"), run_dir=str(tmp_path / "plain"))
+    moved = train(compose_cfg(*args, "env.normalize_obs=true"), run_dir=str(tmp_path / "moved"))
+    shift = [v for tag, _, v in latest_checkpoint(str(tmp_path / "moved"))["history"] if tag == "diag/normalizer_shift"]
+    assert shift[0] > 1.0  # the map did move
+    assert torch.equal(plain.mean_policy_return, moved.mean_policy_return)
+    assert torch.equal(plain.expected_return, moved.expected_return)
+    assert float(plain.mean_policy_return[-1].min()) > 10.0
+
+
 def test_the_losses_refuse_lengths_without_the_statistics():
     td = _records()
     td = td.exclude("features_gram", "features_action", "action_sq")

@@ -149,6 +149,7 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
         (("env.id=NoSuchTask-v0",), "env.id='NoSuchTask-v0'", "is not a Gymnasium id"),
         (("env.id=CartPole-v1",), "env.id='CartPole-v1'", "Discrete"),
         (("algo=reinforce_ob", "collector.workers=2"), "collector.workers=2", "action noise is drawn in this process"),
+        (("algo=rwr", "env.normalize_obs=true", "env.features=identity"), "env.features='identity'", "needs the bias feature"),
         (("algo=reinforce_ob", "collector.backend=ray"), "collector.backend='ray'", "leave collector.workers=1 and collector.backend=local"),
         (("collector.workers=3",), "collector.workers=3", "must divide trials·episodes = 100"),
         (("trials=2", "episodes=4", "eval_episodes=3", "collector.workers=4"), "collector.workers=4",
