@@ -650,11 +650,6 @@ def _validate_run(c: DictConfig) -> None:
             if e.max_episode_steps is not None:
                 _fail("env.max_episode_steps", e.max_episode_steps, "is Gymnasium's time limit; on env=torchrl an "
                       "episode ends at the env's done or at env.horizon")
-        if a.family != "pgpe":
-            for key, value, local in (("workers", c.collector.workers, 1), ("backend", str(c.collector.backend), "local")):
-                if value != local:
-                    _fail(f"collector.{key}", value, f"{name}: the REINFORCE family's action noise is drawn in this "
-                          "process; leave collector.workers=1 and collector.backend=local")
         col = c.collector
         if col.shards is not None and col.shards != col.workers:
             _fail("collector.shards", col.shards, f"{name}: its bits never depend on the workers, so there are no "

@@ -253,7 +253,7 @@ class _Run:
         if e.name in EPISODE_TASKS:  # θ per episode (PGPE), or the Gaussian policy over θ = M row-major
             from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
 
-            gaussian = self.family == "reinforce"  # in this process only (validate)
+            gaussian = self.family == "reinforce"
             self.episode_task = EpisodeTaskCollection(
                 cfg, self.train_env, self.eval_env, self.features,
                 (lambda k: LinearPolicy(self.features, action_dim=k, features_key="features")) if gaussian

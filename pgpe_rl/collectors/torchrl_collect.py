@@ -95,11 +95,22 @@ class EpisodeIndex(Transform):
         return observation_spec
 
 
-def _indexed_env(create_env: EnvFactory, num_envs: int, first_index: int) -> EnvBase:
+def _step_counter() -> Transform:
+    """TorchRL's ``StepCounter`` writing ``"episode_step"`` (t of each slot's episode, 0 at its
+    reset), which the Gaussian :class:`EpisodePolicy` reads its noise table by; no time limit."""
+    from torchrl.envs import StepCounter
+
+    return StepCounter(step_count_key="episode_step", update_done=False)
+
+
+def _indexed_env(create_env: EnvFactory, num_envs: int, first_index: int, count_steps: bool = False) -> EnvBase:
     env = create_env(num_envs, first_index=first_index)
     if tuple(env.batch_size) != (num_envs,):
         raise ValueError(f"create_env({num_envs}, first_index={first_index}) built an env of batch {tuple(env.batch_size)}")
-    return TransformedEnv(env, EpisodeIndex(first_index, num_envs))
+    env = TransformedEnv(env, EpisodeIndex(first_index, num_envs))
+    if count_steps:
+        env.append_transform(_step_counter())
+    return env
 
 
 def _observation_dim(env: EnvBase) -> int:
@@ -240,8 +251,8 @@ class EpisodeCollector:
             )
         if isinstance(create_env, EnvBase) and remote:
             raise ValueError("worker processes or Ray actors need an env factory (each builds its own env), not an env")
-        if remote and policy.gaussian:
-            raise ValueError("a gaussian EpisodePolicy draws its action noise in this process: workers=1, backend='local'")
+        if policy.gaussian:  # before any worker gets the policy: the shipped buffers keep their shape
+            policy.allocate_noise(horizon)
         self.policy, self.horizon, self.workers, self.backend = policy, horizon, workers, backend
         self._remote = remote
         self.num_episodes = num
@@ -263,6 +274,8 @@ class EpisodeCollector:
                 env = create_env
             else:
                 env, self._owns_env = create_env(num, first_index=0), True
+            if policy.gaussian and tuple(env.batch_size) == (num,):
+                env = TransformedEnv(env, _step_counter())  # a wrapper: the env given is not changed
             if tuple(env.batch_size) != (num,):
                 raise ValueError(
                     f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
@@ -287,7 +300,7 @@ class EpisodeCollector:
 
             share = num // workers
             self._collector = MultiSyncCollector(
-                [functools.partial(_indexed_env, create_env, share, w * share) for w in range(workers)],
+                [functools.partial(_indexed_env, create_env, share, w * share, policy.gaussian) for w in range(workers)],
                 policy,
                 **common,
                 cat_results="stack",
@@ -311,7 +324,7 @@ class EpisodeCollector:
             # RayCollector stops at once with total_frames=-1 (it compares collected < total).
             common["total_frames"] = 2**62
             self._collector = RayCollector(
-                [functools.partial(_indexed_env, create_env, share, w * share) for w in range(workers)],
+                [functools.partial(_indexed_env, create_env, share, w * share, policy.gaussian) for w in range(workers)],
                 policy,
                 **common,
                 sync=True,

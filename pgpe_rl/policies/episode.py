@@ -21,12 +21,16 @@ The clip makes the action in the tensordict the action applied: an env that char
 the action it receives (Gymnasium's MountainCarContinuous charges 0.1·a² on the unclipped a)
 charges it on what moved the system.
 
-With :meth:`EpisodePolicy.set_noise` the policy is REINFORCE's Gaussian policy (§2.3.1) rather
-than PGPE's deterministic one: each step draws a ~ N(Θₑᵀφ(s), diag σₑ²), written unclipped as
+With ``gaussian=True`` the policy is REINFORCE's Gaussian policy (§2.3.1) rather than PGPE's
+deterministic one: step t of episode e takes a = Θₑᵀφ(s) + σₑ ⊙ εₑₜ, written unclipped as
 ``"action_sample"`` (the action the score and the likelihood are of) beside the clipped action
-applied and φ(s) as ``"features"``. The noise of a step is drawn for all E episodes at once from
-the generator given, row e for episode e, so a slot's draws do not depend on which slots are
-still running; σₑ = 0 runs episode e's mean action.
+applied and φ(s) as ``"features"``. The noise is a table ``noise`` ``[E, T, k]`` of σₑ ⊙ εₑₜ,
+drawn whole for a collection by :meth:`EpisodePolicy.set_noise` from the generator given, and
+looked up by each row's episode and its step t (``"episode_step"``, TorchRL's ``StepCounter`` on
+the collector's env; absent: t = 0). A buffer like θ, the table travels to the collectors' worker
+processes and Ray actors with the weights, so an episode's actions do not depend on the workers
+nor on which slots are still running; σₑ = 0 runs episode e's mean action, and no table set
+(zeros) the mean action of every episode.
 """
 
 from __future__ import annotations
@@ -52,9 +56,11 @@ class EpisodePolicy(TensorDictModuleBase):
         action_low, action_high: ``[k]`` bounds to clip the action to (``None``: no clip).
         action_dtype: dtype of the written action (``None``: ``dtype``).
         gaussian: REINFORCE's Gaussian policy (module docstring): also write ``"action_sample"``
-            and ``"features"`` (the θ-policy must write φ as ``"features"``); the noise is set per
-            collection by :meth:`set_noise` (none set: σ = 0).
-        observation_key, action_key, index_key: TensorDict keys.
+            and ``"features"`` (the θ-policy must write φ as ``"features"`` and have
+            ``action_dim``); the noise table is sized by :meth:`allocate_noise` (the
+            :class:`~pgpe_rl.collectors.EpisodeCollector` does it, to its horizon) and drawn per
+            collection by :meth:`set_noise` (none drawn: σ = 0).
+        observation_key, action_key, index_key, step_key: TensorDict keys.
     """
 
     def __init__(
@@ -71,6 +77,7 @@ class EpisodePolicy(TensorDictModuleBase):
         observation_key: str = "observation",
         action_key: str = "action",
         index_key: str = "episode_index",
+        step_key: str = "episode_step",
     ) -> None:
         super().__init__()
         if isinstance(num_episodes, bool) or not isinstance(num_episodes, int) or num_episodes < 1:
@@ -89,7 +96,7 @@ class EpisodePolicy(TensorDictModuleBase):
                 f"the normaliser's {normalizer.trials} trials must divide the {num_episodes} episodes"
             )
         self.action_dtype = dtype if action_dtype is None else action_dtype
-        self.observation_key, self.action_key, self.index_key = observation_key, action_key, index_key
+        self.observation_key, self.action_key, self.index_key, self.step_key = observation_key, action_key, index_key, step_key
         self.in_keys = [observation_key]
         self.gaussian = bool(gaussian)
         self.out_keys = [action_key, "action_sample", "features"] if gaussian else [action_key]
@@ -104,8 +111,10 @@ class EpisodePolicy(TensorDictModuleBase):
                 raise ValueError(f"need action_low <= action_high of one shape; got {low} and {high}")
             self.register_buffer("action_low", low, persistent=False)
             self.register_buffer("action_high", high, persistent=False)
-        self.noise_sigma: torch.Tensor | None = None
-        self.noise_generator: torch.Generator | None = None
+        if self.gaussian and not hasattr(policy, "action_dim"):
+            raise TypeError(f"a gaussian EpisodePolicy needs a θ-policy with action_dim (like LinearPolicy); "
+                            f"{type(policy).__name__} has not")
+        self.register_buffer("noise", None, persistent=False)  # [E, T, k], sized by allocate_noise
 
     @classmethod
     def linear(cls, feature_map: torch.nn.Module, action_dim: int, num_episodes: int, **kwargs) -> EpisodePolicy:
@@ -128,27 +137,44 @@ class EpisodePolicy(TensorDictModuleBase):
             raise ValueError("theta contains NaN or inf")
         self.theta.copy_(theta)
 
+    def allocate_noise(self, steps: int) -> None:
+        """Size the noise table ``noise`` ``[E, T, k]`` to T = ``steps`` (zeros: the mean action).
+        Before a collector ships the policy to its workers (the shipped buffers keep their shape)."""
+        if not self.gaussian:
+            raise ValueError("allocate_noise needs an EpisodePolicy made with gaussian=True")
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps must be a positive int; got {steps!r}")
+        shape = (self.num_episodes, steps, int(self.policy.action_dim))
+        if self.noise is None or tuple(self.noise.shape) != shape:
+            self.noise = torch.zeros(shape, dtype=self.dtype)
+
     @torch.no_grad()
     def set_noise(self, sigma: torch.Tensor | None, generator: torch.Generator | None = None) -> None:
-        """σ ``[E, k]`` (≥ 0, finite) of the Gaussian action noise and its generator for the next
-        collection (module docstring), or ``None``: the deterministic policy. In this process only
-        (the collectors' workers are not sent it)."""
+        """Draw the noise table of the next collection, σₑ ⊙ εₑₜ with ε ~ N(0, I) ``[E, T, k]`` from
+        ``generator`` (module docstring), σ ``[E, k]`` (≥ 0, finite); ``None``: zeros, the
+        deterministic policy. Written in place: workers see it at the collector's weight update."""
         if not self.gaussian:
             raise ValueError("set_noise needs an EpisodePolicy made with gaussian=True")
+        if self.noise is None:
+            raise ValueError("set_noise needs the noise table: build the EpisodeCollector first (it sizes the table to "
+                             "its horizon) or call allocate_noise(T)")
         if sigma is None:
-            self.noise_sigma, self.noise_generator = None, None
+            self.noise.zero_()
             return
         if generator is None:
             raise ValueError("set_noise needs the generator of the action noise")
-        k = self.action_low.shape[-1] if self.clip else None
-        if sigma.ndim != 2 or sigma.shape[0] != self.num_episodes or (k is not None and sigma.shape[1] != k):
-            raise ValueError(f"sigma must have shape [E, k] with E = {self.num_episodes}; got {tuple(sigma.shape)}")
+        e, _, k = self.noise.shape
+        if sigma.ndim != 2 or tuple(sigma.shape) != (e, k):
+            raise ValueError(f"sigma must have shape [E, k] = [{e}, {k}]; got {tuple(sigma.shape)}")
         if not bool(torch.isfinite(sigma).all()) or bool((sigma < 0).any()):
             raise ValueError("sigma must be finite and >= 0")
-        self.noise_sigma, self.noise_generator = sigma.to(self.dtype), generator
+        eps = torch.randn(self.noise.shape, generator=generator, dtype=self.dtype)
+        self.noise.copy_(sigma.to(self.dtype).unsqueeze(-2) * eps)
 
-    def act(self, observation: torch.Tensor, index: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Tensor-level forward: observation ``[n, o]`` and the episode of each row → action."""
+    def act(self, observation: torch.Tensor, index: torch.Tensor | None = None,
+            step: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Tensor-level forward: observation ``[n, o]``, the episode of each row and (gaussian) its
+        step t → action; t beyond the table's T (frames a collector cuts off) reads its last row."""
         obs = observation.to(self.dtype)
         if self.normalizer is not None:
             if self.normalizer.trials == 1:
@@ -171,13 +197,12 @@ class EpisodePolicy(TensorDictModuleBase):
         extra = {}
         if self.gaussian and "features" not in out:
             raise TypeError("a gaussian EpisodePolicy needs a θ-policy that writes 'features' (LinearPolicy(features_key='features'))")
-        if self.noise_sigma is not None:
-            noise = torch.randn(self.noise_sigma.shape, generator=self.noise_generator, dtype=self.dtype)
-            sigma = self.noise_sigma
-            if index is not None:
-                noise, sigma = noise.index_select(0, index.reshape(-1)), sigma.index_select(0, index.reshape(-1))
-            action = action + sigma * noise
         if self.gaussian:
+            if self.noise is not None:
+                n = obs.shape[0]
+                episodes = torch.arange(n) if index is None else index.reshape(-1)
+                t = torch.zeros(n, dtype=torch.int64) if step is None else step.reshape(-1).clamp(max=self.noise.shape[1] - 1)
+                action = action + self.noise[episodes, t]
             extra = {"action_sample": action, "features": out["features"]}
         if self.clip:
             action = torch.minimum(torch.maximum(action, self.action_low), self.action_high)
@@ -185,6 +210,7 @@ class EpisodePolicy(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         index = tensordict.get(self.index_key, None)
-        for key, value in self.act(tensordict.get(self.observation_key), index).items():
+        step = tensordict.get(self.step_key, None) if self.gaussian else None
+        for key, value in self.act(tensordict.get(self.observation_key), index, step).items():
             tensordict.set(key, value)
         return tensordict

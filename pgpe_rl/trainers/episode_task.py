@@ -92,7 +92,8 @@ class EpisodeTaskCollection:
         env_factory: with workers, ``env_factory(num_envs, first_index=i)`` builds a worker's env
             (picklable: :func:`pgpe_rl.train.build_env`'s partial).
         gaussian: the REINFORCE family: the episodes run the Gaussian policy a ~ N(Mᵀφ(s), σ²)
-            (θ = M row-major; ``inner_policy`` must write φ as ``"features"``), in this process.
+            (θ = M row-major; ``inner_policy`` must write φ as ``"features"``), on the same
+            workers as PGPE's (the noise table travels with the weights).
     """
 
     def __init__(self, cfg: DictConfig, train_env, eval_env, features: torch.nn.Module, inner_policy,

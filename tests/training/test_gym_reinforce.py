@@ -35,9 +35,10 @@ PENDULUM = ("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=200", "trials=
 
 
 def test_the_gaussian_episode_policy_samples_around_the_mean_action_and_applies_its_clip():
-    """a = Θₑᵀφ(s) + σₑ ⊙ ε, ε the generator's [E, k] draw of the step (row e for episode e, also
-    where only some rows step), written unclipped as action_sample beside φ; the env's action is
-    its clip; σₑ = 0 is the mean action; without set_noise σ = 0."""
+    """Step t of episode e: a = Θₑᵀφ(s) + σₑ ⊙ ε[e, t], ε the generator's [E, T, k] draw of the
+    collection (row e, step t, also where only some rows step, at other steps each), written
+    unclipped as action_sample beside φ; the env's action is its clip; σₑ = 0 is the mean action,
+    as is a table never drawn; a step past T reads step T − 1."""
     phi = IdentityBiasFeatures(2)
     pol = EpisodePolicy(LinearPolicy(phi, action_dim=2, features_key="features"), 3, action_low=torch.full((2,), -1.0, dtype=D64),
                         action_high=torch.full((2,), 1.0, dtype=D64), gaussian=True)
@@ -45,31 +46,41 @@ def test_the_gaussian_episode_policy_samples_around_the_mean_action_and_applies_
     pol.set_theta(theta)
     obs = torch.randn(3, 2, generator=torch.Generator().manual_seed(2), dtype=D64)
     mean = (torch.cat([obs, torch.ones(3, 1, dtype=D64)], -1).unsqueeze(-2) @ theta.reshape(3, 3, 2)).squeeze(-2)
+    with pytest.raises(ValueError, match="needs the noise table"):
+        pol.set_noise(torch.ones(3, 2, dtype=D64), torch.Generator())
+    pol.allocate_noise(4)
     out = pol.act(obs)
     assert torch.equal(out["action_sample"], mean) and torch.equal(out["features"][:, -1], torch.ones(3, dtype=D64))
     sigma = torch.tensor([[0.5, 2.0], [0.0, 0.0], [1.0, 3.0]], dtype=D64)
     pol.set_noise(sigma, torch.Generator().manual_seed(9))
-    out = pol.act(obs)
-    eps = torch.randn(3, 2, generator=torch.Generator().manual_seed(9), dtype=D64)
-    torch.testing.assert_close(out["action_sample"], mean + sigma * eps, rtol=0, atol=1e-15)
+    eps = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(9), dtype=D64)
+    step = torch.tensor([0, 2, 3])
+    out = pol.act(obs, step=step)
+    want = mean + sigma * eps[torch.arange(3), step]
+    torch.testing.assert_close(out["action_sample"], want, rtol=0, atol=1e-15)
     assert torch.equal(out["action_sample"][1], mean[1])  # σ = 0: the mean action
     assert torch.equal(out["action"], out["action_sample"].clamp(-1.0, 1.0))
-    # rows 2 and 0 only (a worker's or a partial batch): the same step's draws, by episode
-    gen = torch.Generator().manual_seed(9)
-    pol.set_noise(sigma, gen)
-    part = pol.act(obs[[2, 0]], torch.tensor([2, 0]))
-    torch.testing.assert_close(part["action_sample"], (mean + sigma * eps)[[2, 0]], rtol=0, atol=1e-15)
-    with pytest.raises(ValueError, match=r"sigma must have shape \[E, k\] with E = 3"):
-        pol.set_noise(sigma[:2], gen)
+    # rows 2 and 0 only (a worker's or a partial batch), at steps 1 and 7 (past T = 4: step 3)
+    part = pol.act(obs[[2, 0]], torch.tensor([2, 0]), torch.tensor([1, 7]))
+    torch.testing.assert_close(part["action_sample"], mean[[2, 0]] + sigma[[2, 0]] * eps[[2, 0], [1, 3]], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match=r"sigma must have shape \[E, k\] = \[3, 2\]"):
+        pol.set_noise(sigma[:2], torch.Generator())
     with pytest.raises(ValueError, match="finite and >= 0"):
-        pol.set_noise(-sigma, gen)
+        pol.set_noise(-sigma, torch.Generator())
+    pol.set_noise(None)
+    assert torch.equal(pol.act(obs, step=step)["action_sample"], mean)
     plain = EpisodePolicy.linear(phi, 2, 3)
     with pytest.raises(ValueError, match="gaussian=True"):
-        plain.set_noise(sigma, gen)
-    from pgpe_rl.collectors import EpisodeCollector
+        plain.set_noise(sigma, torch.Generator())
+    class NoActionDim(torch.nn.Module):
+        param_dim = 6
 
-    with pytest.raises(ValueError, match="draws its action noise in this process"):
-        EpisodeCollector(lambda num_envs, first_index=0: None, pol, horizon=5, workers=3)
+        def set_theta(self, theta): ...
+
+        def act(self, obs): ...
+
+    with pytest.raises(TypeError, match="needs a θ-policy with action_dim"):
+        EpisodePolicy(NoActionDim(), 3, gaussian=True)
 
 
 def test_the_records_of_episodes_that_end_early_are_the_statistics_of_the_steps_taken():
@@ -99,6 +110,9 @@ def test_the_records_of_episodes_that_end_early_are_the_statistics_of_the_steps_
     taken = torch.arange(200) < length.unsqueeze(-1)
     assert torch.equal(f[..., -1], taken.to(D64))  # the bias feature: 1 on the steps taken, 0 after
     assert not bool(a[~taken].any()) and bool(a[taken].abs().gt(0).all())
+    # the noise of step t of episode e is row (e, t) of the table drawn for this collection
+    resid = a - f @ mu.repeat_interleave(3, 0).reshape(2, 3, 5, 1)
+    torch.testing.assert_close(resid[taken], pol.noise.reshape(2, 3, 200, 1)[taken], rtol=0, atol=1e-12)
     # the env got the clip of the sample (InvertedPendulum's action bound is 3)
     assert torch.equal(traj["action"][taken], a[taken].clamp(-3.0, 3.0).to(traj["action"].dtype))
     stats = trajectory_statistics(a, f)

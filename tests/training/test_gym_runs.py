@@ -148,9 +148,7 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
     [
         (("env.id=NoSuchTask-v0",), "env.id='NoSuchTask-v0'", "is not a Gymnasium id"),
         (("env.id=CartPole-v1",), "env.id='CartPole-v1'", "Discrete"),
-        (("algo=reinforce_ob", "collector.workers=2"), "collector.workers=2", "action noise is drawn in this process"),
         (("algo=rwr", "env.normalize_obs=true", "env.features=identity"), "env.features='identity'", "needs the bias feature"),
-        (("algo=reinforce_ob", "collector.backend=ray"), "collector.backend='ray'", "leave collector.workers=1 and collector.backend=local"),
         (("collector.workers=3",), "collector.workers=3", "must divide trials·episodes = 100"),
         (("trials=2", "episodes=4", "eval_episodes=3", "collector.workers=4"), "collector.workers=4",
          "must divide trials·c (evaluation round) = 6"),
@@ -212,16 +210,19 @@ def _same_run(a, b):
 WORKER_RUN = (*PENDULUM, "iterations=3", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
 
 
-def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, monkeypatch):
+@pytest.mark.parametrize("algo", ["iw_pgpe_ob_plus", "iw_reinforce_ob"])
+def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, monkeypatch, algo):
     """collector.workers=2: TorchRL's MultiSyncCollector, 2 processes of 6 training slots (and of
     4 evaluation slots) each, every worker seeded alike per collection and its slots offset by its
-    share: the same episodes, the same normaliser, the same ρ as in one process."""
+    share: the same episodes, the same normaliser, the same ρ as in one process. For the REINFORCE
+    family the action noise table travels with the weights and is read by each slot's step."""
     from torchrl.collectors import MultiSyncCollector
 
     import pgpe_rl.train
     from tests.collectors._workers import descendants
 
-    one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
+    run = (*WORKER_RUN, f"algo={algo}")
+    one = train(compose_cfg(*run), run_dir=str(tmp_path / "one"))
     seen, before = [], descendants()
 
     class Looked(pgpe_rl.train._Run):  # the run's own collectors, as train() built them
@@ -231,7 +232,7 @@ def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, mon
                          tuple(self.train_env.batch_size), len(descendants() - before)))
 
     monkeypatch.setattr(pgpe_rl.train, "_Run", Looked)
-    two = train(compose_cfg(*WORKER_RUN, "collector.workers=2"), run_dir=str(tmp_path / "two"))
+    two = train(compose_cfg(*run, "collector.workers=2"), run_dir=str(tmp_path / "two"))
     [(collector, workers, batch_size, processes)] = seen
     assert isinstance(collector, MultiSyncCollector)
     assert workers == 2 and batch_size == (1,)  # specs only in this process
@@ -243,11 +244,13 @@ def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, mon
                for k in a["episode_task"]["normalizer"])
 
 
-def test_ray_actors_from_the_cli_give_the_one_process_bits(tmp_path, local_ray):
+@pytest.mark.parametrize("algo", ["iw_pgpe_ob_plus", "reinforce_ob"])
+def test_ray_actors_from_the_cli_give_the_one_process_bits(tmp_path, local_ray, algo):
     """collector=ray collector.workers=2: TorchRL's RayCollector (2 training actors of 1 CPU and 2
     evaluation actors of none, on the running Ray of 2 CPUs), the one-process bits."""
-    one = train(compose_cfg(*WORKER_RUN), run_dir=str(tmp_path / "one"))
-    ray_run = train(compose_cfg(*WORKER_RUN, "collector=ray", "collector.workers=2"), run_dir=str(tmp_path / "ray"))
+    run = (*WORKER_RUN, f"algo={algo}")
+    one = train(compose_cfg(*run), run_dir=str(tmp_path / "one"))
+    ray_run = train(compose_cfg(*run, "collector=ray", "collector.workers=2"), run_dir=str(tmp_path / "ray"))
     _same_run(one, ray_run)
 
 
