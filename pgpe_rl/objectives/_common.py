@@ -294,3 +294,21 @@ def read_length(td: TensorDictBase, keys, batch: torch.Size, stats) -> torch.Ten
         raise KeyError(f"records with a per-record {keys.length!r} (episodes that end early) need the trajectory "
                        "statistics (features_gram, features_action, action_sq)")
     return read_per_record(td, keys.length, batch, (), "length", torch.int64)
+
+
+def read_family_records(
+    td: TensorDictBase, keys, batch: torch.Size, ell: int, k: int, dtype: torch.dtype, *, statistics: bool = False
+):
+    """The REINFORCE family's records: ``(features, action, returns, stats, length)``.
+
+    Records of episodes that end early hold a ``length`` and the statistics of the steps taken:
+    then ``features`` and ``action`` are ``None`` (not read) and ``length`` is ``int64 [*B, n]``.
+    Fixed-length records give their steps, ``length`` ``None``, and their statistics where
+    ``statistics`` (``None`` otherwise, or where they hold none)."""
+    has_length = td.get(keys.length, None) is not None
+    stats = read_statistics(td, keys, batch, ell, k) if statistics or has_length else None
+    length = read_length(td, keys, batch, stats)
+    if length is None:
+        features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dtype)
+        return features, action, returns, stats, None
+    return None, None, read_per_record(td, keys.returns, batch, (), "return", dtype), stats, length

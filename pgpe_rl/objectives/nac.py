@@ -27,10 +27,8 @@ from pgpe_rl.objectives._common import (
     RecordKeysLoss,
     check_reuse_options,
     newest_iteration,
-    read_gaussian_records,
-    read_length,
+    read_family_records,
     read_per_record,
-    read_statistics,
 )
 
 __all__ = ["EpisodicNACLoss"]
@@ -115,12 +113,8 @@ class EpisodicNACLoss(RecordKeysLoss):
         td = newest_iteration(tensordict, keys.iteration, batch) if self.weighting == "none" else tensordict
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        stats = read_statistics(td, keys, batch, ell, k) if td.get(keys.length, None) is not None else None
-        length = read_length(td, keys, batch, stats)
-        if length is None:
-            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
-        else:  # episodes that ended early: the statistics of the steps taken (the records hold no steps)
-            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+        # episodes that ended early: the statistics of the steps taken and a length, no steps
+        features, action, returns, stats, length = read_family_records(td, keys, batch, ell, k, dt)
         with torch.no_grad():
             mu_d, sigma_d = pol.mu.detach(), pol.sigma.detach()
             log_w = None

@@ -26,14 +26,7 @@ from pgpe_rl.estimators import (
 )
 from pgpe_rl.estimators._checks import check_returns
 from pgpe_rl.estimators.reinforce import statistics_terms
-from pgpe_rl.objectives._common import (
-    SampleReuseLoss,
-    newest_iteration,
-    read_gaussian_records,
-    read_length,
-    read_per_record,
-    read_statistics,
-)
+from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_family_records, read_per_record
 
 __all__ = ["GaussianReinforceLoss"]
 
@@ -125,12 +118,8 @@ class GaussianReinforceLoss(SampleReuseLoss):
             td = newest_iteration(td, keys.iteration, batch)
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        stats = read_statistics(td, keys, batch, ell, k)
-        length = read_length(td, keys, batch, stats)  # episodes that ended early: T per record, statistics only
-        if length is None:
-            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
-        else:
-            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+        # episodes that ended early: T per record, statistics only
+        features, action, returns, stats, length = read_family_records(td, keys, batch, ell, k, dt, statistics=True)
         mu, sigma = pol.mu, pol.sigma
         log_q = None
         if self.weighting == "importance":

@@ -29,10 +29,8 @@ from pgpe_rl.estimators.rwr import RewardTransform
 from pgpe_rl.objectives._common import (
     check_reuse_options,
     newest_iteration,
-    read_gaussian_records,
-    read_length,
+    read_family_records,
     read_per_record,
-    read_statistics,
 )
 
 __all__ = ["RewardWeightedRegression"]
@@ -146,12 +144,8 @@ class RewardWeightedRegression(nn.Module):
         td = newest_iteration(records, keys.iteration, batch) if self.weighting == "none" else records
         ell, k = pol.mu.shape[-2:]
         dt = pol.mu.dtype
-        stats = read_statistics(td, keys, batch, ell, k) if td.get(keys.length, None) is not None else None
-        length = read_length(td, keys, batch, stats)
-        if length is None:
-            features, action, returns = read_gaussian_records(td, keys, batch, ell, k, dt)
-        else:  # episodes that ended early: the statistics of the steps taken (the records hold no steps)
-            returns = read_per_record(td, keys.returns, batch, (), "return", dt)
+        # episodes that ended early: the statistics of the steps taken and a length, no steps
+        features, action, returns, stats, length = read_family_records(td, keys, batch, ell, k, dt)
         mu0, sigma0 = pol.mu.detach().clone(), pol.sigma.detach().clone()
         log_u, reference = rwr_return_log_weights(returns, self.transform, self.beta)
         zeros = torch.zeros(batch, dtype=dt, device=mu0.device)
