@@ -274,8 +274,6 @@ class EpisodeCollector:
                 env = create_env
             else:
                 env, self._owns_env = create_env(num, first_index=0), True
-            if policy.gaussian and tuple(env.batch_size) == (num,):
-                env = TransformedEnv(env, _step_counter())  # a wrapper: the env given is not changed
             if tuple(env.batch_size) != (num,):
                 raise ValueError(
                     f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
@@ -286,6 +284,8 @@ class EpisodeCollector:
                         if not tuple(env.batch_size) else ""
                     )
                 )
+            if policy.gaussian:
+                env = TransformedEnv(env, _step_counter())  # a wrapper: the env given is not changed
             self.env = env
             self._collector = Collector(
                 env,

@@ -282,18 +282,14 @@ def check_steps(steps, batch: torch.Size, n: int) -> None:
         raise ValueError(f"steps (T) must be an int >= 1 or an integer tensor [*B, N]; got {steps!r}")
 
 
-def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
-    if mu.ndim < 2 or sigma.shape != (*mu.shape[:-2], mu.shape[-1]):
-        raise ValueError(
-            f"mu must have shape [*B, ℓ, k] and sigma [*B, k]; got mu {tuple(mu.shape)}, "
-            f"sigma {tuple(sigma.shape)}"
-        )
+def check_statistics_shapes(stats, steps, batch: torch.Size, ell: int, k: int) -> int:
+    """(G ``[*B, N, ℓ, ℓ]``, B ``[*B, N, ℓ, k]``, A ``[*B, N, k]``) and T (:func:`check_steps`);
+    returns N."""
     if len(stats) != 3:
         raise ValueError(f"stats must be (gram, features_action, action_sq); got {len(stats)} entries")
     gram, fa, asq = stats
-    batch, (ell, k) = mu.shape[:-2], mu.shape[-2:]
     lead = ", ".join(map(str, batch)) + (", " if batch else "")
-    if gram.ndim != mu.ndim + 1 or gram.shape[:-3] != batch or gram.shape[-2:] != (ell, ell):
+    if gram.ndim != len(batch) + 3 or gram.shape[:-3] != batch or gram.shape[-2:] != (ell, ell):
         raise ValueError(f"gram must have shape [*B, N, ℓ, ℓ] = [{lead}N, {ell}, {ell}]; got {tuple(gram.shape)}")
     n = gram.shape[-3]
     if fa.shape != (*batch, n, ell, k):
@@ -301,10 +297,26 @@ def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
     if asq.shape != (*batch, n, k):
         raise ValueError(f"action_sq must have shape [*B, N, k] = {[*batch, n, k]}; got {tuple(asq.shape)}")
     check_steps(steps, batch, n)
+    return n
+
+
+def check_statistics_finite(stats) -> None:
+    """Every entry of (G, B, A) finite, named on failure (one sum per array when they are)."""
+    for name, x in zip(("gram", "features_action", "action_sq"), stats):
+        _check_finite_fast(name, x)
+
+
+def _validate_statistics(stats, steps, mu, sigma, returns=None) -> int:
+    if mu.ndim < 2 or sigma.shape != (*mu.shape[:-2], mu.shape[-1]):
+        raise ValueError(
+            f"mu must have shape [*B, ℓ, k] and sigma [*B, k]; got mu {tuple(mu.shape)}, "
+            f"sigma {tuple(sigma.shape)}"
+        )
+    batch = mu.shape[:-2]
+    n = check_statistics_shapes(stats, steps, batch, *mu.shape[-2:])
     if not bool((sigma > 0).all()):
         raise ValueError(f"sigma must be > 0 everywhere; got min {sigma.min().item()!r}")
-    for name, x in (("gram", gram), ("features_action", fa), ("action_sq", asq)):
-        _check_finite_fast(name, x)
+    check_statistics_finite(stats)
     check_finite("mu", mu)
     check_finite("sigma", sigma)
     if returns is not None:

@@ -54,7 +54,7 @@ import torch
 
 from pgpe_rl.estimators._checks import check_finite, check_log_weights
 from pgpe_rl.estimators.nac import DEFAULT_RIDGE, _normalized_weights
-from pgpe_rl.estimators.reinforce import check_steps
+from pgpe_rl.estimators.reinforce import check_statistics_finite, check_statistics_shapes
 
 __all__ = ["RewardTransform", "rwr_return_log_weights", "rwr_update", "statistics_rwr_update"]
 
@@ -198,25 +198,17 @@ def statistics_rwr_update(
     Returns:
         ``(mu [*B, ℓ, k], sigma [*B, k])``.
     """
-    if len(stats) != 3:
-        raise ValueError(f"stats must be (gram, features_action, action_sq); got {len(stats)} entries")
+    if len(stats) != 3 or stats[0].ndim < 3 or stats[1].ndim < 1:
+        raise ValueError("stats must be (gram [*B, N, ℓ, ℓ], features_action [*B, N, ℓ, k], action_sq [*B, N, k]); got "
+                         f"{[tuple(x.shape) for x in stats]}")
     gram_n, cross_n, asq_n = stats
-    if gram_n.ndim < 3 or gram_n.shape[-1] != gram_n.shape[-2]:
-        raise ValueError(f"gram must have shape [*B, N, ℓ, ℓ]; got {tuple(gram_n.shape)}")
-    batch, n, ell = gram_n.shape[:-3], gram_n.shape[-3], gram_n.shape[-1]
-    k = asq_n.shape[-1]
-    if cross_n.shape != (*batch, n, ell, k) or asq_n.shape != (*batch, n, k):
-        raise ValueError(
-            f"features_action must have shape [*B, N, ℓ, k] and action_sq [*B, N, k] = {[*batch, n, ell, '·']}, "
-            f"{[*batch, n, '·']}; got {tuple(cross_n.shape)} and {tuple(asq_n.shape)}"
-        )
+    batch = gram_n.shape[:-3]
+    n = check_statistics_shapes(stats, steps, batch, gram_n.shape[-1], cross_n.shape[-1])
     if n == 0:
         raise ValueError("no records (N = 0)")
     if not ridge >= 0:
         raise ValueError(f"ridge must be ≥ 0; got {ridge!r}")
-    check_steps(steps, batch, n)
-    for name, x in (("gram", gram_n), ("features_action", cross_n), ("action_sq", asq_n)):
-        check_finite(name, x)
+    check_statistics_finite(stats)
     if log_weights is not None:
         check_log_weights(log_weights, batch, n)
     s = _normalized_weights(log_weights, asq_n[..., 0])  # [*B, N]
@@ -225,7 +217,6 @@ def statistics_rwr_update(
     mu = _m_step_mean(gram, cross, ridge)
     sq = (s[..., None] * asq_n).sum(-2)  # Σₙ sₙ Aₙ, [*B, k]
     var = (sq - (mu * (2.0 * cross - gram @ mu)).sum(-2)).clamp(min=0.0)
-    if sigma_per_step:
-        length = (s * steps.to(s.dtype)).sum(-1) if isinstance(steps, torch.Tensor) else steps
-        var = var / (length.unsqueeze(-1) if isinstance(length, torch.Tensor) else length)
+    if sigma_per_step:  # Σₙ sₙ Lₙ (T when every Lₙ = T: Σₙ sₙ = 1)
+        var = var / ((s * steps.to(s.dtype)).sum(-1, keepdim=True) if isinstance(steps, torch.Tensor) else steps)
     return mu, var.sqrt()

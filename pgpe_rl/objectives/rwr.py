@@ -24,7 +24,7 @@ from pgpe_rl.estimators import (
     trajectory_log_weights,
     truncate_log_weights,
 )
-from pgpe_rl.estimators.reinforce import statistics_terms
+from pgpe_rl.estimators.reinforce import statistics_log_weights
 from pgpe_rl.estimators.rwr import RewardTransform
 from pgpe_rl.objectives._common import (
     check_reuse_options,
@@ -157,7 +157,7 @@ class RewardWeightedRegression(nn.Module):
                 log_w = trajectory_log_weights(action, features, mu0, sigma0, log_q)
             else:
                 f64 = torch.float64
-                log_w = statistics_terms(stats, length, mu0.to(f64), sigma0.to(f64), log_q.to(f64)).log_weights.to(dt)
+                log_w = statistics_log_weights(stats, length, mu0.to(f64), sigma0.to(f64), log_q.to(f64)).to(dt)
             log_w, truncated = truncate_log_weights(log_w, self.truncation)
             max_lw, frac = log_w.amax(-1), truncated.to(dt).mean(-1)
             # ν = 0 must not turn an excluded record (log w = −inf) into weight 1: −inf · 0 = NaN
