@@ -16,6 +16,35 @@ def countdown(num_envs: int, first_index: int = 0) -> CountdownEnv:
     return CountdownEnv(num_envs, first_index)
 
 
+class PoisonedCountdownEnv(CountdownEnv):
+    """The countdown env, but after its ``POISON_COLLECTION``-th full reset (the collector's reset at
+    its construction is the 0th, iteration 0's collection the 1st) slot ``POISON_SLOT`` of a 10-slot
+    env pays NaN at step ``POISON_STEP`` (0-based): before it, the same frames as :func:`countdown`."""
+
+    def __init__(self, num_envs: int, first_index: int = 0) -> None:
+        super().__init__(num_envs, first_index)
+        self.collections = -1
+
+    def _reset(self, tensordict=None, **kwargs):
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None or bool(mask.all()):
+            self.collections += 1
+        return super()._reset(tensordict, **kwargs)
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        if self.batch_size[0] == 10 and self.collections == POISON_COLLECTION and int(self.t[POISON_SLOT]) == POISON_STEP + 1:
+            out.get("reward")[POISON_SLOT] = float("nan")
+        return out
+
+
+POISON_COLLECTION, POISON_SLOT, POISON_STEP = 2, 3, 2
+
+
+def poisoned_countdown(num_envs: int, first_index: int = 0) -> CountdownEnv:
+    return PoisonedCountdownEnv(num_envs, first_index)
+
+
 def countdown_without_index(num_envs: int) -> CountdownEnv:
     return CountdownEnv(num_envs)
 

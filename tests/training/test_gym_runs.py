@@ -294,6 +294,45 @@ def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     assert returns.shape == (2,) and bool(torch.isfinite(returns).all())
 
 
+def _equal(a, b) -> bool:
+    if isinstance(a, torch.Tensor):  # bit for bit, a NaN where the other has one (an unused baseline's)
+        if not (isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape):
+            return False
+        return bool(((a == b) | (a.isnan() & b.isnan())).all()) if a.is_floating_point() else torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("algo", ["iw_pgpe_ob", "iw_pgpe_ob_plus", "iw_reinforce_ob"])
+def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monkeypatch, algo):
+    """RELIABILITY's first fault on the path of any TorchRL env: slot 3 pays NaN at step 2 of
+    iteration 1's collection. The error names the iteration, the episode, the step and the last
+    action, and the run's last checkpoint (ρ, optimizer, store, normaliser, RNG, history) is the
+    one a clean run of the same env writes after iteration 0: the poisoned records entered nothing."""
+    from pgpe_rl.collectors import NonFiniteRolloutError
+
+    args = (*[a for a in OWN if not a.startswith("env.make=")], f"algo={algo}", "iterations=3", "checkpoint_every=1",
+            "env.normalize_obs=true", "env.normalizer_clear_shift=100")  # a moving map keeps the records here
+    with pytest.raises(NonFiniteRolloutError, match=r"nan in \('next', 'reward'\) of episode 3 \(index \[0, 3\] of "
+                       r"\[\*B, N\] = \[2, 5\]\) at step 2 of 10, iteration 1; last action \[-?\d"):
+        train(compose_cfg(*args, "env.make=tests.envs._factories:poisoned_countdown"), run_dir=str(tmp_path / "bad"))
+    import functools
+
+    import pgpe_rl.train
+
+    monkeypatch.setattr(pgpe_rl.train, "save_checkpoint", functools.partial(pgpe_rl.train.save_checkpoint, keep=10))
+    train(compose_cfg(*args, "env.make=tests.envs._factories:countdown"), run_dir=str(tmp_path / "clean"))
+    bad = latest_checkpoint(str(tmp_path / "bad"))
+    clean = torch.load(tmp_path / "clean" / "checkpoints" / "ckpt_00000001.pt", weights_only=True)
+    assert bad["iteration"] == clean["iteration"] == 1
+    assert bad["store"]["groups"] and bad["episode_task"]["normalizer"]  # iteration 0's records and map are there
+    for key in set(clean) - {"config_yaml", "checksum"}:
+        assert _equal(bad[key], clean[key]), key
+
+
 def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(tmp_path):
     one = train(compose_cfg(*OWN, "iterations=2"), run_dir=str(tmp_path / "one"))
     two = train(compose_cfg(*OWN, "iterations=2", "collector.workers=2"), run_dir=str(tmp_path / "two"))
