@@ -8,6 +8,8 @@ import subprocess
 import sys
 from collections import Counter
 
+import torch
+
 from hydra import compose, initialize_config_module
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -56,3 +58,17 @@ def tb_tag_counts(tb_dir: str) -> Counter:
             for v in ev.summary.value:
                 c[v.tag] += 1
     return c
+
+
+def same_state(a, b) -> bool:
+    """Checkpoint contents equal bit for bit: tensors of the same dtype and shape (a NaN where the
+    other has one, as in an unused baseline's buffer), dicts, lists and tuples of them, other values by ==."""
+    if isinstance(a, torch.Tensor):
+        if not (isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape):
+            return False
+        return bool(((a == b) | (a.isnan() & b.isnan())).all()) if a.is_floating_point() else torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(same_state(x, y) for x, y in zip(a, b))
+    return a == b

@@ -20,7 +20,7 @@ from pgpe_rl.checkpoint import latest_checkpoint  # noqa: E402
 from pgpe_rl.config import ConfigError, validate  # noqa: E402
 from pgpe_rl.train import check_config, train  # noqa: E402
 
-from ._util import compose_cfg  # noqa: E402
+from ._util import compose_cfg, same_state  # noqa: E402
 
 PENDULUM = ("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=200", "trials=2", "episodes=6", "eval_episodes=2",
             "logger.progress=false", "logger.plot=false", "logger.tensorboard=false")
@@ -294,18 +294,6 @@ def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     assert returns.shape == (2,) and bool(torch.isfinite(returns).all())
 
 
-def _equal(a, b) -> bool:
-    if isinstance(a, torch.Tensor):  # bit for bit, a NaN where the other has one (an unused baseline's)
-        if not (isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape):
-            return False
-        return bool(((a == b) | (a.isnan() & b.isnan())).all()) if a.is_floating_point() else torch.equal(a, b)
-    if isinstance(a, dict):
-        return isinstance(b, dict) and a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
-    if isinstance(a, (list, tuple)):
-        return type(a) is type(b) and len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
-    return a == b
-
-
 @pytest.mark.parametrize("algo", ["iw_pgpe_ob", "iw_pgpe_ob_plus", "iw_reinforce_ob"])
 def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monkeypatch, algo):
     """RELIABILITY's first fault on the path of any TorchRL env: slot 3 pays NaN at step 2 of
@@ -330,7 +318,7 @@ def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monk
     assert bad["iteration"] == clean["iteration"] == 1
     assert bad["store"]["groups"] and bad["episode_task"]["normalizer"]  # iteration 0's records and map are there
     for key in set(clean) - {"config_yaml", "checksum"}:
-        assert _equal(bad[key], clean[key]), key
+        assert same_state(bad[key], clean[key]), key
 
 
 def test_your_own_torchrl_env_on_k_worker_processes_gives_the_one_process_bits(tmp_path):

@@ -9,12 +9,13 @@ import os
 import signal
 import time
 
+import pytest
 import torch
 
 from pgpe_rl.checkpoint import latest_checkpoint
 from pgpe_rl.train import train
 
-from ._util import compose_cfg, cli, tb_scalars
+from ._util import cli, compose_cfg, same_state, tb_scalars
 
 ARGS = ["env=toy", "trials=2", "episodes=6", "iterations=24", "eval_episodes=8", "logger.progress=false", "logger.plot=false"]
 
@@ -44,49 +45,46 @@ def _tmp_files(run_dir):
     return glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp"))
 
 
-def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
-    ref = train(compose_cfg(*ARGS, "logger=none"), run_dir=str(tmp_path / "reference"))
-
+def _kill_twice_then_finish(tmp_path, args, iterations, first, second):
+    """Run ``args`` from the CLI, kill -9 it inside the write of checkpoint ``first`` and again
+    after checkpoint ``second - 1`` (``second`` not begun), resume to the end; return the run's
+    directory and its last checkpoint."""
     run_dir = str(tmp_path / "run")
     ckpts = os.path.join(run_dir, "checkpoints")
-    overrides = [*ARGS, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    overrides = [*args, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"]
     # The kill points are where the run pauses itself (PGPE_RL_FAULT_PAUSE, pgpe_rl._io), not
     # moments in time: the test does not depend on the machine's load.
     # 1. kill inside a checkpoint write: the temporary file is written, os.replace has not happened
-    p = cli(overrides, cwd=str(tmp_path), env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000004.pt:inside"})
-    _wait_for(os.path.join(ckpts, "ckpt_00000004.pt.paused-inside"), p)
+    p = cli(overrides, cwd=str(tmp_path), env={"PGPE_RL_FAULT_PAUSE": f"ckpt_{first:08d}.pt:inside"})
+    _wait_for(os.path.join(ckpts, f"ckpt_{first:08d}.pt.paused-inside"), p)
     _kill(p)
     assert _tmp_files(run_dir), "the kill was not inside a write"
-    killed_at = _ckpt_iters(run_dir)[-1]
-    assert killed_at == 3
+    assert _ckpt_iters(run_dir)[-1] == first - 1
 
-    # 2. resume, and kill again between checkpoints (iteration 9 written, 10 not begun), after it
+    # 2. resume, and kill again between checkpoints (second - 1 written, second not begun), after it
     #    has logged further
     p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra2'}"], cwd=str(tmp_path),
-            env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000010.pt:before"})
-    _wait_for(os.path.join(ckpts, "ckpt_00000010.pt.paused-before"), p)
+            env={"PGPE_RL_FAULT_PAUSE": f"ckpt_{second:08d}.pt:before"})
+    _wait_for(os.path.join(ckpts, f"ckpt_{second:08d}.pt.paused-before"), p)
     assert not _tmp_files(run_dir), "the resumed run left the killed write's temporary file"
     _kill(p)
-    second = _ckpt_iters(run_dir)[-1]
-    assert second == 9
+    assert _ckpt_iters(run_dir)[-1] == second - 1
 
     # 3. resume to the end
     p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra3'}"], cwd=str(tmp_path))
     out, _ = p.communicate(timeout=900)
     assert p.returncode == 0, out
-
     final = latest_checkpoint(run_dir)
-    assert final["iteration"] == 24
-    loss_state = final["loss"]
-    assert torch.equal(loss_state["hyper_policy.eta"], ref.params["eta"])
-    assert torch.equal(loss_state["hyper_policy.tau"], ref.params["tau"])
-    assert torch.equal(final["eval"]["expected"], ref.expected_return)
+    assert final["iteration"] == iterations
+    return run_dir, final
 
+
+def _each_tag_and_step_once(run_dir, ref, iterations):
     scalars = tb_scalars(os.path.join(run_dir, "tb"))
     dupes = {k: v for k, v in scalars.items() if len(v) > 1}
     assert not dupes, dupes
     steps = sorted(s for t, s in scalars if t == "eval/expected_return")
-    assert steps == list(range(25))
+    assert steps == list(range(iterations + 1))
     with open(os.path.join(run_dir, "scalars.csv")) as f:
         rows = [(r["tag"], int(r["step"])) for r in csv.DictReader(f)]
     assert len(rows) == len(set(rows)) == len(scalars)
@@ -94,6 +92,36 @@ def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
     for (tag, step), (value,) in scalars.items():
         if tag == "eval/expected_return":
             assert abs(value - ref.expected_return[step].mean().item()) < 1e-5
+
+
+def test_kill_minus_nine_then_resume_is_bit_identical(tmp_path):
+    ref = train(compose_cfg(*ARGS, "logger=none"), run_dir=str(tmp_path / "reference"))
+    run_dir, final = _kill_twice_then_finish(tmp_path, ARGS, 24, first=4, second=10)
+    loss_state = final["loss"]
+    assert torch.equal(loss_state["hyper_policy.eta"], ref.params["eta"])
+    assert torch.equal(loss_state["hyper_policy.tau"], ref.params["tau"])
+    assert torch.equal(final["eval"]["expected"], ref.expected_return)
+    _each_tag_and_step_once(run_dir, ref, 24)
+
+
+def test_kill_minus_nine_then_resume_a_gym_run_is_bit_identical(tmp_path):
+    """The same faults on the path of Gymnasium ids, with the most state a run there holds: episodes
+    that end early (InvertedPendulum), the observation normaliser, IW-PGPE-OB+'s window, restarts
+    and kept search. The last checkpoint's ρ, store, normaliser and evaluations are the
+    uninterrupted run's bit for bit."""
+    pytest.importorskip("gymnasium", reason="the gym extra (part of the test extra) is not installed")
+    args = ["env=gym", "env.id=InvertedPendulum-v5", "env.horizon=100", "env.normalize_obs=true",
+            "algo=iw_pgpe_ob_plus", "trials=2", "episodes=6", "eval_episodes=2", "iterations=9",
+            "logger.progress=false", "logger.plot=false", "logger.video_every=null"]
+    ref_dir = str(tmp_path / "reference")
+    ref = train(compose_cfg(*args, "logger.tensorboard=false"), run_dir=ref_dir)
+    run_dir, final = _kill_twice_then_finish(tmp_path, args, 9, first=3, second=6)
+    want = latest_checkpoint(ref_dir)
+    for key in ("loss", "store", "episode_task", "options", "eval"):
+        assert same_state(final[key], want[key]), key
+    assert torch.equal(final["loss"]["hyper_policy.eta"], ref.params["eta"])
+    assert torch.equal(final["eval"]["expected"], ref.expected_return)
+    _each_tag_and_step_once(run_dir, ref, 9)
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
