@@ -108,6 +108,20 @@ def test_save_load_round_trip(tmp_path):
     assert not list(tmp_path.glob("*.tmp")), "temporary file left behind"
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_a_store_of_one_or_two_records_round_trips(tmp_path, n):
+    """The smallest stores (N = 1: one episode per iteration) keep their records through
+    save/load, as a larger one does."""
+    store = EpisodeStore(window=None)
+    store.add(records(0, n=n))
+    assert len(store) == n
+    store.save(tmp_path / "s.pt")
+    loaded = EpisodeStore(window=None)
+    loaded.load(tmp_path / "s.pt")
+    assert len(loaded) == n and loaded.iterations == [0]
+    assert_equal(loaded.read(), store.read())
+
+
 def test_loading_applies_this_stores_window(tmp_path):
     store = EpisodeStore(window=None)
     for it in range(6):

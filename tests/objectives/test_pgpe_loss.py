@@ -142,6 +142,23 @@ def test_minus_gradient_of_loss_is_the_estimator(gen, baseline, symmetric, weigh
     assert torch.isfinite(out["baseline"]).all() and out["baseline"].shape == B
 
 
+@pytest.mark.parametrize("weighting", ["none", "importance"])
+def test_a_scaled_loss_scales_both_gradients(gen, weighting):
+    """A caller's weighted sum of losses (3·loss here) takes 3× the gradient of η and of τ: the
+    surrogate's backward multiplies the estimate by the incoming gradient, whatever its value."""
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    grads = []
+    for scale in (1.0, 3.0):
+        hp.eta.grad = hp.tau.grad = None
+        (scale * PGPELoss(hp, baseline="optimal", weighting=weighting)(td)["loss_pgpe"]).backward()
+        grads.append((hp.eta.grad.clone(), hp.tau.grad.clone()))
+    (e1, t1), (e3, t3) = grads
+    assert bool((t1 != 0).all()) and bool((e1 != 0).all())
+    torch.testing.assert_close(e3, 3.0 * e1, rtol=1e-14, atol=0)
+    torch.testing.assert_close(t3, 3.0 * t1, rtol=1e-14, atol=0)
+
+
 @pytest.mark.parametrize(
     "kwargs,match",
     [
