@@ -68,6 +68,8 @@ def test_sample_counts_validated():
         hp.sample(0)
     with pytest.raises(ValueError, match="≥ 1"):
         hp.sample_symmetric(0)
+    # the smallest counts are allowed: one θ (N = 1), one mirrored pair
+    assert hp.sample(1).shape == (1, 3) and hp.sample_symmetric(1).shape == (2, 3)
 
 
 def test_gaussian_policy_params():

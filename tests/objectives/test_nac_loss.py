@@ -31,6 +31,8 @@ def test_minus_gradient_of_loss_is_the_natural_gradient(gen, weighting, truncati
     torch.testing.assert_close(out["baseline"], b, rtol=0, atol=1e-12)
     torch.testing.assert_close(out["grad_norm"], g.norm(), rtol=0, atol=1e-12)
     assert int(out["n_records"]) == r.shape[-1]
+    if lw is None:  # unweighted records: each counts once
+        assert torch.equal(out["ess"], torch.full(r.shape[:-1], float(r.shape[-1]), dtype=out["ess"].dtype))
     if lw is not None:
         torch.testing.assert_close(out["ess"], effective_sample_size(lw), rtol=0, atol=1e-12)
         if truncation is not None:
