@@ -384,7 +384,7 @@ def linear_batch(
     its workers into one ``data`` and finishes it here, so records are built the same way
     whatever collected them.
     """
-    batch_shape, n, d = tuple(theta.shape[:-2]), theta.shape[-2], theta.shape[-1]
+    batch_shape, n = tuple(theta.shape[:-2]), theta.shape[-2]
     check_finite_rollout(data, iteration=iteration, batch_shape=batch_shape)
 
     trajectories = data.unflatten(0, (*batch_shape, n))

@@ -288,6 +288,33 @@ def test_a_remapped_record_is_what_its_theta_earns_under_the_new_map(gen):
     torch.testing.assert_close(again["trajectory", "action"], first["trajectory", "action"], rtol=1e-6, atol=1e-6)
 
 
+def test_one_normaliser_shared_by_the_trials_records_and_remaps_for_all(gen):
+    """A normaliser of one set of statistics (``trials`` left at 1) for θ of two trials: every
+    record carries the shared map, and records of both trials remap to what they earn under the
+    next map."""
+    from pgpe_rl.envs import remap_records
+
+    trials, n, horizon = 2, 2, 1000
+    env = make_gym_env("InvertedPendulum-v5", trials * n, seed=5)
+    policy = episode_policy(env, IdentityBiasFeatures(4), trials * n, normalize_obs=True)
+    norm = policy.normalizer
+    assert norm.trials == 1
+    with EpisodeCollector(env, policy, horizon=horizon) as collector:
+        first = collector.collect(_theta(gen, (trials, n, 5), 0.3), gamma=1.0).records
+        assert norm.count.item() == first["length"].sum().item()  # both trials' states, in one
+        norm.refresh()
+        env.set_seed(5)
+        second = collector.collect(_theta(gen, (trials, n, 5), 1.0), gamma=1.0).records
+        assert torch.equal(second["obs_loc"], norm.loc.expand(trials, n, 4))
+        assert norm.refresh().item() > 0.01  # the next map
+        remapped = remap_records(second, norm, action_dim=1)
+        assert torch.equal(remapped["obs_loc"], norm.loc.expand(trials, n, 4))
+        env.set_seed(5)
+        again = collector.collect(remapped["theta"], gamma=1.0, update_normalizer=False).records
+    assert torch.equal(again["length"], second["length"])
+    torch.testing.assert_close(again["return"], second["return"], rtol=0, atol=0)
+
+
 def test_no_process_is_started_by_default(gen):
     before = descendants()
     env = make_gym_env("Hopper-v5", 10, seed=0)

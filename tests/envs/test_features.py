@@ -44,6 +44,11 @@ def test_mountain_car_kernels_formula_and_order():
             expected = math.exp(-((s[0] - p) ** 2 + (s[1] - v) ** 2) / 2)
             assert row[i].item() == pytest.approx(expected, rel=1e-6)
     assert phi[1, 11].item() == pytest.approx(1.0) and phi[2, 0].item() == pytest.approx(1.0)
+    # another width κ: exp(−‖s − c‖² / (2κ²)) (at κ = 1 a wrong power of κ would not show)
+    wide = MountainCarKernels(kappa=0.5)(states.double())
+    for s, row in zip(states.tolist(), wide):
+        for i, (p, v) in enumerate(centres):
+            assert row[i].item() == pytest.approx(math.exp(-((s[0] - p) ** 2 + (s[1] - v) ** 2) / (2 * 0.25)), rel=1e-12)
 
 
 def test_feature_maps_broadcast_over_leading_dims():

@@ -224,3 +224,17 @@ def test_remapped_records_carry_the_density_of_the_image_sampler(gen):
     assert torch.equal(again["sample_log_prob"], same["sample_log_prob"])
     with pytest.raises(ValueError, match="clip is not affine"):
         remap_records(records, ObservationNormalizer(o, trials=trials, clip=5.0), action_dim=k)
+
+
+def test_one_state_sets_the_centre_and_keeps_unit_scale():
+    """The smallest inputs: one state per trial, [B, o] with B = 2 (no episode or step dims).
+    A trial that saw one state is centred on it with scale 1 (its variance is 0); a trial that saw
+    none keeps the identity and did not move."""
+    norm = ObservationNormalizer(2, trials=2)
+    x = torch.tensor([[3.0, -4.0], [7.0, 9.0]], dtype=torch.float64)
+    norm.update(x, torch.tensor([True, False]))
+    assert norm.count.tolist() == [1.0, 0.0]
+    moved = norm.refresh()
+    assert norm.loc.tolist() == [[3.0, -4.0], [0.0, 0.0]] and norm.scale.tolist() == [[1.0, 1.0], [1.0, 1.0]]
+    assert moved.tolist() == [4.0, 0.0]  # max |Δloc| / 1
+
