@@ -86,3 +86,18 @@ def test_writer_state_round_trips():
     other = IterationWindowWriter(2)
     other.load_state_dict(state)
     assert other.state_dict() == state and other.iterations == [2, 3]
+
+
+def test_the_buffer_adds_one_record_and_dumps_and_loads_the_window(tmp_path):
+    """TorchRL's own calls on the writer: ``rb.add`` (one record, no record dimension) joins its
+    iteration's group; ``rb.dumps``/``rb.loads`` bring back the window and the data."""
+    rb, writer = buffer(window=2, capacity=8)
+    rb.extend(rows(0, 2))
+    slot = rb.add(rows(1, 1)[0])
+    assert slot == 2 and writer.iterations == [0, 1] and window_x(rb, writer) == [0, 1, 100]
+    rb.add(rows(1, 1)[0])
+    assert window_x(rb, writer) == [0, 1, 100, 100]
+    rb.dumps(tmp_path / "rb")
+    again, other = buffer(window=2, capacity=8)
+    again.loads(tmp_path / "rb")
+    assert other.state_dict() == writer.state_dict() and window_x(again, other) == [0, 1, 100, 100]
