@@ -75,6 +75,7 @@ def test_sample_counts_validated():
 def test_gaussian_policy_params():
     pol = LinearGaussianPolicyParams(torch.zeros(4, 3, 2), torch.tensor([0.01, 2.0]))
     assert pol.batch_shape == (4,) and pol.sigma.shape == (4, 2)
+    assert LinearGaussianPolicyParams(torch.zeros(3, 2)).sigma.tolist() == [1.0, 1.0]  # σ₀ = 1 by default
     assert pol.clamp_sigma_().tolist() == [1, 1, 1, 1]
     with pytest.raises(ValueError, match="sigma must be > 0"):
         LinearGaussianPolicyParams(torch.zeros(3, 1), 0.0)

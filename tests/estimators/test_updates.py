@@ -117,6 +117,13 @@ def test_clipup_matches_the_reference_per_trial(gen):
         torch.testing.assert_close(p.detach()[m], ref, rtol=0, atol=1e-12)
     # the speed cap holds
     assert opt.state[p]["velocity"].norm(dim=-1).max() <= 0.25 + 1e-12
+    # by default one trial: a parameter without trial dims
+    q = torch.nn.Parameter(torch.zeros(3, dtype=D64))
+    single = ClipUp([q], lr=0.1, momentum=0.9, max_speed=0.25)
+    for g in ascent:
+        q.grad = -g[1]
+        single.step()
+    torch.testing.assert_close(q.detach(), p.detach()[1], rtol=0, atol=1e-15)
 
 
 def test_clipup_zero_gradient_only_decays_the_velocity():
@@ -186,6 +193,13 @@ def test_fisher_normalized_optimizer_matches_the_pure_step(gen, step_tau):
     torch.testing.assert_close(hp.tau.detach(), tau0 + d_tau if step_tau else tau0, rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match="trial_dims"):
         FisherNormalizedAscent(hp.eta, hp.tau, lr=0.7, trial_dims=0)
+    # by default one trial: ρ without trial dims steps as trial 2 of the batch did
+    one = GaussianHyperPolicy(eta0[2].clone(), tau0[2].clone())
+    single = FisherNormalizedAscent(one.eta, one.tau, lr=0.7, step_tau=step_tau)
+    one.eta.grad, one.tau.grad = -g_eta[2], -g_tau[2]
+    single.step()
+    torch.testing.assert_close(one.eta.detach(), hp.eta.detach()[2], rtol=0, atol=1e-15)
+    torch.testing.assert_close(one.tau.detach(), hp.tau.detach()[2], rtol=0, atol=1e-15)
 
 
 def test_plateau_tau_growth_widens_only_where_every_return_is_equal():
