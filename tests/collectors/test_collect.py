@@ -64,11 +64,12 @@ def test_fused_engine_equals_torchrl_rollout_bit_for_bit(task, features):
     assert_same_tensordict(runs[0].records, runs[1].records)
 
 
+@pytest.mark.parametrize("horizon", [10, 1])
 @pytest.mark.parametrize("engine", ["rollout", "fused"])
-def test_episode_n_runs_with_theta_n_in_one_batched_rollout(engine):
+def test_episode_n_runs_with_theta_n_in_one_batched_rollout(engine, horizon):
     """Toy, M = 3 trials × N = 4 episodes in one env of 12: a_t = θ[m, n] s_t everywhere, and the
-    trajectories match the equations with the noise re-derived from the seed."""
-    m, n, horizon, seed = 3, 4, 10, 21
+    trajectories match the equations with the noise re-derived from the seed (T = 1 included)."""
+    m, n, seed = 3, 4, 21
     theta = -torch.linspace(0.1, 1.9, m * n, dtype=torch.float64).view(m, n, 1)
     batch = collect_linear(ToyEnv(m * n, dtype=torch.float64, seed=seed), IdentityFeatures(1),
                            theta, horizon=horizon, gamma=0.9, engine=engine)

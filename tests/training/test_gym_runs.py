@@ -294,6 +294,22 @@ def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     assert returns.shape == (2,) and bool(torch.isfinite(returns).all())
 
 
+@pytest.mark.parametrize("algo", ["iw_pgpe_ob", "iw_reinforce_ob"])
+def test_a_one_step_horizon_trains(tmp_path, algo):
+    """T = 1 (a one-step task, a contextual bandit): every record is one step long, and its return
+    is the one reward the countdown env paid, the action applied (clipped to [−10, 10])."""
+    args = (*[a for a in OWN if not a.startswith("env.horizon=")], "env.horizon=1", f"algo={algo}", "iterations=3")
+    res = train(compose_cfg(*args), run_dir=str(tmp_path))
+    assert bool(torch.isfinite(res.expected_return).all())
+    store = latest_checkpoint(str(tmp_path))["store"]["data"]
+    assert bool((store["length"] == 1).all())
+    if algo == "iw_pgpe_ob":  # a = clip(Θᵀ[t, e, 1]) at t = 0, slot e = 5·trial + episode
+        theta = store["theta"]  # [3 iterations × N = 5 records, 2 trials, d = 3], chronological
+        slot = 5.0 * torch.arange(2, dtype=theta.dtype) + (torch.arange(15) % 5).to(theta.dtype).unsqueeze(-1)
+        want = (theta[..., 1] * slot + theta[..., 2]).clamp(-10.0, 10.0)
+        torch.testing.assert_close(store["return"], want, rtol=1e-6, atol=1e-5)  # the env's float32
+
+
 @pytest.mark.parametrize("algo", ["iw_pgpe_ob", "iw_pgpe_ob_plus", "iw_reinforce_ob"])
 def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monkeypatch, algo):
     """RELIABILITY's first fault on the path of any TorchRL env: slot 3 pays NaN at step 2 of
