@@ -9,7 +9,6 @@ import sys
 from collections import Counter
 
 import torch
-
 from hydra import compose, initialize_config_module
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

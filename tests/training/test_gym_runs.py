@@ -316,6 +316,9 @@ def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monk
     iteration 1's collection. The error names the iteration, the episode, the step and the last
     action, and the run's last checkpoint (ρ, optimizer, store, normaliser, RNG, history) is the
     one a clean run of the same env writes after iteration 0: the poisoned records entered nothing."""
+    import functools
+
+    from pgpe_rl.checkpoint import save_checkpoint
     from pgpe_rl.collectors import NonFiniteRolloutError
 
     args = (*[a for a in OWN if not a.startswith("env.make=")], f"algo={algo}", "iterations=3", "checkpoint_every=1",
@@ -323,11 +326,8 @@ def test_nan_from_a_torchrl_env_names_its_place_and_loses_nothing(tmp_path, monk
     with pytest.raises(NonFiniteRolloutError, match=r"nan in \('next', 'reward'\) of episode 3 \(index \[0, 3\] of "
                        r"\[\*B, N\] = \[2, 5\]\) at step 2 of 10, iteration 1; last action \[-?\d"):
         train(compose_cfg(*args, "env.make=tests.envs._factories:poisoned_countdown"), run_dir=str(tmp_path / "bad"))
-    import functools
-
-    import pgpe_rl.train
-
-    monkeypatch.setattr(pgpe_rl.train, "save_checkpoint", functools.partial(pgpe_rl.train.save_checkpoint, keep=10))
+    # the clean run keeps every checkpoint, so that iteration 1's is there to compare with
+    monkeypatch.setattr("pgpe_rl.train.save_checkpoint", functools.partial(save_checkpoint, keep=10))
     train(compose_cfg(*args, "env.make=tests.envs._factories:countdown"), run_dir=str(tmp_path / "clean"))
     bad = latest_checkpoint(str(tmp_path / "bad"))
     clean = torch.load(tmp_path / "clean" / "checkpoints" / "ckpt_00000001.pt", weights_only=True)

@@ -125,15 +125,11 @@ def test_kill_minus_nine_then_resume_a_gym_run_is_bit_identical(tmp_path):
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
-    import pytest
-
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train(compose_cfg(*ARGS, f"resume={tmp_path}"))
 
 
 def test_a_flipped_byte_in_the_newest_checkpoints_eta_falls_back_and_ends_bit_identical(tmp_path):
-    import pytest
-
     from pgpe_rl.checkpoint import checkpoint_path
 
     run_dir = str(tmp_path / "run")
@@ -160,8 +156,6 @@ def test_a_finished_run_resumed_with_more_iterations_goes_on_as_the_longer_run(t
     """``resume=<dir> iterations=N`` (train(..., iterations=N)) runs a finished run on: its ρ, its
     evaluations and its logged history equal a run started with iterations=N, bit for bit, and its
     config.yaml says N. Before, iterations=N beside resume was dropped without a word."""
-    import pytest
-
     from pgpe_rl.config import ConfigError
 
     args = ["env=toy", "trials=2", "episodes=4", "eval_episodes=4", "logger=none"]
