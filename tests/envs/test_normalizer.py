@@ -237,4 +237,3 @@ def test_one_state_sets_the_centre_and_keeps_unit_scale():
     moved = norm.refresh()
     assert norm.loc.tolist() == [[3.0, -4.0], [0.0, 0.0]] and norm.scale.tolist() == [[1.0, 1.0], [1.0, 1.0]]
     assert moved.tolist() == [4.0, 0.0]  # max |Δloc| / 1
-

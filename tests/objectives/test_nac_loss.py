@@ -33,7 +33,7 @@ def test_minus_gradient_of_loss_is_the_natural_gradient(gen, weighting, truncati
     assert int(out["n_records"]) == r.shape[-1]
     if lw is None:  # unweighted records: each counts once
         assert torch.equal(out["ess"], torch.full(r.shape[:-1], float(r.shape[-1]), dtype=out["ess"].dtype))
-    if lw is not None:
+    else:
         torch.testing.assert_close(out["ess"], effective_sample_size(lw), rtol=0, atol=1e-12)
         if truncation is not None:
             assert (out["max_weight"] <= 2.0 + 1e-12).all() and (out["frac_truncated"] > 0).any()
