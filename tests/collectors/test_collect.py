@@ -292,6 +292,14 @@ def test_an_env_that_terminates_early_is_refused():
     with pytest.raises(ValueError, match="episode 0 signalled done at step 1 of 4"):
         collect_linear(_PlainEnv(2, stop=2), IdentityFeatures(2), torch.zeros(2, 2), horizon=4,
                        gamma=0.9)
+    # the shortest horizon with a step before the last (a check from T = 3 on passed at T = 2)
+    with pytest.raises(ValueError, match="episode 0 signalled done at step 0 of 2"):
+        collect_linear(_PlainEnv(2, stop=1), IdentityFeatures(2), torch.zeros(2, 2), horizon=2,
+                       gamma=0.9)
+    # done at the last step is the horizon's own end, not an early one
+    out = collect_linear(_PlainEnv(2, stop=2), IdentityFeatures(2), torch.zeros(2, 2), horizon=2,
+                         gamma=0.9)
+    assert out.returns.shape == (2,)
 
 
 def test_argument_errors():
