@@ -12,7 +12,7 @@ from collections.abc import Iterable
 
 import torch
 
-from pgpe_rl.estimators.updates import fisher_normalized_step, normalized_step_size
+from pgpe_rl.estimators.updates import averaged_fisher_step, fisher_normalized_step, normalized_step_size
 
 __all__ = ["NormalizedGradientAscent", "ClipUp", "FisherNormalizedAscent"]
 
@@ -137,22 +137,31 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
     Every step moves p(θ|ρ) by the same KL divergence ≈ c²/2, so the step in θ-units scales
     with τ. Give it the plain gradient (``PGPELoss(natural=False)``): it applies F⁻¹ itself.
 
+    With ``average`` = β > 0 each step goes along an exponential average of the recent steps'
+    unit directions, still of Fisher length c (:func:`pgpe_rl.estimators.averaged_fisher_step`);
+    the average is the optimizer's state (``state[eta]["average_eta"]``, ``["average_tau"]``,
+    ``[*B, d]``: checkpointed with its ``state_dict``).
+
     Args:
         eta: the hyper-policy's η parameter; tau: its τ parameter (read for the metric, and
             stepped too unless ``step_tau=False``, e.g. when τ has its own optimizer).
         lr: c. trial_dims: leading dims indexing independent trials (each its own norm).
+        average: β of the direction average, 0 ≤ β < 1 (0: the step of the gradient alone).
     """
 
-    def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int = 0, step_tau: bool = True):
+    def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int = 0, step_tau: bool = True,
+                 average: float = 0.0):
         if not lr > 0:
             raise ValueError(f"lr (the step length c in the Fisher metric) must be > 0; got {lr!r}")
         if eta.shape != tau.shape:
             raise ValueError(f"eta and tau must have the same shape; got {tuple(eta.shape)} and {tuple(tau.shape)}")
         if trial_dims != eta.ndim - 1:
             raise ValueError(f"trial_dims must be eta.ndim - 1 = {eta.ndim - 1} (one norm per trial); got {trial_dims!r}")
+        if not 0.0 <= average < 1.0:
+            raise ValueError(f"average (β of the direction average) must be in [0, 1); got {average!r}")
         self._tau = tau
         self.step_tau = bool(step_tau)
-        super().__init__([eta, tau] if step_tau else [eta], {"lr": lr})
+        super().__init__([eta, tau] if step_tau else [eta], {"lr": lr, "average": float(average)})
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract
@@ -165,7 +174,18 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
             g_tau = None
             if self.step_tau:
                 g_tau = torch.zeros_like(tau) if tau.grad is None else -tau.grad
-            d_eta, d_tau = fisher_normalized_step(tau.detach(), -eta.grad, g_tau, group["lr"])
+            beta = group.get("average", 0.0)
+            if beta > 0:
+                state = self.state[eta]
+                previous = None
+                if "average_eta" in state:
+                    previous = (state["average_eta"], state.get("average_tau"))
+                d_eta, d_tau, (m_eta, m_tau) = averaged_fisher_step(tau.detach(), -eta.grad, g_tau, group["lr"], beta, previous)
+                state["average_eta"] = m_eta
+                if m_tau is not None:
+                    state["average_tau"] = m_tau
+            else:
+                d_eta, d_tau = fisher_normalized_step(tau.detach(), -eta.grad, g_tau, group["lr"])
             eta.add_(d_eta)
             if d_tau is not None:
                 tau.add_(d_tau)

@@ -71,6 +71,7 @@ from pgpe_rl.estimators.shaping import centered_ranks, natural_gradient_scale
 from pgpe_rl.estimators.updates import (
     DEFAULT_TAU_FLOOR,
     adaptive_step,
+    averaged_fisher_step,
     bound_relative_change,
     clamp_tau,
     fisher_normalized_step,
@@ -88,6 +89,7 @@ __all__ = [
     "RhoGradient",
     "adaptive_step",
     "fisher_normalized_step",
+    "averaged_fisher_step",
     "plateau_tau_growth",
     "stagnation_restart",
     "keep_best_search",

@@ -18,6 +18,7 @@ __all__ = [
     "bound_relative_change",
     "adaptive_step",
     "fisher_normalized_step",
+    "averaged_fisher_step",
     "plateau_tau_growth",
     "stagnation_restart",
     "keep_best_search",
@@ -126,6 +127,76 @@ def fisher_normalized_step(
     d_eta = eps * t2 * grad_eta
     d_tau = None if grad_tau is None else eps * 0.5 * t2 * grad_tau
     return d_eta, d_tau
+
+
+def averaged_fisher_step(
+    tau: torch.Tensor,
+    grad_eta: torch.Tensor,
+    grad_tau: torch.Tensor | None,
+    c: float,
+    beta: float,
+    average: tuple[torch.Tensor, torch.Tensor | None] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor | None]]:
+    """:func:`fisher_normalized_step` along an exponential average of the recent steps'
+    directions (not in the thesis).
+
+    In the Fisher metric's own coordinates (ρ's displacement times F^½, F^½ = diag(1/τ, √2/τ)) the
+    step of :func:`fisher_normalized_step` is c·u, with u = F^-½ g / ‖F^-½ g‖ the unit direction of
+    the natural gradient (u_η = τ g_η / n, u_τ = τ g_τ / (√2 n), n = √(gᵀF⁻¹g)). This one keeps
+    m ← β m + u across steps, per trial, and steps c along m:
+
+        Δρ = c · F^-½ m / ‖m‖,   i.e.  Δη = c τ m_η / ‖m‖,   Δτ = c (τ/√2) m_τ / ‖m‖,
+
+    so every step still moves p(θ|ρ) by KL ≈ c²/2, and only its direction changes. What the
+    average is for: where N episodes estimate a gradient of d ≫ N coordinates (HalfCheetah-v5's
+    linear policy: d = 108 from N = 32), each estimate's direction is mostly noise, independent from
+    one batch to the next, and ρ's path is close to a random walk; the average keeps what the
+    recent directions share and cancels part of the rest (the momentum of ClipUp and Adam, here
+    in the trust region's metric; docs/gym.md has the measurement). β = 0 is
+    :func:`fisher_normalized_step` exactly.
+
+    Args:
+        tau, grad_eta, grad_tau, c: as :func:`fisher_normalized_step` (``grad_tau=None`` steps η
+            alone, and the average has no τ part).
+        beta: the average's factor, 0 ≤ β < 1.
+        average: the previous ``(m_η, m_τ)`` ``[*B, d]`` each (``m_τ`` None with ``grad_tau``),
+            or None (zeros: the first step).
+
+    Returns:
+        ``(Δη, Δτ, (m_η, m_τ))``. Where g = 0 (a plateau) the trial takes no step and its average
+        is kept as it was: the gradient methods' "no information, no step".
+    """
+    if not c > 0:
+        raise ValueError(f"step constant c must be > 0; got {c!r}")
+    if not 0.0 <= beta < 1.0:
+        raise ValueError(f"beta (the direction average's factor) must be in [0, 1); got {beta!r}")
+    u_eta = tau * grad_eta
+    u_tau = None if grad_tau is None else tau * grad_tau / math.sqrt(2.0)
+    sq = u_eta.square().sum(-1)
+    if u_tau is not None:
+        sq = sq + u_tau.square().sum(-1)
+    norm = sq.sqrt()
+    if not bool(torch.isfinite(norm).all()):
+        raise ValueError("the gradient is not finite; refusing to update rho")
+    moved = (norm > 0)[..., None]
+    inv = normalized_step_size(norm, 1.0)[..., None]  # 1/n, 0 where n = 0
+    m_eta0, m_tau0 = (torch.zeros_like(u_eta), None if u_tau is None else torch.zeros_like(u_tau)) if average is None else average
+    if (m_eta0.shape != u_eta.shape) or ((m_tau0 is None) != (u_tau is None)) or (u_tau is not None and m_tau0.shape != u_tau.shape):
+        raise ValueError(
+            f"average must hold (m_eta, m_tau) shaped as the gradient {tuple(u_eta.shape)} (m_tau None exactly when "
+            f"grad_tau is None); got {tuple(m_eta0.shape)} and {None if m_tau0 is None else tuple(m_tau0.shape)}"
+        )
+    m_eta = torch.where(moved, beta * m_eta0 + inv * u_eta, m_eta0)
+    m_tau = None if u_tau is None else torch.where(moved, beta * m_tau0 + inv * u_tau, m_tau0)
+    m_sq = m_eta.square().sum(-1)
+    if m_tau is not None:
+        m_sq = m_sq + m_tau.square().sum(-1)
+    # m = 0 (a trial that never moved, or a new direction exactly opposite β m₀): no step there,
+    # not 0/0
+    scale = torch.where(moved, c * normalized_step_size(m_sq.sqrt(), 1.0)[..., None], torch.zeros_like(inv))
+    d_eta = scale * tau * m_eta
+    d_tau = None if m_tau is None else scale * tau / math.sqrt(2.0) * m_tau
+    return d_eta, d_tau, (m_eta, m_tau)
 
 
 def plateau_tau_growth(

@@ -4,6 +4,7 @@ tests/training/test_options.py."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -200,6 +201,163 @@ def test_fisher_normalized_optimizer_matches_the_pure_step(gen, step_tau):
     single.step()
     torch.testing.assert_close(one.eta.detach(), hp.eta.detach()[2], rtol=0, atol=1e-15)
     torch.testing.assert_close(one.tau.detach(), hp.tau.detach()[2], rtol=0, atol=1e-15)
+
+
+def _fisher_coordinates(tau, d_eta, d_tau):
+    """A displacement of (η, τ) in the Fisher metric's own coordinates: F^½ Δρ = (Δη/τ, √2 Δτ/τ)."""
+    return torch.cat([d_eta / tau, 2**0.5 * d_tau / tau], -1)
+
+
+@pytest.mark.parametrize("with_tau", [True, False])
+def test_averaged_fisher_step_at_beta_zero_is_the_fisher_step(gen, with_tau):
+    from pgpe_rl.estimators import averaged_fisher_step, fisher_normalized_step
+
+    tau = 0.2 + 3 * torch.rand(5, 4, generator=gen, dtype=D64)
+    g_eta, g_tau = torch.randn(5, 4, generator=gen, dtype=D64), torch.randn(5, 4, generator=gen, dtype=D64)
+    g_tau = g_tau if with_tau else None
+    want = fisher_normalized_step(tau, g_eta, g_tau, 0.3)
+    # whatever the previous average: β = 0 forgets it
+    old = (torch.randn(5, 4, generator=gen, dtype=D64), torch.randn(5, 4, generator=gen, dtype=D64) if with_tau else None)
+    for average in (None, old):
+        d_eta, d_tau, _ = averaged_fisher_step(tau, g_eta, g_tau, 0.3, 0.0, average)
+        torch.testing.assert_close(d_eta, want[0], rtol=1e-13, atol=1e-15)
+        if with_tau:
+            torch.testing.assert_close(d_tau, want[1], rtol=1e-13, atol=1e-15)
+        else:
+            assert d_tau is None
+
+
+def test_averaged_fisher_step_goes_along_the_average_of_unit_directions_at_length_c(gen):
+    """Two steps by hand: u = F^-½g/‖F^-½g‖ in the metric's coordinates, m₁ = u₁, m₂ = β m₁ + u₂, and
+    each step is c·m/‖m‖ there (Fisher length c, so KL ≈ c²/2 as the unaveraged step)."""
+    from pgpe_rl.estimators import averaged_fisher_step
+
+    tau = 0.2 + 3 * torch.rand(3, 4, generator=gen, dtype=D64)
+    g1 = (torch.randn(3, 4, generator=gen, dtype=D64), torch.randn(3, 4, generator=gen, dtype=D64))
+    g2 = (torch.randn(3, 4, generator=gen, dtype=D64), torch.randn(3, 4, generator=gen, dtype=D64))
+
+    def unit(g):
+        u = torch.cat([tau * g[0], tau * g[1] / 2**0.5], -1)
+        return u / u.norm(dim=-1, keepdim=True)
+
+    beta, c = 0.8, 0.25
+    d1_eta, d1_tau, m1 = averaged_fisher_step(tau, *g1, c, beta)
+    torch.testing.assert_close(torch.cat(m1, -1), unit(g1), rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(_fisher_coordinates(tau, d1_eta, d1_tau), c * unit(g1), rtol=1e-13, atol=1e-15)
+    d2_eta, d2_tau, m2 = averaged_fisher_step(tau, *g2, c, beta, m1)
+    m = beta * unit(g1) + unit(g2)
+    torch.testing.assert_close(torch.cat(m2, -1), m, rtol=1e-13, atol=1e-15)
+    step = _fisher_coordinates(tau, d2_eta, d2_tau)
+    torch.testing.assert_close(step, c * m / m.norm(dim=-1, keepdim=True), rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(step.norm(dim=-1), torch.full((3,), c, dtype=D64), rtol=1e-13, atol=0)
+    # η alone: the average has no τ part, and Δη = c τ m_η/‖m_η‖
+    d_eta, d_tau, (m_eta, m_tau) = averaged_fisher_step(tau, g1[0], None, c, beta, (m1[0], None))
+    assert d_tau is None and m_tau is None
+    u = tau * g1[0] / (tau * g1[0]).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(m_eta, beta * m1[0] + u, rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(d_eta, c * tau * m_eta / m_eta.norm(dim=-1, keepdim=True), rtol=1e-13, atol=1e-15)
+
+
+def test_averaged_fisher_step_keeps_what_noisy_directions_share(gen):
+    """Monte Carlo, fixed seed: gradients g_k = s + ξ_k with a weak common part s (‖s‖ = 0.3) and
+    noise ξ_k ~ N(0, I) in d = 100 coordinates (τ = 1, η alone), K = 40 steps of c = 0.1 from η = 0,
+    R = 400 paths. Without the average each step's direction is mostly noise, so η drifts along s
+    by about K c ‖s‖/√d; with β = 0.9 the average cancels part of the noise and keeps s. The mean
+    drift along s must be larger by more than 10 standard errors of the difference, and both
+    paths move exactly K c in the metric."""
+    from pgpe_rl.estimators import averaged_fisher_step
+
+    d, K, R, c = 100, 40, 400, 0.1
+    tau = torch.ones(R, d, dtype=D64)
+    s = torch.zeros(d, dtype=D64)
+    s[0] = 0.3
+    noise = torch.randn(K, R, d, generator=gen, dtype=D64)
+    drift = {}
+    for beta in (0.0, 0.9):
+        eta, avg, length = torch.zeros(R, d, dtype=D64), None, torch.zeros(R, dtype=D64)
+        for k in range(K):
+            d_eta, _, (m, _) = averaged_fisher_step(tau, s + noise[k], None, c, beta, None if avg is None else (avg, None))
+            avg = m
+            eta = eta + d_eta
+            length = length + d_eta.norm(dim=-1)
+        torch.testing.assert_close(length, torch.full((R,), K * c, dtype=D64), rtol=1e-12, atol=0)
+        drift[beta] = eta[:, 0]
+    diff = drift[0.9] - drift[0.0]  # paired: the same noise
+    se = diff.std() / R**0.5
+    assert float(diff.mean()) > 10 * float(se), (float(diff.mean()), float(se))
+    assert float(drift[0.9].mean()) > 2 * float(drift[0.0].mean()) > 0
+
+
+def test_averaged_fisher_step_at_zero_gradient_and_bad_input(gen):
+    from pgpe_rl.estimators import averaged_fisher_step
+
+    tau = torch.ones(2, 3, dtype=D64)
+    g = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=D64)
+    old = (torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=D64), None)
+    d_eta, _, (m, _) = averaged_fisher_step(tau, g, None, 0.5, 0.9, old)
+    # trial 1 (g = 0): no step, its average kept; trial 0 steps along 0.9 e₂ + e₁
+    assert torch.equal(d_eta[1], torch.zeros(3, dtype=D64)) and torch.equal(m[1], old[0][1])
+    want = torch.tensor([1.0, 0.9, 0.0], dtype=D64)
+    torch.testing.assert_close(d_eta[0], 0.5 * want / want.norm(), rtol=1e-14, atol=0)
+    # a trial that has never moved has m = 0: no step, no NaN
+    d_eta, _, (m, _) = averaged_fisher_step(tau, torch.zeros(2, 3, dtype=D64), None, 0.5, 0.9)
+    assert torch.equal(d_eta, torch.zeros(2, 3, dtype=D64)) and torch.equal(m, torch.zeros(2, 3, dtype=D64))
+    for beta in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="beta"):
+            averaged_fisher_step(tau, g, None, 0.5, beta)
+    with pytest.raises(ValueError, match="c must be > 0"):
+        averaged_fisher_step(tau, g, None, 0.0, 0.5)
+    with pytest.raises(ValueError, match="not finite"):
+        averaged_fisher_step(tau, torch.full_like(g, float("nan")), None, 0.5, 0.5)
+    with pytest.raises(ValueError, match="average must hold"):
+        averaged_fisher_step(tau, g, None, 0.5, 0.5, (torch.zeros(2, 4, dtype=D64), None))
+    with pytest.raises(ValueError, match="average must hold"):
+        averaged_fisher_step(tau, g, g, 0.5, 0.5, (torch.zeros(2, 3, dtype=D64), None))
+
+
+def test_fisher_optimizer_with_an_average_matches_the_pure_steps_and_resumes(gen):
+    """FisherNormalizedAscent(average=β): three steps equal averaged_fisher_step's, the average
+    is per trial (a trial steps as it would alone) and lives in the optimizer's state_dict (a new
+    optimizer loading it after step 2 takes step 3 bit for bit)."""
+    from pgpe_rl.estimators import averaged_fisher_step
+    from pgpe_rl.optim import FisherNormalizedAscent
+
+    hp = GaussianHyperPolicy(torch.randn(3, 4, generator=gen, dtype=D64), 0.5 + torch.rand(3, 4, generator=gen, dtype=D64))
+    grads = [(torch.randn(3, 4, generator=gen, dtype=D64), torch.randn(3, 4, generator=gen, dtype=D64)) for _ in range(3)]
+    eta, tau, avg = hp.eta.detach().clone(), hp.tau.detach().clone(), None
+    opt = FisherNormalizedAscent(hp.eta, hp.tau, lr=0.4, trial_dims=1, average=0.7)
+    saved = None
+    for k, (g_eta, g_tau) in enumerate(grads):
+        d_eta, d_tau, avg = averaged_fisher_step(tau, g_eta, g_tau, 0.4, 0.7, avg)
+        eta, tau = eta + d_eta, tau + d_tau
+        hp.eta.grad, hp.tau.grad = -g_eta, -g_tau
+        opt.step()
+        torch.testing.assert_close(hp.eta.detach(), eta, rtol=0, atol=1e-14)
+        torch.testing.assert_close(hp.tau.detach(), tau, rtol=0, atol=1e-14)
+        if k == 1:
+            saved = (hp.eta.detach().clone(), hp.tau.detach().clone(), copy.deepcopy(opt.state_dict()))  # as a checkpoint writes it
+    after = (hp.eta.detach().clone(), hp.tau.detach().clone())
+    again = GaussianHyperPolicy(saved[0].clone(), saved[1].clone())
+    opt2 = FisherNormalizedAscent(again.eta, again.tau, lr=0.4, trial_dims=1, average=0.7)
+    opt2.load_state_dict(saved[2])
+    again.eta.grad, again.tau.grad = -grads[2][0], -grads[2][1]
+    opt2.step()
+    assert torch.equal(again.eta.detach(), after[0]) and torch.equal(again.tau.detach(), after[1])
+    # per trial: trial 1 alone takes the same three steps
+    one = GaussianHyperPolicy(torch.zeros(4, dtype=D64), torch.ones(4, dtype=D64))
+    batch = GaussianHyperPolicy(torch.zeros(3, 4, dtype=D64), torch.ones(3, 4, dtype=D64))
+    o1 = FisherNormalizedAscent(one.eta, one.tau, lr=0.4, average=0.7)
+    ob = FisherNormalizedAscent(batch.eta, batch.tau, lr=0.4, trial_dims=1, average=0.7)
+    for g_eta, g_tau in grads:
+        one.eta.grad, one.tau.grad = -g_eta[1], -g_tau[1]
+        batch.eta.grad, batch.tau.grad = -g_eta, -g_tau
+        o1.step()
+        ob.step()
+    torch.testing.assert_close(one.eta.detach(), batch.eta.detach()[1], rtol=0, atol=1e-15)
+    torch.testing.assert_close(one.tau.detach(), batch.tau.detach()[1], rtol=0, atol=1e-15)
+    for beta in (-0.5, 1.0):
+        with pytest.raises(ValueError, match="average"):
+            FisherNormalizedAscent(hp.eta, hp.tau, lr=0.4, trial_dims=1, average=beta)
 
 
 def test_plateau_tau_growth_widens_only_where_every_return_is_equal():

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from pgpe_rl._seeding import derived_generator
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from pgpe_rl.config import ties_are_progress, validate
+from pgpe_rl.config import ConfigError, direction_average, ties_are_progress, validate
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 from pgpe_rl.trainers import PlateauGrowth, Restarts, ReweightedSteps, TauBounds, iteration_options
 from pgpe_rl.train import _Run, train
@@ -314,6 +314,50 @@ def test_ties_are_progress_null_takes_the_tasks_default(overrides, expected):
     assert restarts[0].ties_are_progress is expected
 
 
+@pytest.mark.parametrize("overrides, expected", [
+    (("algo=iw_pgpe_ob_plus",), 0.0),  # the thesis' tasks: off
+    (("algo=iw_pgpe_ob_plus", "env=reach_2dof"), 0.0),
+    (("algo=iw_pgpe_ob_plus", "algo.optim.direction_average=0.5"), 0.5),  # explicit wins
+    (("algo=iw_pgpe_ob_plus", "env.default_direction_average=0.3"), 0.3),  # the task's, where null
+    (("algo=iw_pgpe_ob", "env.default_direction_average=0.3"), 0.0),  # the thesis' step has no average
+])
+def test_direction_average_null_takes_the_tasks_default(tmp_path, overrides, expected):
+    cfg = compose_cfg(*overrides, "env=toy" if not any(o.startswith("env=") for o in overrides) else "trials=1",
+                      "trials=1", "episodes=2", "iterations=1", "eval_episodes=1", "logger=none")
+    assert direction_average(cfg) == expected
+    run = _Run(cfg, str(tmp_path))
+    assert run.opts[0].param_groups[0].get("average", 0.0) == expected
+
+
+def test_direction_average_out_of_range_or_without_the_trust_region_is_refused():
+    for bad in ("1.0", "-0.1"):
+        with pytest.raises(ConfigError, match=r"algo\.optim\.direction_average"):
+            validate(compose_cfg("algo=iw_pgpe_ob_plus", f"algo.optim.direction_average={bad}"))
+    with pytest.raises(ConfigError, match=r"algo\.optim\.direction_average.*kind=trust_region, not normalized"):
+        validate(compose_cfg("algo=iw_pgpe_ob", "algo.optim.direction_average=0.5"))
+    with pytest.raises(ConfigError, match=r"env\.default_direction_average"):
+        validate(compose_cfg("algo=iw_pgpe_ob_plus", "env.default_direction_average=1.5"))
+    validate(compose_cfg("algo=iw_pgpe_ob", "algo.optim.direction_average=0.0"))  # 0 is off, allowed anywhere
+
+
+def test_training_with_a_direction_average_acts_and_resumes_bit_identical(tmp_path):
+    """IW-PGPE-OB+ with the average on the toy: ρ differs from the run without it (the option acts),
+    the average is in the checkpoint's optimizer state, and a run resumed from iteration 4 ends
+    with the uninterrupted run's ρ."""
+    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=3", "episodes=4", "iterations=6", "eval_episodes=2", "logger=none")
+    ref = train(compose_cfg(*args, "algo.optim.direction_average=0.9"), run_dir=str(tmp_path / "ref"))
+    off = train(compose_cfg(*args), run_dir=str(tmp_path / "off"))
+    assert not torch.equal(ref.params["eta"], off.params["eta"])
+    state = latest_checkpoint(str(tmp_path / "ref"))["optimizer"]
+    state = state[0] if isinstance(state, list) else state
+    avg = state["state"][0]["average_eta"]
+    assert avg.shape == ref.params["eta"].shape and bool(avg.abs().gt(0).any())
+    _drop_last_checkpoint(str(tmp_path / "ref"), 5)
+    res = train(compose_cfg(f"resume={tmp_path / 'ref'}"))
+    for k in ref.params:
+        assert torch.equal(ref.params[k], res.params[k]), k
+
+
 def test_an_env_default_of_ties_are_progress_needs_no_restarts():
     """env=gym's default applies to restarts only: a method without them validates and has none."""
     cfg = compose_cfg("algo=iw_pgpe_ob", "env=gym")
@@ -440,6 +484,7 @@ def _as_flat_layout(state: dict) -> dict:
         algo[old] = algo[section].pop(key)
     for added in ("ties_are_progress", "skip_late"):  # added after the split: no flat name
         algo["restart"].pop(added)
+    algo["optim"].pop("direction_average")
     for section in ("optim", "explore", "restart"):
         assert not algo.pop(section)
     plain.pop("store")
