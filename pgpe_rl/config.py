@@ -349,7 +349,7 @@ class LoggerConfig:
     plot: bool = True
     # K: on a reach task or env=gym with TensorBoard, every K-th iteration (and the last) logs one
     # episode of trial 0's mean policy as an animation, video/mean_policy (pgpe_rl.trainers.video);
-    # ignored on the other tasks; null = off. configs/logger/default.yaml (the CLI's) sets 10.
+    # ignored on the other tasks; null = off. configs/logger/default.yaml (the CLI's) sets 25.
     video_every: Optional[int] = None
 
 

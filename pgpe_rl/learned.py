@@ -129,7 +129,12 @@ class LearnedPolicy:
             raise ValueError(f"{where}: gymnasium.make(..., render_mode='rgb_array') raised TypeError: {err}") from err
 
         def frame() -> np.ndarray:
-            image = env.render()
+            from gymnasium.error import DependencyNotInstalled
+
+            try:
+                image = env.render()
+            except (DependencyNotInstalled, ImportError) as err:  # Pendulum-v1 without pygame, ...
+                raise ValueError(f"{where}: its render() needs a package that is not installed: {err}") from err
             shape = getattr(image, "shape", None)
             if shape is None or len(shape) != 3 or shape[-1] != 3:
                 modes = env.metadata.get("render_modes", [])

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from pgpe_rl.checkpoint import latest_checkpoint
-from pgpe_rl.learned import load_policy
+from pgpe_rl.learned import load_policy, main
 from pgpe_rl.train import train
 
 from .training._util import compose_cfg
@@ -130,8 +130,6 @@ def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
 
 
 def test_the_console_script_prints_each_trials_mean_policy_return(point_run, capsys, tmp_path):
-    from pgpe_rl.learned import main
-
     main([point_run, "--episodes", "2", "--seed", "3"])
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("IW-PGPE-OB on torchrl, checkpoint of iteration 4")
@@ -169,15 +167,42 @@ class _Drift:
         return None
 
 
-def _drift_env(render_mode_kwarg: bool):
+def _drift_env(render_mode_kwarg: bool, render=_Drift.render):
     import gymnasium as gym
 
     class Env(gym.Env):
         metadata = {"render_modes": []}
         __init__ = (lambda self, render_mode=None: _Drift.__init__(self)) if render_mode_kwarg else _Drift.__init__
-        reset, step, render = _Drift.reset, _Drift.step, _Drift.render
+        reset, step = _Drift.reset, _Drift.step
 
+    Env.render = render
     return Env
+
+
+def _render_without_pygame(self):
+    """As Gymnasium's classic-control tasks render where pygame is not installed."""
+    from gymnasium.error import DependencyNotInstalled
+
+    raise DependencyNotInstalled('pygame is not installed, run `pip install "gymnasium[classic-control]"`')
+
+
+def test_a_task_whose_renderer_is_not_installed_gets_one_line_from_the_console_script(tmp_path, capsys):
+    """pgpe-eval --gif on a task whose render() needs a missing package (Pendulum-v1 without
+    pygame): the returns, then one line naming env.id and the package, exit 1, no GIF; before, a
+    traceback of Gymnasium's DependencyNotInstalled."""
+    gym = pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+    env_id = "PgpeTestDriftNoPygame-v0"
+    gym.register(env_id, entry_point=_drift_env(True, _render_without_pygame), max_episode_steps=5)
+    train(compose_cfg("env=gym", f"env.id={env_id}", "env.horizon=5", "trials=1", "episodes=2", "eval_episodes=1",
+                      "iterations=1", *QUIET), run_dir=str(tmp_path))
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path), "--episodes", "1", "--gif", str(tmp_path / "x.gif")])
+    out = capsys.readouterr()
+    assert stop.value.code == 1 and out.out.splitlines()[1].startswith("trial 0: ")
+    assert out.err.strip().splitlines() == [
+        f"pgpe-eval: ValueError: env.id='{env_id}' cannot be rendered: its render() needs a package that is not "
+        'installed: pygame is not installed, run `pip install "gymnasium[classic-control]"`']
+    assert not (tmp_path / "x.gif").exists()
 
 
 @pytest.mark.parametrize(("takes_render_mode", "why"), [
@@ -215,7 +240,6 @@ def test_a_reach_runs_mean_policy_is_rendered_and_written_by_the_console_script(
     env.close()
     assert frames.shape == (policy.cfg.env.horizon // EVERY + 1, 120, 160, 3) and np.array_equal(frames, want)
     assert not np.array_equal(frames, load_policy(tmp_path, trial=0).frames(seed=0))  # trial 0's η acts otherwise
-    from pgpe_rl.learned import main
 
     main([str(tmp_path), "--trial", "1", "--episodes", "1", "--gif", str(tmp_path / "reach.gif")])
     assert f"wrote {tmp_path / 'reach.gif'}" in capsys.readouterr().out
