@@ -153,7 +153,8 @@ def averaged_fisher_step(
     one batch to the next, and ρ's path is close to a random walk; the average keeps what the
     recent directions share and cancels part of the rest (the momentum of ClipUp and Adam, here
     in the trust region's metric; docs/gym.md has the measurement). β = 0 is
-    :func:`fisher_normalized_step` exactly.
+    :func:`fisher_normalized_step`'s step, up to rounding (the optimizer calls that one at β = 0,
+    so a run without the average keeps its bits).
 
     Args:
         tau, grad_eta, grad_tau, c: as :func:`fisher_normalized_step` (``grad_tau=None`` steps η
