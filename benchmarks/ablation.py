@@ -50,6 +50,8 @@ ROWS: list[tuple[str, str, dict, tuple[str, ...]]] = [
     ("IW-PGPE-OB+ with restart patience 10", PLUS, {"algo.restart.patience": 10}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ without late restarts (none with fewer than 5 iterations left)", PLUS,
      {"algo.restart.skip_late": True}, ("mountain_car", "reach_2dof")),
+    ("IW-PGPE-OB+ + direction average (β = 0.9 over the trust region's step directions)", PLUS,
+     {"algo.optim.direction_average": 0.9}, ("mountain_car", "reach_2dof")),
     ("IW-PGPE-OB+ with ties as progress (a search sampling its best again is not stale)", PLUS,
      {"algo.restart.ties_are_progress": True}, ("mountain_car",)),
     ("IW-PGPE-OB+ without IW reuse (on-policy, 1 step)", PLUS,
