@@ -322,8 +322,8 @@ def test_ties_are_progress_null_takes_the_tasks_default(overrides, expected):
     (("algo=iw_pgpe_ob", "env.default_direction_average=0.3"), 0.0),  # the thesis' step has no average
 ])
 def test_direction_average_null_takes_the_tasks_default(tmp_path, overrides, expected):
-    cfg = compose_cfg(*overrides, "env=toy" if not any(o.startswith("env=") for o in overrides) else "trials=1",
-                      "trials=1", "episodes=2", "iterations=1", "eval_episodes=1", "logger=none")
+    env = () if any(o.startswith("env=") for o in overrides) else ("env=toy",)
+    cfg = compose_cfg(*overrides, *env, "trials=1", "episodes=2", "iterations=1", "eval_episodes=1", "logger=none")
     assert direction_average(cfg) == expected
     run = _Run(cfg, str(tmp_path))
     assert run.opts[0].param_groups[0].get("average", 0.0) == expected
@@ -348,8 +348,7 @@ def test_training_with_a_direction_average_acts_and_resumes_bit_identical(tmp_pa
     ref = train(compose_cfg(*args, "algo.optim.direction_average=0.9"), run_dir=str(tmp_path / "ref"))
     off = train(compose_cfg(*args), run_dir=str(tmp_path / "off"))
     assert not torch.equal(ref.params["eta"], off.params["eta"])
-    state = latest_checkpoint(str(tmp_path / "ref"))["optimizer"]
-    state = state[0] if isinstance(state, list) else state
+    (state,) = latest_checkpoint(str(tmp_path / "ref"))["optimizer"]  # one optimizer over (η, τ)
     avg = state["state"][0]["average_eta"]
     assert avg.shape == ref.params["eta"].shape and bool(avg.abs().gt(0).any())
     _drop_last_checkpoint(str(tmp_path / "ref"), 5)
