@@ -29,7 +29,6 @@ from omegaconf import DictConfig, OmegaConf
 __all__ = [
     "AlgoConfig",
     "OptimConfig",
-    "direction_average",
     "ExploreConfig",
     "explore_start",
     "RestartConfig",
@@ -188,8 +187,8 @@ class OptimConfig:
     min_ess: Optional[float] = None
     # trust_region only, beyond the thesis: β of an exponential average of the recent steps' unit
     # directions, stepped along at the same Fisher length lr (pgpe_rl.estimators.averaged_fisher_step;
-    # 0: off). null: the task's env.default_direction_average (0 on the thesis' tasks).
-    direction_average: Optional[float] = None
+    # 0: off; measured, not on by default: docs/gym.md).
+    direction_average: float = 0.0
 
 
 @dataclass
@@ -305,9 +304,6 @@ class EnvConfig:
     # algo.restart.ties_are_progress where it is null (and restarts are on): off on the thesis'
     # tasks, on for env=gym / torchrl, whose returns are often capped (configs/env/gym.yaml)
     default_ties_are_progress: bool = False
-    # algo.optim.direction_average where it is null (and algo.optim.kind=trust_region): 0 (off) on
-    # the thesis' tasks
-    default_direction_average: float = 0.0
     force_bound: Optional[float] = None  # mountain car: None = the documented default (0.3)
     # the reach tasks' model (pgpe_rl.envs.humanoid): balanced (the default; §4.3.3's rule) or
     # original (the first reproduction's, under which the cost swamps the distance: docs/reaching.md)
@@ -494,15 +490,6 @@ def ties_are_progress(cfg: DictConfig | TrainConfig) -> bool:
     return bool(r.ties_are_progress if r.ties_are_progress is not None else cfg.env.default_ties_are_progress)
 
 
-def direction_average(cfg: DictConfig | TrainConfig) -> float:
-    """β of the trust region's direction average: ``algo.optim.direction_average``, or the task's
-    ``env.default_direction_average`` where it is null; 0 for any other ``algo.optim.kind``."""
-    o = cfg.algo.optim
-    if o.kind != "trust_region":
-        return 0.0
-    return float(o.direction_average if o.direction_average is not None else cfg.env.default_direction_average)
-
-
 def explore_start(cfg: DictConfig | TrainConfig) -> tuple[float, float]:
     """(τ₀, η₀'s standard deviation) of a run: ``algo.explore.tau0`` / ``eta0_std``, or the task's
     ``env.default_tau0`` / ``default_eta0_std`` where they are null (as ``algo.optim.lr`` and
@@ -540,15 +527,12 @@ def _validate_algo(c: DictConfig) -> None:
         _fail("algo.optim.min_ess", o.min_ess, "must be in (0, 1] (a fraction of the records) or null")
     if o.kind == "trust_region" and a.natural:
         _fail("algo.natural", a.natural, "algo.optim.kind=trust_region applies the inverse Fisher itself; set algo.natural=false")
-    if o.direction_average is not None:
-        if not 0 <= o.direction_average < 1:
-            _fail("algo.optim.direction_average", o.direction_average, "must be in [0, 1) or null")
-        if o.direction_average > 0 and o.kind != "trust_region":
-            _fail("algo.optim.direction_average", o.direction_average,
-                  f"averages the trust region's step directions: it needs algo.optim.kind=trust_region, not {o.kind} "
-                  "(ClipUp has algo.optim.momentum)")
-    if not 0 <= c.env.default_direction_average < 1:
-        _fail("env.default_direction_average", c.env.default_direction_average, "must be in [0, 1)")
+    if not 0 <= o.direction_average < 1:
+        _fail("algo.optim.direction_average", o.direction_average, "must be in [0, 1)")
+    if o.direction_average > 0 and o.kind != "trust_region":
+        _fail("algo.optim.direction_average", o.direction_average,
+              f"averages the trust region's step directions: it needs algo.optim.kind=trust_region, not {o.kind} "
+              "(ClipUp has algo.optim.momentum)")
     # -- algo.explore (τ₀ and η₀'s scale: the task's where null, and the error names where each came from)
     tau0, eta0_std = explore_start(c)
     tau0_key = "algo.explore.tau0" if x.tau0 is not None else "env.default_tau0"

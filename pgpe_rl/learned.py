@@ -128,9 +128,9 @@ class LearnedPolicy:
         except TypeError as err:  # an env whose __init__ takes no render_mode
             raise ValueError(f"{where}: gymnasium.make(..., render_mode='rgb_array') raised TypeError: {err}") from err
 
-        def frame() -> np.ndarray:
-            from gymnasium.error import DependencyNotInstalled
+        from gymnasium.error import DependencyNotInstalled
 
+        def frame() -> np.ndarray:
             try:
                 image = env.render()
             except (DependencyNotInstalled, ImportError) as err:  # Pendulum-v1 without pygame, ...

@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from pgpe_rl._seeding import derive_seed as _seed
 from pgpe_rl._seeding import derived_generator as _gen
 from pgpe_rl.checkpoint import CheckpointError, _list as _checkpoint_list, latest_checkpoint, save_checkpoint
-from pgpe_rl.config import EPISODE_TASKS, ConfigError, TrainConfig, direction_average, env_kwargs, explore_start, from_yaml, register_configs, to_yaml, validate
+from pgpe_rl.config import EPISODE_TASKS, ConfigError, TrainConfig, env_kwargs, explore_start, from_yaml, register_configs, to_yaml, validate
 
 __all__ = ["TrainResult", "train", "check_config", "main", "ValidateFirst", "build_env", "build_features", "build_sharded_collector"]
 
@@ -291,7 +291,7 @@ class _Run:
         o = a.optim
         self.em = a.update_rule == "em"
         main, scale = (tensors, None) if o.tau_lr is None else (tensors[:1], tensors[1:])
-        self.opts = [] if self.em else [self._optimizer(o, main, lr, tensors, direction_average(cfg))]
+        self.opts = [] if self.em else [self._optimizer(o, main, lr, tensors)]
         if scale is not None and not self.em:
             self.opts.append(torch.optim.SGD(scale, lr=o.tau_lr))
         self.schedulers = [torch.optim.lr_scheduler.ExponentialLR(opt, gamma=o.lr_decay) for opt in self.opts] if o.lr_decay < 1 else []
@@ -334,13 +334,13 @@ class _Run:
                 env.close()
 
     @staticmethod
-    def _optimizer(o: DictConfig, tensors: list, lr: float, both: list, average: float = 0.0) -> torch.optim.Optimizer:
-        """The optimizer ``algo.optim.kind`` over ``tensors`` (``both``: the location and scale;
-        ``average``: the trust region's direction average β)."""
+    def _optimizer(o: DictConfig, tensors: list, lr: float, both: list) -> torch.optim.Optimizer:
+        """The optimizer ``algo.optim.kind`` over ``tensors`` (``both``: the location and scale)."""
         from pgpe_rl.optim import ClipUp, FisherNormalizedAscent, NormalizedGradientAscent
 
         if o.kind == "trust_region":  # PGPE only (validate): both = [eta, tau]
-            return FisherNormalizedAscent(both[0], both[1], lr=lr, trial_dims=1, step_tau=len(tensors) == 2, average=average)
+            return FisherNormalizedAscent(both[0], both[1], lr=lr, trial_dims=1, step_tau=len(tensors) == 2,
+                                         average=o.direction_average)
         if o.kind == "normalized":
             return NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
         if o.kind == "clipup":

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from pgpe_rl._seeding import derived_generator
 from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from pgpe_rl.config import ConfigError, direction_average, ties_are_progress, validate
+from pgpe_rl.config import ConfigError, ties_are_progress, validate
 from pgpe_rl.distributions import GaussianHyperPolicy, LinearGaussianPolicyParams
 from pgpe_rl.trainers import PlateauGrowth, Restarts, ReweightedSteps, TauBounds, iteration_options
 from pgpe_rl.train import _Run, train
@@ -315,16 +315,14 @@ def test_ties_are_progress_null_takes_the_tasks_default(overrides, expected):
 
 
 @pytest.mark.parametrize("overrides, expected", [
-    (("algo=iw_pgpe_ob_plus",), 0.0),  # the thesis' tasks: off
-    (("algo=iw_pgpe_ob_plus", "env=reach_2dof"), 0.0),
-    (("algo=iw_pgpe_ob_plus", "algo.optim.direction_average=0.5"), 0.5),  # explicit wins
-    (("algo=iw_pgpe_ob_plus", "env.default_direction_average=0.3"), 0.3),  # the task's, where null
-    (("algo=iw_pgpe_ob", "env.default_direction_average=0.3"), 0.0),  # the thesis' step has no average
+    (("algo=iw_pgpe_ob_plus",), 0.0),  # off by default, on every task
+    (("algo=iw_pgpe_ob_plus", "env=gym"), 0.0),
+    (("algo=iw_pgpe_ob_plus", "algo.optim.direction_average=0.5"), 0.5),
+    (("algo=iw_pgpe_ob", "algo.optim.direction_average=0"), 0.0),  # the thesis' step: 0 is allowed
 ])
-def test_direction_average_null_takes_the_tasks_default(tmp_path, overrides, expected):
+def test_direction_average_reaches_the_runs_optimizer(tmp_path, overrides, expected):
     env = () if any(o.startswith("env=") for o in overrides) else ("env=toy",)
     cfg = compose_cfg(*overrides, *env, "trials=1", "episodes=2", "iterations=1", "eval_episodes=1", "logger=none")
-    assert direction_average(cfg) == expected
     run = _Run(cfg, str(tmp_path))
     assert run.opts[0].param_groups[0].get("average", 0.0) == expected
 
@@ -335,8 +333,6 @@ def test_direction_average_out_of_range_or_without_the_trust_region_is_refused()
             validate(compose_cfg("algo=iw_pgpe_ob_plus", f"algo.optim.direction_average={bad}"))
     with pytest.raises(ConfigError, match=r"algo\.optim\.direction_average.*kind=trust_region, not normalized"):
         validate(compose_cfg("algo=iw_pgpe_ob", "algo.optim.direction_average=0.5"))
-    with pytest.raises(ConfigError, match=r"env\.default_direction_average"):
-        validate(compose_cfg("algo=iw_pgpe_ob_plus", "env.default_direction_average=1.5"))
     validate(compose_cfg("algo=iw_pgpe_ob", "algo.optim.direction_average=0.0"))  # 0 is off, allowed anywhere
 
 
