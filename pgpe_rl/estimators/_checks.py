@@ -15,6 +15,7 @@ __all__ = [
     "check_returns",
     "check_per_sample",
     "check_log_weights",
+    "check_inputs",
 ]
 
 
@@ -88,3 +89,13 @@ def check_log_weights(log_weights: torch.Tensor, batch: torch.Size, n: int) -> N
     if bool(bad.any()):
         idx = tuple(int(i) for i in bad.nonzero()[0])
         raise ValueError(f"log_weights contains {log_weights[idx].item()!r} at index {idx} (shape {tuple(log_weights.shape)})")
+
+
+def check_inputs(theta: torch.Tensor, returns: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) -> int:
+    """The checks of an estimator's inputs in one call: ρ = (η, τ) (:func:`check_hyper_params`),
+    θ ``[*B, N, d]`` (:func:`check_samples`) and the returns ``[*B, N]`` (:func:`check_returns`),
+    all finite; returns N."""
+    check_hyper_params(eta, tau)
+    n = check_samples(theta, eta)
+    check_returns(returns, eta.shape[:-1], n)
+    return n

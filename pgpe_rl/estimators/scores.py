@@ -28,11 +28,32 @@ __all__ = [
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
+def check_hyper_shapes(theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) -> None:
+    """θ ``[*B', N, d]`` against ρ = (η ``[*B, d]``, τ ``[*B, d]``), ``*B'`` broadcastable against
+    ``*B`` (one sample set against several ρ, as the mixture of samplers takes it). Shapes only:
+    no pass over the data. Without it θ ``[N, d]`` against η ``[B, d]`` would broadcast to a
+    ``[B, B]`` result of wrong values, without an error."""
+    ok = eta.ndim >= 1 and tau.shape == eta.shape and theta.ndim == eta.ndim + 1 and theta.shape[-1] == eta.shape[-1]
+    if ok:
+        try:
+            torch.broadcast_shapes(theta.shape[:-2], eta.shape[:-1])
+        except RuntimeError:
+            ok = False
+    if not ok:
+        batch = ", ".join(map(str, eta.shape[:-1]))
+        raise ValueError(
+            f"theta must have shape [*B, N, d] = [{batch}{', ' if batch else ''}N, {eta.shape[-1] if eta.ndim else '?'}] "
+            f"for eta and tau of shape [*B, d]; got theta {tuple(theta.shape)}, eta {tuple(eta.shape)}, tau {tuple(tau.shape)}"
+        )
+
+
 def hyper_log_prob_terms(theta: torch.Tensor, eta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
     """Per-coordinate terms log N(θᵢ; ηᵢ, τᵢ²) of the hyper-policy (§2.3.3): ``[*B, N, d]``.
 
     log p(θ|ρ) is their sum over the last dim, and the i-th term depends on (ηᵢ, τᵢ) only.
+    Shapes are checked (:func:`check_hyper_shapes`), values are not.
     """
+    check_hyper_shapes(theta, eta, tau)
     eta = eta.unsqueeze(-2)
     tau = tau.unsqueeze(-2)
     z = (theta - eta) / tau
@@ -66,7 +87,10 @@ def hyper_score(
     Returns:
         ``(score_eta, score_tau)``, each ``[*B, N, d]``:
         ∇η log p = (θ − η)/τ², ∇τ log p = ((θ − η)² − τ²)/τ³.
+
+    Shapes are checked as for :func:`hyper_log_prob_terms`.
     """
+    check_hyper_shapes(theta, eta, tau)
     eta = eta.unsqueeze(-2)
     tau = tau.unsqueeze(-2)
     diff = theta - eta

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import torch
 
+from pgpe_rl.estimators._checks import check_finite
+
 __all__ = ["centered_ranks", "natural_gradient_scale"]
 
 
@@ -36,7 +38,12 @@ def centered_ranks(returns: torch.Tensor) -> torch.Tensor:
     Returns:
         ``[*B, N]`` utilities with mean exactly 0 per trial (all 0 when every return is equal,
         and 0 for N = 1).
+
+    Raises:
+        ValueError: a NaN or ±inf return, named with its index (its rank would be finite, and
+            the fault would reach the estimate unseen).
     """
+    check_finite("returns", returns)
     n = returns.shape[-1]
     if n == 1:
         return torch.zeros_like(returns)

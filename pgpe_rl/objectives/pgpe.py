@@ -27,6 +27,7 @@ from pgpe_rl.estimators import (
     symmetric_split,
 )
 from pgpe_rl.estimators import _fused_numba
+from pgpe_rl.estimators._checks import check_inputs
 from pgpe_rl.estimators._fused import compiled_whole, fused_applicable, fused_iw_pgpe_ob
 from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
 from pgpe_rl.estimators.importance import _FUSED_MIN_ELEMENTS, max_ess_window
@@ -314,6 +315,8 @@ class PGPELoss(SampleReuseLoss):
                 )
             c_eta, c_tau = symmetric_coefficients(r_plus, r_minus, b)
             return plus, c_eta, c_tau, None, None, b, None, None
+        if kind in ("none", "moving"):  # no estimator below checks its inputs (the optimal baselines' do)
+            check_inputs(theta, returns, eta, tau)
         log_w = truncated = None
         log_w_est = None  # the log-weights the estimate uses, where they differ from log_w
         if self.weighting == "importance":

@@ -25,6 +25,7 @@ from pgpe_rl.estimators import (
     trajectory_scores,
 )
 from pgpe_rl.estimators._checks import check_returns
+from pgpe_rl.estimators.reinforce import _validate as validate_trajectories
 from pgpe_rl.estimators.reinforce import statistics_terms
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_family_records, read_per_record
 
@@ -127,6 +128,7 @@ class GaussianReinforceLoss(SampleReuseLoss):
         if stats is None:  # the trajectory form: four passes over the T steps
             with torch.no_grad():
                 mu_d, sigma_d = mu.detach(), sigma.detach()
+                validate_trajectories(action, features, mu_d, sigma_d, returns)  # before the moving state moves
                 raw_log_w = None if log_q is None else trajectory_log_weights(action, features, mu_d, sigma_d, log_q)
                 s_mu, s_sigma = trajectory_scores(action, features, mu_d, sigma_d)
             logp = policy_log_prob(action, features, mu, sigma).sum(-1)  # [*B, n]

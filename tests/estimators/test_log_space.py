@@ -114,7 +114,7 @@ def test_one_odd_trial_leaves_every_trial_exact(gen, dtype, case, odd_trial, chu
         recs[1][odd_trial] *= 1e-10
     else:
         log_w = {"share": 10.0, "dominant": 30.0, "beyond range": 1e3}[case]
-        log_q[odd_trial, K] = hyper_log_prob(theta[odd_trial, K], eta[odd_trial], tau[odd_trial]) - log_w
+        log_q[odd_trial, K] = hyper_log_prob(theta[odd_trial, K][None], eta[odd_trial], tau[odd_trial])[0] - log_w
     ref, ref_b = iw_pgpe_ob_gradient(*recs, method="composed")
     g, b = iw_pgpe_ob_gradient(*_cast(recs, dtype), method="fused", chunk_elements=chunk)
     for t in range(3):

@@ -785,3 +785,72 @@ def test_max_ess_window_needs_what_it_supports():
     records = TensorDict({"theta": torch.zeros(3, 2), "return": torch.zeros(3), "sample_log_prob": torch.zeros(3)}, batch_size=[3])
     with pytest.raises(KeyError, match="iteration"):
         loss(records)
+
+
+def _fault(kind: str, hp: GaussianHyperPolicy, td: TensorDict) -> str:
+    """Inject one bad input (the newest iteration's records, which every option reads);
+    return the name the error must give."""
+    newest = td["iteration"][0] == ITERS - 1
+    j = int(newest.nonzero()[1])
+    if kind == "nan_return":
+        td["return"][1, j] = float("nan")
+        return r"returns contains a non-finite value nan at index \(1, \d+\)"
+    if kind == "inf_theta":
+        td["theta"][0, j, 2] = float("inf")
+        return r"theta contains a non-finite value inf"
+    with torch.no_grad():
+        if kind == "tau_not_positive":
+            hp.tau[1, 3] = -0.2
+            return r"tau must be > 0 everywhere \(standard deviations\); got -0.2 at index \(1, 3\)"
+        hp.eta[0, 1] = float("nan")
+        return r"eta contains a non-finite value nan at index \(0, 1\)"
+
+
+FAULTS = ["nan_return", "inf_theta", "tau_not_positive", "nan_eta"]
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+@pytest.mark.parametrize("baseline,symmetric,weighting,truncation,self_normalize,loo", COMBOS)
+def test_bad_input_is_refused_on_every_option_combination(gen, fault, baseline, symmetric, weighting, truncation,
+                                                          self_normalize, loo):
+    """RELIABILITY.md: a NaN return, a non-finite θ, τ ≤ 0 or a NaN η gets a ValueError naming
+    it, before any state changes (the moving average keeps its value, no gradient is written),
+    on every path of the module: before session 41 the paths of ``baseline="none"`` and
+    ``"moving"`` without importance weights checked nothing (a NaN loss, finite gradients of
+    nothing, and the moving state poisoned for every later call)."""
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    loss = PGPELoss(hp, baseline=baseline, symmetric=symmetric, weighting=weighting, truncation=truncation,
+                    self_normalize=self_normalize, leave_one_out=loo)
+    loss(td)  # one good call: the moving average holds a value
+    state = loss.moving_baseline.clone()
+    match = _fault(fault, hp, td)
+    with pytest.raises(ValueError, match=match):
+        loss(td)["loss_pgpe"].backward()
+    assert hp.eta.grad is None and hp.tau.grad is None
+    assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())
+
+
+OTHER_OPTIONS = [
+    dict(shaping="centered_rank"), dict(shaping="centered_rank", baseline="none", weighting="naive"),
+    dict(shaping="centered_rank", baseline="moving"), dict(natural=True), dict(natural=True, baseline="none"),
+    dict(weighting="importance", proposal="mixture"), dict(weighting="importance", reuse_window="max_ess"),
+    dict(weighting="importance", baseline="none", reuse_window="max_ess", truncation=2.0),
+]
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+@pytest.mark.parametrize("kwargs", OTHER_OPTIONS, ids=lambda k: ",".join(f"{a}={b}" for a, b in k.items()))
+def test_bad_input_is_refused_with_the_other_options(gen, fault, kwargs):
+    """The same for the options beyond the thesis: centred ranks (which would turn a NaN return
+    into a finite rank), the natural gradient, the mixture proposal and the max-ESS window."""
+    hp = _hp(gen)
+    td = _with_samplers(gen, hp)
+    loss = PGPELoss(hp, **kwargs)
+    loss(td)
+    state = loss.moving_baseline.clone()
+    match = _fault(fault, hp, td)
+    with pytest.raises(ValueError, match=match):
+        loss(td)["loss_pgpe"].backward()
+    assert hp.eta.grad is None and hp.tau.grad is None
+    assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())

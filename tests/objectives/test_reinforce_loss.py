@@ -234,3 +234,48 @@ def test_statistics_path_checks_returns_and_behaviour_log_likelihood(gen):
     bad["sample_log_prob"][1, 2] = float("nan")
     with pytest.raises(ValueError, match=r"sample_log_prob contains a non-finite value nan at index \(1, 2\)"):
         GaussianReinforceLoss(pol, weighting="importance")(bad)
+
+
+def _fault(kind: str, pol: LinearGaussianPolicyParams, td: TensorDict) -> str:
+    """Inject one bad input into the newest iteration's records or the policy; return the
+    message the error must give."""
+    j = int((td["iteration"][0] == ITERS - 1).nonzero()[1])
+    if kind == "nan_return":
+        td["return"][1, j] = float("nan")
+        return r"returns contains a non-finite value nan at index \(1, \d+\)"
+    if kind == "inf_action":
+        td["action"][0, j, 1, 0] = float("inf")
+        if "action_sq" in td.keys():  # the statistics of those steps, as gaussian_batch writes them
+            td["action_sq"][0, j, 0] = float("inf")
+            return r"action_sq contains a non-finite value inf"
+        return r"action contains a non-finite value inf"
+    with torch.no_grad():
+        if kind == "sigma_not_positive":
+            pol.sigma[1, 0] = -0.5
+            return r"sigma must be > 0"
+        pol.mu[0, 1, 1] = float("nan")
+        return r"mu contains a non-finite value nan at index \(0, 1, 1\)"
+
+
+@pytest.mark.parametrize("fault", ["nan_return", "inf_action", "sigma_not_positive", "nan_mu"])
+@pytest.mark.parametrize("stats", [False, True], ids=["trajectories", "statistics"])
+@pytest.mark.parametrize("baseline,weighting,truncation,self_normalize,loo", COMBOS)
+def test_bad_input_is_refused_on_every_option_combination(gen, fault, stats, baseline, weighting, truncation,
+                                                          self_normalize, loo):
+    """RELIABILITY.md, as for PGPELoss: a ValueError naming the input, before any state changes
+    (no gradient, the moving average as it was). Before session 41 a NaN return on the
+    trajectory form with ``baseline="none"`` or ``"moving"`` gave a NaN loss and poisoned the
+    moving state."""
+    pol = _policy(gen)
+    td = _records(gen, pol)
+    if stats:
+        td = _with_statistics(td)
+    loss = GaussianReinforceLoss(pol, baseline=baseline, weighting=weighting, truncation=truncation,
+                                 self_normalize=self_normalize, leave_one_out=loo)
+    loss(td)
+    state = loss.moving_baseline.clone()
+    match = _fault(fault, pol, td)
+    with pytest.raises(ValueError, match=match):
+        loss(td)["loss_reinforce"].backward()
+    assert pol.mu.grad is None and pol.sigma.grad is None
+    assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())
