@@ -8,6 +8,7 @@ descent on the loss modules' ``loss_*`` (whose gradient is −∇ρĴ). Plain ``
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Iterable
 
 import torch
@@ -30,6 +31,7 @@ def _trial_norms(params: list[torch.Tensor], k: int) -> tuple[torch.Size, torch.
     batch = params[0].shape[:k]
     sq = None
     for p in params:
+        _check_trial_dims(p, k)
         if p.shape[:k] != batch:
             raise ValueError(f"all parameters of a group must share the trial dims {tuple(batch)}; got {tuple(p.shape)}")
         s = p.grad.square().reshape(*batch, -1).sum(-1)
@@ -38,6 +40,30 @@ def _trial_norms(params: list[torch.Tensor], k: int) -> tuple[torch.Size, torch.
     if not bool(torch.isfinite(norm).all()):
         raise ValueError("gradient is not finite; refusing to step")
     return batch, norm
+
+
+def _check_trial_dims(p: torch.Tensor, k) -> None:
+    """``trial_dims`` k must be an int ≥ 0 that leaves p at least one dim of its own: with k ≥
+    p.ndim every coordinate would be its own trial, and each would move by the whole step (a
+    sign step, without an error)."""
+    try:
+        ok = not isinstance(k, bool) and operator.index(k) >= 0
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"trial_dims must be ≥ 0 (an int); got {k!r}")
+    if p.ndim <= k:
+        raise ValueError(
+            f"trial_dims={k} leaves no dims of a parameter of shape {tuple(p.shape)} to normalise over "
+            f"(each coordinate would be a trial of its own); use trial_dims < {p.ndim}"
+        )
+
+
+def _check_groups(optimizer: torch.optim.Optimizer) -> None:
+    """:func:`_check_trial_dims` for every parameter of every group, at construction."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            _check_trial_dims(p, group["trial_dims"])
 
 
 def _per_trial(x: torch.Tensor, batch: torch.Size, p: torch.Tensor) -> torch.Tensor:
@@ -59,9 +85,8 @@ class NormalizedGradientAscent(torch.optim.Optimizer):
     def __init__(self, params: Iterable[torch.Tensor] | Iterable[dict], lr: float = 0.1, trial_dims: int = 0):
         if not lr > 0:
             raise ValueError(f"lr (the step constant c) must be > 0; got {lr!r}")
-        if trial_dims < 0:
-            raise ValueError(f"trial_dims must be ≥ 0; got {trial_dims!r}")
         super().__init__(params, {"lr": lr, "trial_dims": trial_dims})
+        _check_groups(self)
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract
@@ -104,6 +129,7 @@ class ClipUp(torch.optim.Optimizer):
         if not max_speed > 0:
             raise ValueError(f"max_speed must be > 0; got {max_speed!r}")
         super().__init__(params, {"lr": lr, "momentum": momentum, "max_speed": max_speed, "trial_dims": trial_dims})
+        _check_groups(self)
 
     @torch.no_grad()
     def step(self, closure=None):  # noqa: D102 - torch.optim contract

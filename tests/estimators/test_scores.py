@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.func import grad, vmap
 
@@ -159,3 +160,20 @@ def test_trajectory_scores_equal_autograd_of_the_trajectory_log_prob(gen):
         g_mu, g_sigma = torch.autograd.grad(logp[..., n].sum(), (mu_r, sigma_r), retain_graph=True)
         torch.testing.assert_close(s_mu[..., n, :, :], g_mu, rtol=0, atol=1e-12)
         torch.testing.assert_close(s_sigma[..., n, :], g_sigma, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("fn", [hyper_log_prob, hyper_log_prob_terms, hyper_score])
+def test_hyper_density_and_score_refuse_samples_of_the_wrong_shape(fn):
+    """θ must be [*B, N, d] for ρ [*B, d]. Before session 41 θ [2, 3] against η [2, 3] (one
+    sample per trial, without the N axis) broadcast to a [2, 2] result of wrong values, and a
+    wrong d gave torch's bare broadcast error."""
+    eta, tau = torch.zeros(2, 3, dtype=torch.float64), torch.ones(2, 3, dtype=torch.float64)
+    for theta in (torch.zeros(2, 3), torch.zeros(2, 5, 4), torch.zeros(4, 5, 3)):
+        with pytest.raises(ValueError, match=r"theta must have shape \[\*B, N, d\] = \[2, N, 3\] .*got theta \(" + ", ".join(map(str, theta.shape))):
+            fn(theta.double(), eta, tau)
+    with pytest.raises(ValueError, match=r"tau \(2, 4\)"):
+        fn(torch.zeros(2, 5, 3, dtype=torch.float64), eta, torch.ones(2, 4, dtype=torch.float64))
+    # one sample set against several ρ broadcasts, as the mixture of samplers takes it
+    out = hyper_log_prob(torch.zeros(1, 5, 3, dtype=torch.float64), eta, tau)
+    assert out.shape == (2, 5)
+    torch.testing.assert_close(out, hyper_log_prob(torch.zeros(2, 5, 3, dtype=torch.float64), eta, tau), rtol=0, atol=0)

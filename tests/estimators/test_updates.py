@@ -79,6 +79,31 @@ def test_optimizer_validates_arguments():
         NormalizedGradientAscent([p], lr=1.0, trial_dims=-1)
 
 
+@pytest.mark.parametrize("name", ["NormalizedGradientAscent", "ClipUp"])
+def test_trial_dims_must_leave_each_parameter_dims_of_its_own(name):
+    """trial_dims ≥ the parameter's ndim made every coordinate a trial of its own, each moving by
+    the whole step (a sign step, without an error) before session 41; ClipUp took a negative one."""
+    import pgpe_rl.optim as optim
+
+    cls = getattr(optim, name)
+    p = torch.nn.Parameter(torch.zeros(2, 3))
+    for k in (2, 3):
+        with pytest.raises(ValueError, match=rf"trial_dims={k} leaves no dims of a parameter of shape \(2, 3\)"):
+            cls([p], trial_dims=k)
+    for k in (-1, 1.5, True):
+        with pytest.raises(ValueError, match=r"trial_dims must be ≥ 0 \(an int\); got"):
+            cls([p], trial_dims=k)
+    opt = cls([p], lr=0.1, trial_dims=1)  # one norm per row: each row moves by 0.1
+    p.grad = torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, -2.0]])
+    opt.step()
+    torch.testing.assert_close(torch.linalg.vector_norm(p.detach(), dim=-1), torch.full((2,), 0.1))
+    q = torch.nn.Parameter(torch.zeros(2))  # a group added later is checked at its first step
+    opt.add_param_group({"params": [q], "trial_dims": 1})
+    q.grad = torch.ones(2)
+    with pytest.raises(ValueError, match=r"trial_dims=1 leaves no dims of a parameter of shape \(2,\)"):
+        opt.step()
+
+
 def test_bound_relative_change():
     from pgpe_rl.estimators import bound_relative_change
 
