@@ -103,10 +103,55 @@ def _step_counter() -> Transform:
     return StepCounter(step_count_key="episode_step", update_done=False)
 
 
+def _batched_base(env: EnvBase):
+    """The ``SerialEnv`` or ``ParallelEnv`` under ``env``'s transforms, or None."""
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env if isinstance(env, (SerialEnv, ParallelEnv)) else None
+
+
+def _set_slot_seeds(env, first_index: int, seed: int | None = None, static_seed: bool = False):
+    """``set_seed`` of a ``SerialEnv``/``ParallelEnv`` of E one-episode envs whose slot j runs episode
+    first_index + j: sub-env j gets seed + first_index + j, as a Gymnasium slot does
+    (:func:`pgpe_rl.envs.make_gym_env`). TorchRL's own gives every sub-env the same seed under
+    ``static_seed=True`` (what the collectors pass, so that each worker gets the collection's
+    seed), and every episode of a collection then starts from the same state."""
+    from torchrl._utils import seed_generator
+    from torchrl.envs import SerialEnv
+
+    if seed is None:
+        return type(env).set_seed(env, seed, static_seed=static_seed)
+    if env.is_closed:
+        env.start()
+    if isinstance(env, SerialEnv):
+        for j, sub in enumerate(env._envs):
+            sub.set_seed(seed + first_index + j, static_seed=True)
+    else:  # ParallelEnv: each worker process seeds its env (TorchRL's "seed" message)
+        for j, channel in enumerate(env.parent_channels):
+            channel.send(("seed", (seed + first_index + j, True)))
+            msg, _ = channel.recv()
+            if msg != "seeded":
+                raise RuntimeError(f"expected 'seeded' from the ParallelEnv's worker {j}; got {msg!r}")
+    return seed if static_seed else seed_generator(seed)
+
+
+def seed_slots_apart(env: EnvBase, first_index: int = 0) -> EnvBase:
+    """Give a ``SerialEnv``/``ParallelEnv`` (under any transforms) the per-slot seeds of
+    :func:`_set_slot_seeds`, in place; any other env is left as it is (its ``_set_seed`` sees
+    the collection's seed and places its slots itself). Returns ``env``."""
+    base = _batched_base(env)
+    if base is not None:
+        base.set_seed = functools.partial(_set_slot_seeds, base, first_index)
+    return env
+
+
 def _indexed_env(create_env: EnvFactory, num_envs: int, first_index: int, count_steps: bool = False) -> EnvBase:
     env = create_env(num_envs, first_index=first_index)
     if tuple(env.batch_size) != (num_envs,):
         raise ValueError(f"create_env({num_envs}, first_index={first_index}) built an env of batch {tuple(env.batch_size)}")
+    seed_slots_apart(env, first_index)
     env = TransformedEnv(env, EpisodeIndex(first_index, num_envs))
     if count_steps:
         env.append_transform(_step_counter())
@@ -274,6 +319,7 @@ class EpisodeCollector:
                 env = create_env
             else:
                 env, self._owns_env = create_env(num, first_index=0), True
+            seed_slots_apart(env)  # a SerialEnv's slots get seeds of their own (_set_slot_seeds)
             if tuple(env.batch_size) != (num,):
                 raise ValueError(
                     f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
@@ -432,14 +478,21 @@ class EpisodeCollector:
         """Seed the next collection: every slot's env, in this process or on every worker, gets
         the same ``seed`` (``static_seed=True``), so that slot j of a worker whose first episode
         index is i draws what slot i + j of one env of E slots draws (a Gymnasium env seeds its
-        slot with seed + i + j). Through the collector's own ``set_seed`` (TorchRL's
-        ``Collector``, ``MultiSyncCollector`` or ``RayCollector``)."""
+        slot with seed + i + j; a ``SerialEnv``/``ParallelEnv`` is given that rule by
+        :func:`seed_slots_apart`). Through the collector's own ``set_seed`` (TorchRL's
+        ``Collector``, ``MultiSyncCollector`` or ``RayCollector``); in this process followed by a
+        full reset, as ``MultiSyncCollector.set_seed`` resets its workers' envs."""
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise TypeError(f"seed must be an int; got {seed!r}")
         if not 0 <= seed < 2**32:
             # a worker process also seeds numpy's global generator with it (np.random.seed)
             raise ValueError(f"seed must be in [0, 2**32); got {seed}")
         self._collector.set_seed(seed, static_seed=True)
+        if self._remote == 0:
+            # TorchRL's multi-process collector resets its workers' envs after seeding them; so
+            # does this one, so that an env whose resets draw from its seed (a SerialEnv of
+            # Gymnasium envs) runs the same episodes on K workers as here
+            self._collector.reset()
 
     # ------------------------------------------------------------------ lifetime
     def shutdown(self) -> None:

@@ -83,3 +83,12 @@ def countdown(num_envs: int, first_index: int = 0) -> CountdownEnv:
 
 def inverted_pendulum(num_envs: int, first_index: int = 0):
     return make_gym_env("InvertedPendulum-v5", num_envs, seed=0, first_index=first_index)
+
+
+def serial_pendulum(num_envs: int, first_index: int = 0):
+    """Pendulum-v1 one episode at a time (torchrl's GymEnv), batched by TorchRL's SerialEnv, under
+    a transform: the factory the docs suggest for such an env. ``first_index`` is taken and not
+    used: the collector seeds slot j with seed + first_index + j."""
+    from torchrl.envs import GymEnv, SerialEnv, StepCounter, TransformedEnv
+
+    return TransformedEnv(SerialEnv(num_envs, lambda: GymEnv("Pendulum-v1")), StepCounter(1000))

@@ -441,3 +441,53 @@ def test_an_env_of_one_episode_at_a_time_is_told_how_to_batch_it():
     assert records["length"].tolist() == [5, 5]  # θ = 0 holds the pole for 5 steps
     assert records["return"].tolist() == [5.0, 5.0]
     batched.close()
+
+
+def test_the_slots_of_a_serial_env_start_apart_and_k_workers_give_the_one_process_bits(gen):
+    """A SerialEnv factory (under a transform): TorchRL's set_seed(seed, static_seed=True), what
+    the collectors pass, gives every sub-env the same seed, so before session 41 every episode of a
+    collection began from one state; and 2 workers drew other starts than one process (TorchRL's
+    multi-process collector resets its envs after seeding them, the one-process one did not).
+    Slot j of the collection now gets seed + j (as a Gymnasium slot of make_gym_env does): the
+    starts differ, a seed repeats them, and 2 workers of 2 slots collect the one-process bits."""
+    n, horizon = 4, 5
+    theta = _theta(gen, (n, 4), 0.3)
+    results = {}
+    for workers in (1, 2):
+        policy = episode_policy(G.serial_pendulum(1), IdentityBiasFeatures(3), n)
+        with EpisodeCollector(G.serial_pendulum, policy, horizon=horizon, workers=workers) as collector:
+            runs = []
+            for seed in (7, 7, 8):
+                collector.set_seed(seed)
+                runs.append(collector.collect(theta, gamma=1.0).records)
+        results[workers] = runs
+    starts = results[1][0]["trajectory", "observation"][:, 0]  # [E, 3]
+    assert len({tuple(row.tolist()) for row in starts}) == n, starts
+    for key in results[1][0].keys(True, True):
+        assert torch.equal(results[1][0][key], results[1][1][key]), key  # the same seed, the same episodes
+        for single, multi in zip(results[1], results[2]):
+            assert torch.equal(single[key], multi[key]), key
+    assert not torch.equal(results[1][0]["return"], results[1][2]["return"])
+
+
+def test_a_parallel_env_gets_the_slot_seeds_of_a_serial_one():
+    """seed_slots_apart on a ParallelEnv (a process per slot: each worker seeded through TorchRL's
+    "seed" message) gives slot j the seed + first_index + j a SerialEnv's sub-env j gets."""
+    from torchrl.envs import GymEnv, ParallelEnv, SerialEnv
+
+    from pgpe_rl.collectors.torchrl_collect import seed_slots_apart
+
+    make = functools.partial(GymEnv, "Pendulum-v1")
+    starts = {}
+    for name, env in (("serial", SerialEnv(2, make)), ("parallel", ParallelEnv(2, make, mp_start_method="spawn"))):
+        seed_slots_apart(env, first_index=3)
+        env.set_seed(5, static_seed=True)
+        starts[name] = env.reset()["observation"]
+        env.close()
+    assert torch.equal(starts["serial"], starts["parallel"])
+    assert not torch.equal(starts["serial"][0], starts["serial"][1])
+    one = SerialEnv(1, make)  # slot 1 of first_index 3 is slot 0 of first_index 4
+    seed_slots_apart(one, first_index=4)
+    one.set_seed(5, static_seed=True)
+    assert torch.equal(one.reset()["observation"][0], starts["serial"][1])
+    one.close()

@@ -18,8 +18,9 @@ def countdown(num_envs: int, first_index: int = 0) -> CountdownEnv:
 
 class PoisonedCountdownEnv(CountdownEnv):
     """The countdown env, but after its ``POISON_COLLECTION``-th full reset (the collector's reset at
-    its construction is the 0th, iteration 0's collection the 1st) slot ``POISON_SLOT`` of a 10-slot
-    env pays NaN at step ``POISON_STEP`` (0-based): before it, the same frames as :func:`countdown`."""
+    its construction is the 0th; each collection resets twice, once when it is seeded and once when
+    it starts: iteration 1's collection is the 4th) slot ``POISON_SLOT`` of a 10-slot env pays NaN
+    at step ``POISON_STEP`` (0-based): before it, the same frames as :func:`countdown`."""
 
     def __init__(self, num_envs: int, first_index: int = 0) -> None:
         super().__init__(num_envs, first_index)
@@ -38,7 +39,7 @@ class PoisonedCountdownEnv(CountdownEnv):
         return out
 
 
-POISON_COLLECTION, POISON_SLOT, POISON_STEP = 2, 3, 2
+POISON_COLLECTION, POISON_SLOT, POISON_STEP = 4, 3, 2
 
 
 def poisoned_countdown(num_envs: int, first_index: int = 0) -> CountdownEnv:

@@ -279,7 +279,7 @@ def test_your_own_torchrl_env_trains_from_the_cli_config(tmp_path):
 
 
 def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
-    """``SerialEnv(n, lambda: GymEnv("Pendulum-v1"))``: before, asking the env whether it is
+    """``SerialEnv(n, lambda: GymEnv("Pendulum-v1"))``: its episodes start apart; before, asking the env whether it is
     deterministic sent torchrl's SerialEnv, not yet started, into endless recursion, and closing it
     unstarted (the config check, ``load_policy``) raised "trying to close a closed environment"."""
     res = train(compose_cfg("env=torchrl", "env.make=tests.envs._factories:serial", "env.horizon=20", "trials=1",
@@ -287,6 +287,9 @@ def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     assert res.mean_policy_return.shape == (3, 1) and bool(torch.isfinite(res.mean_policy_return).all())
     lengths = [v for tag, _, v in latest_checkpoint(str(tmp_path))["history"] if tag == "train/episode_length"]
     assert lengths == [20.0, 20.0]  # Pendulum-v1 never ends early: every slot runs the horizon
+    # each episode starts from its own state (before session 41 all 4 of an iteration shared one)
+    starts = latest_checkpoint(str(tmp_path))["store"]["data"]["trajectory"]["observation"][..., 0, :].reshape(-1, 3)
+    assert len({tuple(row.tolist()) for row in starts}) == starts.shape[0] == 8
     # pgpe-eval's load_policy builds the env for its specs and closes it (before: the same close error)
     from pgpe_rl.learned import load_policy
 
