@@ -20,7 +20,8 @@ env:
   clip_actions: true
   normalize_obs: false
   # the start of env=gym (configs/env/gym.yaml): η₀ = 0, τ₀ = 0.5·h_j/√ℓ per coordinate of the
-  # linear policy over bounded actions, 0.3 otherwise
+  # linear policy over bounded actions, 0.3 otherwise (TorchRL's Unbounded spec, or a bound at
+  # ±finfo.max, is unbounded)
   default_tau0: 0.3
   default_eta0_std: 0.0
   tau0_action_fraction: 0.5

@@ -184,14 +184,21 @@ def _observation_dim(env: EnvBase) -> int:
 
 def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """(low, high) ``[k]`` float64 of one slot's action, from the env's action spec; (None, None)
-    where the spec has no bounds or none of them is finite (an unbounded Box)."""
+    where the spec has no bounds or none of them is finite (an unbounded Box). A bound at the
+    largest finite value of the spec's dtype is no bound: TorchRL's ``Unbounded`` spec reports
+    its space as ±finfo.max, and ``Box(-finfo.max, finfo.max)`` is Gymnasium's idiom for an
+    unbounded action; taken as bounds they gave a start τ₀ of 10³⁸ (0.5·h/√ℓ)."""
     action_spec = env.full_action_spec["action"]
     k = int(action_spec.shape[-1])
     space = getattr(action_spec, "space", None)
     if not hasattr(space, "low"):
         return None, None
-    low = space.low.reshape(-1, k)[0].to(torch.float64)
-    high = space.high.reshape(-1, k)[0].to(torch.float64)
+    low = space.low.reshape(-1, k)[0]
+    high = space.high.reshape(-1, k)[0]
+    if low.is_floating_point():
+        big = torch.finfo(low.dtype).max
+        low, high = low.masked_fill(low <= -big, -math.inf), high.masked_fill(high >= big, math.inf)
+    low, high = low.to(torch.float64), high.to(torch.float64)
     if not bool(torch.isfinite(low).any() | torch.isfinite(high).any()):
         return None, None
     return low, high

@@ -78,3 +78,24 @@ def serial(num_envs: int):
     from torchrl.envs import GymEnv
 
     return SerialEnv(num_envs, lambda: GymEnv("Pendulum-v1"))
+
+
+def unbounded_action(num_envs: int, first_index: int = 0) -> CountdownEnv:
+    """The countdown env with TorchRL's ``Unbounded`` action spec (its space reports ±finfo.max)."""
+    from torchrl.data import Unbounded
+
+    env = CountdownEnv(num_envs, first_index)
+    env.action_spec = Unbounded((num_envs, 1), dtype=torch.float32)
+    return env
+
+
+def huge_box_action(num_envs: int, first_index: int = 0) -> CountdownEnv:
+    """The countdown env with two actions: one in [−10, 10], one in ±finfo(float32).max, Gymnasium's
+    idiom for an unbounded Box."""
+    from torchrl.data import Bounded
+
+    env = CountdownEnv(num_envs, first_index)
+    big = torch.finfo(torch.float32).max
+    low = torch.tensor([-10.0, -big]).expand(num_envs, 2).clone()
+    env.action_spec = Bounded(low, -low, (num_envs, 2), dtype=torch.float32)
+    return env

@@ -387,3 +387,25 @@ def test_a_bad_torchrl_env_config_names_its_key_before_anything_is_built(tmp_pat
         check_config(cfg)
     assert str(err.value).startswith(key) and why in str(err.value), str(err.value)
     assert not (tmp_path / "run").exists()
+
+
+def test_an_unbounded_action_starts_from_the_default_tau_and_trains(tmp_path):
+    """TorchRL's ``Unbounded`` action spec reports its space as ±finfo.max; taken as bounds they gave
+    τ₀ = 0.5·h/√ℓ ≈ 10³⁸ and the first collection stopped on a −inf reward (before session 41).
+    No bound, so env.default_tau0 (0.3) for every coordinate, and the run trains."""
+    args = (*[a for a in OWN if not a.startswith("env.make=")], "env.make=tests.envs._factories:unbounded_action")
+    start = train(compose_cfg(*args, "iterations=0"), run_dir=str(tmp_path / "start"))
+    assert torch.equal(start.params["tau"], torch.full((2, 3), 0.3, dtype=start.params["tau"].dtype))
+    res = train(compose_cfg(*args, "iterations=2"), run_dir=str(tmp_path / "run"))
+    assert bool(torch.isfinite(res.expected_return).all()) and bool(torch.isfinite(res.params["tau"]).all())
+
+
+def test_a_bound_at_the_dtypes_largest_value_is_no_bound():
+    """Box(−finfo.max, finfo.max), Gymnasium's idiom for an unbounded action, next to a bounded one:
+    (−10, 10) and (−inf, inf), so the start rule scales the first and keeps the default for the other."""
+    from pgpe_rl.collectors.torchrl_collect import action_bounds
+    from tests.envs._factories import huge_box_action, unbounded_action
+
+    low, high = action_bounds(huge_box_action(1))
+    assert low.tolist() == [-10.0, -math.inf] and high.tolist() == [10.0, math.inf]
+    assert action_bounds(unbounded_action(1)) == (None, None)
