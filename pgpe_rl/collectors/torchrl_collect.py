@@ -182,6 +182,22 @@ def _observation_dim(env: EnvBase) -> int:
     return int(shape[0])
 
 
+def _action_dim(env: EnvBase) -> int:
+    """k, the length of the flat ``"action"`` of each slot; a clear error with the TorchRL
+    transform that fixes it for a scalar action per slot (before session 41 its spec ``[E]`` was
+    read as k = E: one slot's check passed, and E slots trained a policy of E actions)."""
+    shape = tuple(env.full_action_spec["action"].shape[len(env.batch_size):])
+    if len(shape) != 1:
+        raise ValueError(
+            f"the env's 'action' is a scalar per slot (spec shape {tuple(env.full_action_spec['action'].shape)} for "
+            f"batch {tuple(env.batch_size)}); pgpe_rl's policies write a vector [k] per slot: e.g. "
+            "TransformedEnv(env, UnsqueezeTransform(-1, in_keys=[], in_keys_inv=['action']))"
+            if not shape else
+            f"the env's 'action' has shape {shape} per slot; pgpe_rl's policies write a flat vector [k] per slot"
+        )
+    return int(shape[0])
+
+
 def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """(low, high) ``[k]`` float64 of one slot's action, from the env's action spec; (None, None)
     where the spec has no bounds or none of them is finite (an unbounded Box). A bound at the
@@ -189,7 +205,7 @@ def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | Non
     its space as ±finfo.max, and ``Box(-finfo.max, finfo.max)`` is Gymnasium's idiom for an
     unbounded action; taken as bounds they gave a start τ₀ of 10³⁸ (0.5·h/√ℓ)."""
     action_spec = env.full_action_spec["action"]
-    k = int(action_spec.shape[-1])
+    k = _action_dim(env)
     space = getattr(action_spec, "space", None)
     if not hasattr(space, "low"):
         return None, None
@@ -240,7 +256,7 @@ def episode_policy(
     action_spec = env.full_action_spec["action"]
     if action_spec.dtype is None or not action_spec.dtype.is_floating_point:
         raise ValueError(f"the env's action spec must be continuous (a floating Box); got {action_spec}")
-    k = int(action_spec.shape[-1])
+    k = _action_dim(env)
     obs_dim = _observation_dim(env)
     low, high = action_bounds(env) if clip_actions else (None, None)
     inner = LinearPolicy(feature_map, action_dim=k, features_key="features" if gaussian else None) if policy is None else policy

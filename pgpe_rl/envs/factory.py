@@ -115,7 +115,7 @@ def make_factory_env(path: str, num_envs: int, first_index: int = 0, *, field: s
 def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, **kwargs: Any) -> None:
     """Build one env of one slot and check what pgpe_rl needs of it (for a config check, before
     anything is written): a continuous ``"action"`` and a flat ``"observation"``."""
-    from pgpe_rl.collectors.torchrl_collect import _observation_dim
+    from pgpe_rl.collectors.torchrl_collect import _action_dim, _observation_dim
 
     fn = load_env_factory(path, field=field)
     if workers > 1 and not takes_first_index(fn):
@@ -135,6 +135,7 @@ def check_env_factory(path: str, *, field: str = "env.make", workers: int = 1, *
                 "policies are continuous (a = Θᵀφ(s)) and need a floating action"
             )
         try:
+            _action_dim(env)
             _observation_dim(env)
         except ValueError as err:
             raise EnvFactoryError(f"{field}={path!r}: {err}") from None

@@ -99,3 +99,19 @@ def huge_box_action(num_envs: int, first_index: int = 0) -> CountdownEnv:
     low = torch.tensor([-10.0, -big]).expand(num_envs, 2).clone()
     env.action_spec = Bounded(low, -low, (num_envs, 2), dtype=torch.float32)
     return env
+
+
+def scalar_action(num_envs: int, first_index: int = 0) -> CountdownEnv:
+    """The countdown env with one scalar action per slot: its spec is ``[num_envs]``, no action dim."""
+    from torchrl.data import Bounded
+
+    env = CountdownEnv(num_envs, first_index)
+    env.action_spec = Bounded(-10.0, 10.0, (num_envs,), dtype=torch.float32)
+    return env
+
+
+def scalar_action_unsqueezed(num_envs: int, first_index: int = 0):
+    """:func:`scalar_action` with the fix its error names, pasted as it stands."""
+    from torchrl.envs import UnsqueezeTransform
+
+    return TransformedEnv(scalar_action(num_envs, first_index), UnsqueezeTransform(-1, in_keys=[], in_keys_inv=['action']))

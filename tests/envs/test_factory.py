@@ -46,6 +46,8 @@ def test_the_env_is_built_with_its_slot_offset():
         (f"{MOD}:one_slot_short", {}, r"returned an env of batch \(2,\); it must be \[1\].*SerialEnv"),
         (f"{MOD}:discrete", {}, r"the env's action is torch\.int64 \(Categorical\).*need a floating action"),
         (f"{MOD}:renamed_observation", {}, r"no 'observation' entry \(it has \['state'\]\).*CatTensors"),
+        (f"{MOD}:scalar_action", {}, r"the env's 'action' is a scalar per slot \(spec shape \(1,\) for batch \(1,\)\).*"
+                                     r"UnsqueezeTransform\(-1, in_keys=\[\], in_keys_inv=\['action'\]\)"),
         (f"{MOD}:countdown_without_index", {"workers": 2}, r"takes no first_index, which collector\.workers=2 needs"),
         (f"{MOD}:raises", {}, r"make\(1\) raised RuntimeError: the licence server is unreachable \(an env factory is called as"),
         ("torchrl.envs:PendulumEnv", {}, r"make\(1\) raised TypeError"),

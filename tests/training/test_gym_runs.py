@@ -409,3 +409,16 @@ def test_a_bound_at_the_dtypes_largest_value_is_no_bound():
     low, high = action_bounds(huge_box_action(1))
     assert low.tolist() == [-10.0, -math.inf] and high.tolist() == [10.0, math.inf]
     assert action_bounds(unbounded_action(1)) == (None, None)
+
+
+def test_a_scalar_action_is_refused_and_the_fix_the_error_names_trains(tmp_path):
+    """An action spec ``[E]`` (a scalar per slot, no action dim): before session 41 the check on one
+    slot read k = 1, and the run on E = 10 slots read k = 10, trained θ of d = 30, fed the env
+    actions [10, 10], and exited 0. The config check now refuses it naming the transform that
+    fixes it, and the env with that transform trains with k = 1."""
+    args = [a for a in OWN if not a.startswith("env.make=")]
+    with pytest.raises(ConfigError, match=r"env\.make=.*scalar per slot.*UnsqueezeTransform"):
+        check_config(compose_cfg(*args, "env.make=tests.envs._factories:scalar_action"))
+    res = train(compose_cfg(*args, "env.make=tests.envs._factories:scalar_action_unsqueezed", "iterations=2"),
+                run_dir=str(tmp_path))
+    assert res.params["eta"].shape == (2, 3) and bool(torch.isfinite(res.expected_return).all())
