@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from tensordict.utils import NestedKey
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
@@ -89,6 +89,37 @@ class StoreCorruptError(ValueError):
 
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).removeprefix("torch.")
+
+
+def _nested_batch_dims(rows: TensorDictBase) -> list:
+    """``[[key path, extra dims], ...]``: each nested TensorDict's batch dims beyond its parent's."""
+    out = []
+    for key in rows.keys(include_nested=True):
+        value = rows.get(key)
+        if is_tensor_collection(value):
+            parent = rows if isinstance(key, str) or len(key) == 1 else rows.get(key[:-1])
+            out.append([_key_path(key), value.batch_dims - parent.batch_dims])
+    return out
+
+
+def _set_nested_batch_dims(rows: TensorDictBase, dims: list | None) -> None:
+    """Give the nested entries of rows built from flat leaves their batch dims back: those of
+    :func:`_nested_batch_dims` where the file recorded them, else (a file written before session
+    41) the dims all their leaves share. Before, a loaded trajectory had batch [n, *B] where the
+    saved one had [n, *B, T]: equal leaves, and a comparison of the two raised."""
+    if dims is None:
+        for key in sorted((k for k in rows.keys(include_nested=True) if is_tensor_collection(rows.get(k))),
+                          key=lambda k: 1 if isinstance(k, str) else len(k)):
+            rows.get(key).auto_batch_size_()
+        return
+    for path, extra in sorted(dims, key=lambda d: len(d[0])):
+        key = _key_of(list(path))
+        if key not in rows.keys(include_nested=True):
+            continue  # dropped on load (keep_trajectories=False)
+        value = rows.get(key)
+        parent = rows if len(path) == 1 else rows.get(_key_of(list(path[:-1])))
+        leaf_shape = next(iter(value.values(include_nested=True, leaves_only=True))).shape
+        value.batch_size = leaf_shape[: parent.batch_dims + int(extra)]
 
 
 def _key_path(key: NestedKey) -> list[str]:
@@ -158,6 +189,7 @@ class EpisodeStore(TensorDictReplayBuffer):
             raise ValueError(f"keep_trajectories must be a bool; got {keep_trajectories!r}")
         self.window = window
         self.theta_dim = theta_dim
+        self._theta_dim_given = theta_dim  # what empty() goes back to (a d read from records is schema)
         self.theta_key = theta_key
         self.iteration_key = iteration_key
         self.keep_trajectories = keep_trajectories
@@ -234,8 +266,10 @@ class EpisodeStore(TensorDictReplayBuffer):
         self._schema = self._batch_shape = None
 
     def empty(self, empty_write_count: bool = True) -> None:
-        """Drop every record and the schema."""
+        """Drop every record and the schema, the θ dimension read from the first records included
+        (a ``theta_dim`` given to the constructor stays)."""
         self._clear()
+        self.theta_dim = self._theta_dim_given
 
     def __len__(self) -> int:
         """Number of records per trial in the window (n)."""
@@ -446,6 +480,9 @@ class EpisodeStore(TensorDictReplayBuffer):
             if self._schema is None
             else [[_key_path(k), list(s), _dtype_name(d)] for k, (s, d) in self._schema.items()],
             "groups": [[it, c] for it, c in self._writer._groups],
+            # the batch dims of each nested entry beyond the records' [n, *B] (a trajectory's T):
+            # the flat leaves do not say them
+            "nested_batch_dims": None if len(self) == 0 else _nested_batch_dims(self._storage._storage),
         }
 
     def state_dict(self) -> dict:
@@ -545,6 +582,7 @@ class EpisodeStore(TensorDictReplayBuffer):
         rows = TensorDict(batch_size=(total, *batch_shape))
         for key, value in entries.items():
             rows.set(key, value)
+        _set_nested_batch_dims(rows, payload.get("nested_batch_dims"))
         its = rows.get(self.iteration_key).reshape(total, -1)[:, 0] if total else None
         if its is not None:
             values, counts = torch.unique_consecutive(its, return_counts=True)

@@ -559,3 +559,67 @@ def test_a_version_1_file_is_refused_with_both_versions(tmp_path):
     torch.save(payload, tmp_path / "v1.pt")
     with pytest.raises(StoreCorruptError, match="version 1; this code reads version 2"):
         EpisodeStore().load(tmp_path / "v1.pt")
+
+
+def _with_trajectory(iteration: int, steps: int | None, batch=(2,), n: int = 3) -> TensorDict:
+    """records() plus a nested trajectory of T = 5 steps, with batch [*B, N, T] (``steps``, what
+    the episode collectors write) or [*B, N] (None, what collect_linear writes)."""
+    td = records(iteration, n=n, batch=batch)
+    full = (*batch, n)
+    gen = torch.Generator().manual_seed(iteration)
+    traj = TensorDict(
+        {"observation": torch.randn(*full, 5, 2, generator=gen, dtype=torch.float64),
+         "reward": torch.randn(*full, 5, generator=gen, dtype=torch.float64),
+         "mask": torch.ones(*full, 5, dtype=torch.bool)},
+        batch_size=full if steps is None else (*full, steps),
+    )
+    td.set("trajectory", traj)
+    return td
+
+
+@pytest.mark.parametrize("steps", [5, None], ids=["trajectory [*B, N, T]", "trajectory [*B, N]"])
+@pytest.mark.parametrize("how", ["save", "dumps", "state_dict", "file without the batch dims"])
+def test_a_loaded_trajectory_keeps_its_batch_dims(tmp_path, how, steps):
+    """Before session 41 a loaded trajectory had batch [*B, n] where the saved one had [*B, n, T]:
+    equal leaves, but ``loaded.read() == store.read()`` raised, and the two stores differed. The
+    file records each nested entry's batch dims; a file written without them (before) gets the
+    dims all its leaves share."""
+    store = EpisodeStore(window=2)
+    for it in range(3):
+        store.add(_with_trajectory(it, steps))
+    loaded = EpisodeStore(window=2)
+    if how == "save":
+        store.save(tmp_path / "s.pt")
+        loaded.load(tmp_path / "s.pt")
+    elif how == "dumps":
+        store.dumps(tmp_path / "d")
+        loaded.loads(tmp_path / "d")
+    else:
+        payload = store.state_dict()
+        if how == "file without the batch dims":
+            del payload["nested_batch_dims"]
+        loaded.load_state_dict(payload)
+    a, b = store.read(), loaded.read()
+    want = (2, 6, 5) if steps is not None or how == "file without the batch dims" else (2, 6)
+    assert b["trajectory"].batch_size == want
+    assert_equal(a, b)
+    if b["trajectory"].batch_size == a["trajectory"].batch_size:
+        assert bool((a == b).all())
+    for s in (store, loaded):  # and both take the next iteration's records alike
+        s.add(_with_trajectory(3, steps))
+    assert_equal(store.read(), loaded.read())
+
+
+def test_empty_drops_the_theta_dimension_read_from_records_but_not_a_given_one():
+    """``empty()`` drops "every record and the schema": before session 41 it kept the d it had
+    read from the first records, and records of another d were refused after it."""
+    store = EpisodeStore()
+    store.add(records(0, d=3))
+    store.empty()
+    store.add(records(0, d=7))
+    assert store.theta_dim == 7 and store.read()["theta"].shape[-1] == 7
+    given = EpisodeStore(theta_dim=3)
+    given.add(records(0, d=3))
+    given.empty()
+    with pytest.raises(StoreSchemaError, match=r"\(3,\)"):
+        given.add(records(0, d=7))
