@@ -231,7 +231,7 @@ class RestartConfig:
 
 @dataclass
 class AlgoConfig:
-    """The method: a row of EXPERIMENTS.md. The estimator's options are here, the update's in
+    """The method: a row of ../shared/EXPERIMENTS.md. The estimator's options are here, the update's in
     ``optim``, the search distribution's in ``explore``, the restarts in ``restart``."""
 
     name: str = "iw_pgpe_ob"  # a label for logs and plots

@@ -1,6 +1,6 @@
 """The training loop: sample θ → collect → store → loss → step ρ → evaluate → log → checkpoint.
 
-Every method row of ``EXPERIMENTS.md`` is a config (``configs/algo/``); M independent trials run
+Every method row of ``../shared/EXPERIMENTS.md`` is a config (``configs/algo/``); M independent trials run
 as one batched computation (ρ of shape ``[M, d]``, M·N episodes per rollout).
 
 Randomness is counter-based: each iteration re-seeds the θ sampler and the envs from

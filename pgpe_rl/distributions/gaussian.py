@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pgpe_rl.estimators._checks import check_hyper_params
+from pgpe_rl.estimators._checks import check_finite, check_hyper_params
 from pgpe_rl.estimators.scores import hyper_log_prob, hyper_score
 from pgpe_rl.estimators.updates import DEFAULT_TAU_FLOOR, bound_relative_change, clamp_tau
 
@@ -111,8 +111,12 @@ class LinearGaussianPolicyParams(nn.Module):
         if mu.ndim < 2:
             raise ValueError(f"mu must have shape [*B, ℓ, k]; got {tuple(mu.shape)}")
         sigma = torch.as_tensor(sigma, dtype=mu.dtype, device=mu.device).expand(*mu.shape[:-2], mu.shape[-1]).clone()
+        check_finite("mu", mu)  # as GaussianHyperPolicy refuses a NaN η
+        check_finite("sigma", sigma)
         if not bool((sigma > 0).all()):
             raise ValueError(f"sigma must be > 0; got min {sigma.min().item()!r}")
+        if not sigma_floor > 0:
+            raise ValueError(f"sigma_floor must be > 0; got {sigma_floor!r}")
         self.mu = nn.Parameter(mu.clone())
         self.sigma = nn.Parameter(sigma)
         self.sigma_floor = float(sigma_floor)

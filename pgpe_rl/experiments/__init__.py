@@ -1,4 +1,4 @@
-"""The thesis' experiments (EXPERIMENTS.md), one module per figure or table.
+"""The thesis' experiments (``../shared/EXPERIMENTS.md``), one module per figure or table.
 
 Each module defines a structured-config dataclass and ``run(cfg) -> dict``; the recipe
 ``recipes/<id>.py`` is the Hydra app that calls it. Every run writes ``<id>.csv`` (the numbers

@@ -98,7 +98,7 @@ def _run(cfg: DictConfig, out: str) -> dict[str, Any]:
 
 
 def _claims(rows: list[dict[str, Any]], horizons: list[int]) -> dict[str, Any]:
-    """The orderings of EXPERIMENTS.md's T3.1 claim, per T (True where they hold)."""
+    """The orderings of ../shared/EXPERIMENTS.md's T3.1 claim, per T (True where they hold)."""
     v = {(r["method"], r["T"]): r for r in rows}
     out: dict[str, Any] = {}
     have = {r["method"] for r in rows}

@@ -77,7 +77,9 @@ def read_entry(
         x = x.squeeze(-1)
     if x.shape != expected:
         raise ValueError(f"records entry {key!r} ({name}) must have shape {list(expected)}; got {list(x.shape)}")
-    if dtype is not None and x.dtype != dtype and not x.is_complex() and x.dtype != torch.bool:
+    if dtype is not None and (x.is_complex() or x.dtype == torch.bool):
+        raise ValueError(f"records entry {key!r} ({name}) must hold real numbers; got {x.dtype}")
+    if dtype is not None and x.dtype != dtype:
         x = x.to(dtype)  # integer returns too: an int64 baseline would be truncated (b* −7.63 → −7)
     return x
 

@@ -137,7 +137,7 @@ Shaping = Literal["none", "centered_rank"]
 class PGPELoss(SampleReuseLoss):
     """Loss whose gradient with respect to ρ = (η, τ) is minus a PGPE gradient estimate.
 
-    The method rows of ``EXPERIMENTS.md`` are option combinations:
+    The method rows of ``../shared/EXPERIMENTS.md`` are option combinations:
 
     ============================  ==========================================================
     PGPE / -MB / -OB              ``baseline="none" | "moving" | "optimal"``

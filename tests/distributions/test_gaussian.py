@@ -79,3 +79,16 @@ def test_gaussian_policy_params():
     assert pol.clamp_sigma_().tolist() == [1, 1, 1, 1]
     with pytest.raises(ValueError, match="sigma must be > 0"):
         LinearGaussianPolicyParams(torch.zeros(3, 1), 0.0)
+
+
+def test_gaussian_policy_params_refuse_what_the_hyper_policy_refuses():
+    """A NaN M, an infinite σ or a floor ≤ 0 (GaussianHyperPolicy refused a NaN η; this took a NaN M
+    before session 41)."""
+    mu = torch.zeros(2, 3, 1)
+    mu[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"mu contains a non-finite value nan at index \(1, 2, 0\)"):
+        LinearGaussianPolicyParams(mu)
+    with pytest.raises(ValueError, match=r"sigma contains a non-finite value inf"):
+        LinearGaussianPolicyParams(torch.zeros(3, 1), float("inf"))
+    with pytest.raises(ValueError, match=r"sigma_floor must be > 0; got 0.0"):
+        LinearGaussianPolicyParams(torch.zeros(3, 1), sigma_floor=0.0)

@@ -667,13 +667,16 @@ def test_integer_returns_are_read_as_the_parameters_dtype(weighting):
 
 
 def test_read_per_record_casts_numbers_only_and_nothing_without_a_dtype():
-    """_common.x_read_per_record__mutmut_38, _39: a bool entry is not cast to the parameters' dtype,
-    and without a dtype the entry is returned as it is (the same tensor)."""
+    """_common.x_read_per_record__mutmut_38, _39: a bool entry is not cast to the parameters' dtype
+    (since session 41 it is refused, naming the entry: no loss reads a bool as a number), and
+    without a dtype the entry is returned as it is (the same tensor)."""
     from pgpe_rl.objectives._common import read_per_record
 
     flags = torch.tensor([True, False, True])
     td = TensorDict({"flag": flags, "return": torch.tensor([1, 2, 3])}, batch_size=[3])
-    assert read_per_record(td, "flag", torch.Size([]), (), "flag", torch.float64) is flags
+    with pytest.raises(ValueError, match=r"records entry 'flag' \(flag\) must hold real numbers; got torch.bool"):
+        read_per_record(td, "flag", torch.Size([]), (), "flag", torch.float64)
+    assert read_per_record(td, "flag", torch.Size([]), (), "flag", None) is flags
     same = read_per_record(td, "return", torch.Size([]), (), "return", None)
     assert same is td.get("return") and same.dtype == torch.int64
     assert read_per_record(td, "return", torch.Size([]), (), "return", torch.float64).dtype == torch.float64

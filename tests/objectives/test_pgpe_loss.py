@@ -854,3 +854,16 @@ def test_bad_input_is_refused_with_the_other_options(gen, fault, kwargs):
         loss(td)["loss_pgpe"].backward()
     assert hp.eta.grad is None and hp.tau.grad is None
     assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())
+
+
+@pytest.mark.parametrize("dtype", [torch.bool, torch.complex128])
+def test_returns_or_theta_that_are_not_real_numbers_are_named(gen, dtype):
+    """A bool or complex return or θ: before session 41 torch's own error ("Subtraction, the `-`
+    operator, with two bool tensors", "isneginf does not support complex inputs") named nothing."""
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    for key, name in (("return", "return"), ("theta", "theta")):
+        bad = td.clone()
+        bad[key] = bad[key].to(dtype)
+        with pytest.raises(ValueError, match=rf"records entry '{key}' \({name}\) must hold real numbers; got {dtype}"):
+            PGPELoss(hp, weighting="importance")(bad)
