@@ -1019,8 +1019,11 @@ def main() -> None:
 
         run_dir = cfg.out_dir or HydraConfig.get().runtime.output_dir
         changes = resume_overrides(HydraConfig.get().overrides.task) if cfg.resume else {}
-        res = train(cfg, run_dir=None if cfg.resume else run_dir, iterations=changes.get("iterations"),
-                    progress=changes.get("logger.progress"))
+        try:
+            res = train(cfg, run_dir=None if cfg.resume else run_dir, iterations=changes.get("iterations"),
+                        progress=changes.get("logger.progress"))
+        except KeyboardInterrupt:
+            _interrupted(str(cfg.resume or run_dir))
         # a resumed run has its own config, not the command line's defaults
         run_cfg = _saved_config(res.run_dir) if cfg.resume else cfg
         first, last = res.expected_return[0].mean().item(), res.expected_return[-1].mean().item()
@@ -1028,6 +1031,22 @@ def main() -> None:
               f"({_count(res.expected_return.shape[-1], 'trial')}); run directory {res.run_dir}")
 
     _app()
+
+
+def _interrupted(run_dir: str) -> NoReturn:
+    """Ctrl-C: say what the run directory keeps and how to go on, instead of a traceback; exit
+    status 130, as a shell gives a command stopped by SIGINT. A checkpoint write that was cut
+    short left its temporary file only, which the resumed run removes."""
+    import glob
+
+    done = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "ckpt_*.pt")))
+    if done:
+        it = int(os.path.basename(done[-1])[len("ckpt_"):-len(".pt")])
+        sys.stderr.write(f"Interrupted. {run_dir} keeps the checkpoint of iteration {it}; continue the run with\n"
+                         f"    pgpe-train resume={run_dir}\n")
+    else:
+        sys.stderr.write(f"Interrupted before the first checkpoint: {run_dir} holds nothing to resume.\n")
+    raise SystemExit(130)
 
 
 def _saved_config(run_dir: str) -> DictConfig:

@@ -172,3 +172,29 @@ def test_a_finished_run_resumed_with_more_iterations_goes_on_as_the_longer_run(t
         train(compose_cfg(f"resume={run_dir}"), iterations=4)
     with pytest.raises(ValueError, match=r"change a resumed run"):
         train(compose_cfg(*args), run_dir=str(tmp_path / "new"), iterations=5)
+
+
+def test_ctrl_c_inside_a_checkpoint_write_says_how_to_resume_and_the_resumed_run_is_bit_identical(tmp_path):
+    """SIGINT (Ctrl-C) while checkpoint 4 is being written: before session 41 the run printed a
+    ~90-line KeyboardInterrupt traceback and no word of resume=. Now: a few lines naming the last
+    checkpoint and the command that continues the run, exit status 130, no temporary file left;
+    and that command ends where the uninterrupted run ends."""
+    args = [a if not a.startswith("iterations=") else "iterations=8" for a in ARGS]
+    ref = train(compose_cfg(*args, "logger=none"), run_dir=str(tmp_path / "reference"))
+    run_dir = str(tmp_path / "run")
+    p = cli([*args, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"], cwd=str(tmp_path),
+            env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000004.pt:inside"})
+    _wait_for(os.path.join(run_dir, "checkpoints", "ckpt_00000004.pt.paused-inside"), p)
+    p.send_signal(signal.SIGINT)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 130, out
+    assert "Traceback" not in out and len(out.strip().splitlines()) <= 3, out
+    assert f"keeps the checkpoint of iteration 3; continue the run with\n    pgpe-train resume={run_dir}" in out, out
+    assert _ckpt_iters(run_dir)[-1] == 3 and not _tmp_files(run_dir)
+    p = cli([f"resume={run_dir}", f"hydra.run.dir={tmp_path / 'hydra2'}"], cwd=str(tmp_path))
+    out, _ = p.communicate(timeout=900)
+    assert p.returncode == 0, out
+    final = latest_checkpoint(run_dir)
+    assert final["iteration"] == 8
+    assert torch.equal(final["loss"]["hyper_policy.eta"], ref.params["eta"])
+    assert torch.equal(final["loss"]["hyper_policy.tau"], ref.params["tau"])
