@@ -52,7 +52,11 @@ def load_env_factory(path: str, *, field: str = "env.make") -> Callable[..., Any
     try:
         module = import_module_here(module_name)
     except ModuleNotFoundError as err:
-        raise EnvFactoryError(f"{field}={path!r}: cannot import {module_name!r} ({err})") from None
+        hint = ""
+        if err.name == module_name.split(".")[0]:
+            hint = (f"; it is looked for on sys.path and in the working directory {os.getcwd()}: start from the "
+                    "directory that holds it, or add that directory to PYTHONPATH")
+        raise EnvFactoryError(f"{field}={path!r}: cannot import {module_name!r} ({err}){hint}") from None
     try:
         fn = getattr(module, attr)
     except AttributeError:

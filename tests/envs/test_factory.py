@@ -39,7 +39,8 @@ def test_the_env_is_built_with_its_slot_offset():
     [
         ("", {}, r"must name an env factory as 'module:function'"),
         ("countdown", {}, r"must name an env factory as 'module:function'"),
-        ("no_such_module_xyz:make", {}, r"cannot import 'no_such_module_xyz'"),
+        ("no_such_module_xyz:make", {}, r"cannot import 'no_such_module_xyz' .*: start from the directory that holds it, "
+                                        r"or add that directory to PYTHONPATH"),
         (f"{MOD}:no_such_function", {}, r"has no attribute 'no_such_function'"),
         (f"{MOD}:NOT_CALLABLE", {}, r"is a int, not a callable env factory"),
         (f"{MOD}:not_an_env", {}, r"returned a dict, not a TorchRL EnvBase"),
