@@ -104,6 +104,8 @@ class EpisodicNACLoss(RecordKeysLoss):
         keys = [k.features, k.action, k.returns]
         if self.weighting == "importance":
             keys.append(k.sample_log_prob)
+        if self.weighting == "none":  # the newest iteration's records only, where the entry is present
+            keys.append(k.iteration)
         return keys
 
     @dispatch

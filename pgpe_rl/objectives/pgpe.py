@@ -281,7 +281,9 @@ class PGPELoss(SampleReuseLoss):
                 keys += [self.tensor_keys.sampler_eta, self.tensor_keys.sampler_tau]
             else:
                 keys.append(self.tensor_keys.sample_log_prob)
-        if self.reuse_window == "max_ess":
+        if self.reuse_window == "max_ess" or self.weighting == "none":
+            # weighting="none" reads it, where present, to keep the newest iteration's records only:
+            # without it records.select(*in_keys) turned PGPE-OB into NIW-PGPE-OB (session 41)
             keys.append(self.tensor_keys.iteration)
         return keys
 

@@ -311,8 +311,10 @@ def test_in_keys_are_the_records_read_and_serve_as_keywords(gen, weighting):
     td = _reuse(gen, hp)
     loss = PGPELoss(hp, baseline="optimal", weighting=weighting)
     want = ["theta", "return"] + (["sample_log_prob"] if weighting == "importance" else [])
-    assert loss.in_keys == want
-    by_td = loss(td)
+    # weighting="none" reads the iteration too, to keep the newest one's records (session 41)
+    assert loss.in_keys == want + (["iteration"] if weighting == "none" else [])
+    by_td = loss(td.select(*loss.in_keys, strict=False))  # these records hold no iteration
+    assert by_td["n_records"] == loss(td)["n_records"]
     by_keywords = dict(zip(loss.out_keys, loss(**{key: td[key] for key in want})))
     for key in ("loss_pgpe", "baseline", "ess", "grad_norm"):
         assert torch.equal(by_keywords[key], by_td[key])

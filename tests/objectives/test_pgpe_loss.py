@@ -867,3 +867,18 @@ def test_returns_or_theta_that_are_not_real_numbers_are_named(gen, dtype):
         bad[key] = bad[key].to(dtype)
         with pytest.raises(ValueError, match=rf"records entry '{key}' \({name}\) must hold real numbers; got {dtype}"):
             PGPELoss(hp, weighting="importance")(bad)
+
+
+@pytest.mark.parametrize("weighting", ["none", "naive", "importance"])
+def test_the_records_of_in_keys_give_the_loss_of_the_whole_records(gen, weighting):
+    """TorchRL's habit, ``loss(records.select(*loss.in_keys))``, on a window of 3 iterations: the
+    same estimate as on the whole records. Before session 41 in_keys lacked ``iteration``, which
+    weighting="none" reads to keep the newest iteration: PGPE-OB became NIW-PGPE-OB (18 records
+    instead of 6) without a word."""
+    hp = _hp(gen)
+    td = _records(gen, hp)
+    loss = PGPELoss(hp, weighting=weighting)
+    whole, selected = loss(td), loss(td.select(*loss.in_keys))
+    assert int(whole["n_records"]) == (2 * P if weighting == "none" else ITERS * 2 * P)
+    for key in ("loss_pgpe", "n_records", "grad_norm", "baseline"):
+        assert torch.equal(whole[key], selected[key]), key

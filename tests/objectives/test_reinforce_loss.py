@@ -279,3 +279,19 @@ def test_bad_input_is_refused_on_every_option_combination(gen, fault, stats, bas
         loss(td)["loss_reinforce"].backward()
     assert pol.mu.grad is None and pol.sigma.grad is None
     assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())
+
+
+@pytest.mark.parametrize("cls", ["GaussianReinforceLoss", "EpisodicNACLoss"])
+@pytest.mark.parametrize("weighting", ["none", "naive", "importance"])
+def test_the_records_of_in_keys_give_the_loss_of_the_whole_records(gen, cls, weighting):
+    """As for PGPELoss: ``records.select(*loss.in_keys)`` keeps ``iteration`` where weighting="none"
+    reads it (before session 41 it did not, and the loss used every iteration's records)."""
+    import pgpe_rl.objectives as objectives
+
+    pol = _policy(gen)
+    td = _records(gen, pol)
+    loss = getattr(objectives, cls)(pol, weighting=weighting)
+    whole, selected = loss(td), loss(td.select(*loss.in_keys))
+    for key in ("n_records", "grad_norm", "baseline"):
+        assert torch.equal(whole[key], selected[key]), key
+    assert int(whole["n_records"]) == (N if weighting == "none" else ITERS * N)
