@@ -343,6 +343,8 @@ class EpisodeCollector:
             else:
                 env, self._owns_env = create_env(num, first_index=0), True
             seed_slots_apart(env)  # a SerialEnv's slots get seeds of their own (_set_slot_seeds)
+            # an env passed in gets its own set_seed back at shutdown
+            self._lent_base = None if self._owns_env else _batched_base(env)
             if tuple(env.batch_size) != (num,):
                 raise ValueError(
                     f"the env must have batch [E] = [{num}] (one slot per episode); got {tuple(env.batch_size)}"
@@ -519,7 +521,11 @@ class EpisodeCollector:
 
     # ------------------------------------------------------------------ lifetime
     def shutdown(self) -> None:
-        """Stop the collector (its workers, if any) and close an env built here."""
+        """Stop the collector (its workers, if any) and close an env built here; a ``SerialEnv``/
+        ``ParallelEnv`` passed in gets TorchRL's ``set_seed`` back (:func:`seed_slots_apart`)."""
+        lent, self._lent_base = getattr(self, "_lent_base", None), None
+        if lent is not None:
+            lent.__dict__.pop("set_seed", None)
         collector, self._collector = getattr(self, "_collector", None), None
         if collector is not None:
             if self.backend == "ray":

@@ -41,9 +41,15 @@ def check_record_batch(td: TensorDictBase, batch: torch.Size) -> int:
     """The records must have batch ``[*B, n]`` for the module's trial dims ``*B``; returns n."""
     nb = len(batch)
     if td.batch_dims != nb + 1 or td.batch_size[:nb] != batch:
+        hint = ""
+        if nb and td.batch_dims == nb + 1 and td.batch_size[1:] == batch:
+            hint = (": records first, [n, *B], as TorchRL's ReplayBuffer stores and samples them? "
+                    "Pass records.movedim(0, -1) (pgpe_rl's EpisodeStore reads [*B, n])")
+        elif td.batch_dims == 0:
+            hint = ": a TensorDict without batch dims (records.auto_batch_size_(batch_dims=len(*B) + 1) sets them)"
         raise ValueError(
             f"records must have batch size [*B, n] with *B = {list(batch)} (the trial dims of the "
-            f"parameters); got {list(td.batch_size)}"
+            f"parameters); got {list(td.batch_size)}{hint}"
         )
     n = td.batch_size[-1]
     if n == 0:

@@ -274,6 +274,15 @@ class PGPELoss(SampleReuseLoss):
         self.reuse_window = reuse_window
         self._rho_views = None  # (η, τ detached, their numpy views): _detached
 
+    def __getstate__(self) -> dict:
+        """Pickled (``torch.save``, ``copy.deepcopy``, a worker) without the cached views of ρ: the
+        numpy arrays would come back as copies apart from the parameters' memory while the detached
+        tensors still share it, and the compiled pass would go on reading the ρ of the save
+        (before session 41 a ``torch.load``-ed loss estimated at a frozen ρ)."""
+        state = super().__getstate__().copy()
+        state["_rho_views"] = None
+        return state
+
     def _record_keys(self) -> list:
         keys = [self.tensor_keys.theta, self.tensor_keys.returns]
         if self.weighting == "importance":

@@ -491,3 +491,23 @@ def test_a_parallel_env_gets_the_slot_seeds_of_a_serial_one():
     one.set_seed(5, static_seed=True)
     assert torch.equal(one.reset()["observation"][0], starts["serial"][1])
     one.close()
+
+
+def test_a_serial_env_passed_in_gets_its_own_set_seed_back_at_shutdown(gen):
+    """An EnvBase instance is the caller's: the collector gives its SerialEnv slot seeds while it
+    runs (the episodes start apart) and TorchRL's set_seed back at shutdown (before, the
+    replacement stayed on the caller's env)."""
+    from torchrl.envs import GymEnv, SerialEnv
+
+    env = SerialEnv(3, functools.partial(GymEnv, "Pendulum-v1"))
+    policy = episode_policy(env, IdentityBiasFeatures(3), 3)
+    with EpisodeCollector(env, policy, horizon=3) as collector:
+        assert "set_seed" in env.__dict__
+        collector.set_seed(4)
+        starts = collector.collect(_theta(gen, (3, 4), 0.3), gamma=1.0).records["trajectory", "observation"][:, 0]
+    assert len({tuple(r.tolist()) for r in starts}) == 3
+    assert "set_seed" not in env.__dict__
+    env.set_seed(0, static_seed=True)  # TorchRL's own: every sub-env the same seed
+    obs = env.reset()["observation"]
+    assert torch.equal(obs[0], obs[1]) and torch.equal(obs[1], obs[2])
+    env.close()

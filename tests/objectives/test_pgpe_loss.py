@@ -882,3 +882,55 @@ def test_the_records_of_in_keys_give_the_loss_of_the_whole_records(gen, weightin
     assert int(whole["n_records"]) == (2 * P if weighting == "none" else ITERS * 2 * P)
     for key in ("loss_pgpe", "n_records", "grad_norm", "baseline"):
         assert torch.equal(whole[key], selected[key]), key
+
+
+@pytest.mark.parametrize("how", ["torch.save", "deepcopy"])
+def test_a_saved_and_loaded_loss_estimates_at_the_current_rho(gen, how):
+    """A PGPELoss that has run once (its views of ρ cached for the compiled pass), saved whole and
+    loaded (torch.save/torch.load, or deepcopy), then stepped: its estimate is a fresh loss's at
+    the new ρ. Before session 41 the loaded numpy views were copies apart from the parameters'
+    memory while the detached tensors still shared it, and a torch.load-ed loss estimated at the
+    ρ of the save on every call (grad_norm 8.94 again and again)."""
+    import copy
+    import io
+
+    hp = GaussianHyperPolicy(torch.zeros(10, dtype=D64), 1.0)
+    theta = hp.sample(500, generator=gen)  # n·d = 5000: the fused kernel's compiled pass
+    td = TensorDict({"theta": theta, "return": -(theta - 1.0).square().sum(-1), "sample_log_prob": hp.log_prob(theta).detach()}, [500])
+    loss = PGPELoss(hp, weighting="importance")
+    loss(td)
+    if how == "deepcopy":
+        other = copy.deepcopy(loss)
+    else:
+        buf = io.BytesIO()
+        torch.save(loss, buf)
+        buf.seek(0)
+        other = torch.load(buf, weights_only=False)
+    opt = torch.optim.SGD(other.hyper_policy.parameters(), lr=0.05)
+    for _ in range(3):
+        opt.zero_grad()
+        out = other(td)
+        fresh = PGPELoss(GaussianHyperPolicy(other.hyper_policy.eta.detach().clone(), other.hyper_policy.tau.detach().clone()),
+                         weighting="importance")(td)
+        torch.testing.assert_close(out["grad_norm"], fresh["grad_norm"], rtol=1e-12, atol=0)
+        out["loss_pgpe"].backward()
+        opt.step()
+
+
+def test_records_first_as_torchrls_replay_buffer_holds_them_are_told_how_to_turn(gen):
+    """[n, *B] (TorchRL's ReplayBuffer stores and samples records first) and a TensorDict without
+    batch dims get an error that says the fix; the [*B, n] records it names then pass."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    hp = _hp(gen)  # *B = [2]
+    td = _records(gen, hp)  # [2, 18]
+    rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=5)
+    rb.extend(td.movedim(-1, 0))  # records first: [18, 2]
+    sample = rb.sample()
+    loss = PGPELoss(hp, weighting="naive")
+    with pytest.raises(ValueError, match=r"got \[5, 2\]: records first, \[n, \*B\], as TorchRL's ReplayBuffer .*movedim\(0, -1\)"):
+        loss(sample)
+    assert int(loss(sample.movedim(0, -1).exclude("index"))["n_records"]) == 5
+    flat = TensorDict({k: td[k] for k in ("theta", "return")}, batch_size=[])
+    with pytest.raises(ValueError, match=r"got \[\]: a TensorDict without batch dims .*auto_batch_size_"):
+        loss(flat)
