@@ -120,3 +120,29 @@ def test_gaussian_policy_rejects_bad_parameters():
     pol = GaussianPolicy(IdentityFeatures(1), torch.zeros(3, 1, 1), torch.ones(3, 1))
     with pytest.raises(ValueError, match="3 trials"):
         pol.act(torch.zeros(4, 1))
+
+
+def test_mlp_policy_is_its_layers_of_theta_computed_by_hand():
+    """a = s·tanh(W₂ᵀ tanh(W₁ᵀ φ + b₁) + b₂) per episode, θ = [W₁ row-major, b₁, W₂, b₂]: each
+    episode's action from its own θ row, against a hand loop (session 41's audit: no test read
+    MLPPolicy's forward pass, and a network without biases or without the hidden tanh passed)."""
+    from pgpe_rl.policies import MLPPolicy
+
+    n, ell, hid, k, scale = 4, 4, 3, 2, 2.5
+    pol = MLPPolicy(Square(2), [hid], action_dim=k, action_scale=scale)
+    assert pol.param_dim == ell * hid + hid + hid * k + k
+    gen = torch.Generator().manual_seed(3)
+    theta = torch.randn(n, pol.param_dim, generator=gen, dtype=torch.float64)
+    obs = torch.randn(n, 2, generator=gen, dtype=torch.float64)
+    pol.set_theta(theta)
+    out = pol(TensorDict({"observation": obs}, [n]))["action"]
+    for e in range(n):
+        t = theta[e]
+        w1, b1 = t[: ell * hid].view(ell, hid), t[ell * hid : ell * hid + hid]
+        rest = t[ell * hid + hid :]
+        w2, b2 = rest[: hid * k].view(hid, k), rest[hid * k :]
+        phi = torch.cat([obs[e], obs[e].square()])
+        h = torch.tanh(phi @ w1 + b1)
+        torch.testing.assert_close(out[e], scale * torch.tanh(h @ w2 + b2), rtol=1e-12, atol=0)
+    with pytest.raises(RuntimeError, match="no theta"):
+        MLPPolicy(Square(2), [hid]).act(obs)

@@ -30,6 +30,7 @@ def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
     res = train(compose_cfg(*PENDULUM, "iterations=4", "algo=iw_pgpe_ob_plus"), run_dir=str(tmp_path))
     # φ(s) = [s, 1] (features=auto is identity_bias for env=gym): d = (4 + 1) · 1
     assert res.params["eta"].shape == (2, 5)
+    assert bool((res.params["eta"] != 0).any(-1).all())  # every trial left env=gym's η₀ = 0
     # a reward of 1 per step survived: the returns count the steps before the pole fell
     assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (5, 2)
     assert float(res.expected_return.min()) >= 1.0 and float(res.expected_return.max()) < 200
@@ -108,6 +109,7 @@ def test_each_suite_task_and_one_outside_it_trains_from_the_cli_config(tmp_path,
             "eval_episodes=1", "iterations=2", "logger.progress=false", "logger.plot=false", "logger.tensorboard=false")
     res = train(compose_cfg(*args), run_dir=str(tmp_path))
     assert res.params["eta"].shape == (1, d)
+    assert bool((res.params["eta"] != 0).any())  # it left env=gym's η₀ = 0: the run stepped
     assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (3, 1)
     lengths = [v for tag, _, v in latest_checkpoint(str(tmp_path))["history"] if tag == "train/episode_length"]
     assert len(lengths) == 2 and all(1 <= v <= 30 for v in lengths)
@@ -272,10 +274,14 @@ def test_your_own_torchrl_env_trains_from_the_cli_config(tmp_path):
     assert lengths == pytest.approx([sum(countdown_length(e) for e in range(10)) / 10] * 6)
     store = ckpt["store"]["data"]
     assert torch.equal(store["trajectory"]["mask"].sum(-1), store["length"])
-    # the returns can only be as large as the clip allows, and the search climbs towards it
-    first, last = res.expected_return[0], res.expected_return[-1]
+    # the returns can only be as large as the clip allows, and the search climbs towards it: the
+    # mean policy's return (deterministic here) rises at every iteration from 0 (η₀ = 0, a = 0).
+    # The sampled returns compared before (session 41's audit) stayed green with the ascent
+    # turned into descent, or with no step at all: they are mostly sampling noise
     assert float(res.expected_return.abs().max()) <= 10.0 * 7 + 1e-9
-    assert bool((last > first + 1.0).all()), (first, last)
+    mean_policy = res.mean_policy_return  # [iterations + 1, trials]
+    assert bool((mean_policy[0] == 0).all()) and bool((mean_policy[1:] > mean_policy[:-1]).all()), mean_policy
+    assert bool((mean_policy[-1] > 5.0).all()), mean_policy
 
 
 def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
@@ -304,6 +310,8 @@ def test_a_one_step_horizon_trains(tmp_path, algo):
     args = (*[a for a in OWN if not a.startswith("env.horizon=")], "env.horizon=1", f"algo={algo}", "iterations=3")
     res = train(compose_cfg(*args), run_dir=str(tmp_path))
     assert bool(torch.isfinite(res.expected_return).all())
+    mean = res.params["eta" if algo == "iw_pgpe_ob" else "mu"]  # η (Θ's mean) or M: both start at 0 here
+    assert bool((mean.reshape(2, -1) != 0).any(-1).all())  # every trial stepped
     store = latest_checkpoint(str(tmp_path))["store"]["data"]
     assert bool((store["length"] == 1).all())
     if algo == "iw_pgpe_ob":  # a = clip(Θᵀ[t, e, 1]) at t = 0, slot e = 5·trial + episode
@@ -398,6 +406,7 @@ def test_an_unbounded_action_starts_from_the_default_tau_and_trains(tmp_path):
     assert torch.equal(start.params["tau"], torch.full((2, 3), 0.3, dtype=start.params["tau"].dtype))
     res = train(compose_cfg(*args, "iterations=2"), run_dir=str(tmp_path / "run"))
     assert bool(torch.isfinite(res.expected_return).all()) and bool(torch.isfinite(res.params["tau"]).all())
+    assert bool((res.params["eta"] != 0).any(-1).all())  # every trial stepped from η₀ = 0
 
 
 def test_a_bound_at_the_dtypes_largest_value_is_no_bound():
@@ -422,3 +431,4 @@ def test_a_scalar_action_is_refused_and_the_fix_the_error_names_trains(tmp_path)
     res = train(compose_cfg(*args, "env.make=tests.envs._factories:scalar_action_unsqueezed", "iterations=2"),
                 run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, 3) and bool(torch.isfinite(res.expected_return).all())
+    assert bool((res.params["eta"] != 0).any(-1).all())  # every trial stepped from η₀ = 0

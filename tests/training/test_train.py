@@ -86,6 +86,15 @@ def test_mlp_policy_trains(tmp_path):
     res = train(cfg, run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, 12 * 4 + 4 + 4 * 1 + 1)
     assert torch.isfinite(res.expected_return).all()
+    # a trial of mountain car whose episodes all fail alike has a zero gradient and stays
+    _assert_moved(res, _initial_params(cfg, tmp_path), every_trial=False)
+
+
+def _assert_moved(res, initial, every_trial=True):
+    """ρ left its start, in every trial or in one (session 41's audit: these runs passed with no
+    step taken)."""
+    moved = (res.params["eta"] != initial[0]).any(-1)
+    assert bool(moved.all() if every_trial else moved.any()), (res.params["eta"], initial[0])
 
 
 def test_gymnasium_env_through_torchrl_collector(tmp_path):
@@ -98,6 +107,7 @@ def test_gymnasium_env_through_torchrl_collector(tmp_path):
     res = train(cfg, run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, 3)  # linear policy on the 3-D observation
     assert torch.isfinite(res.expected_return).all() and res.expected_return.shape == (4, 2)
+    _assert_moved(res, _initial_params(cfg, tmp_path))
     assert (tmp_path / "learning_curve.png").exists()
 
 
