@@ -4,6 +4,7 @@
     python recipes/reproduce_all.py --quick            # the seconds-long smoke versions
     python recipes/reproduce_all.py --only fig4_1 table4_1
     python recipes/reproduce_all.py --update-figures   # also copy each <id>.png to docs/figures/
+    python recipes/reproduce_all.py --skip-done        # after an interruption: run only what is missing
 
 Each recipe runs as its own process (``recipes/<id>.py``) with its output in
 ``outputs/reproduce/<id>/``; a table of wall times and outcomes is printed at the end and written
@@ -35,12 +36,27 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _finished(summary_path: str, quick: bool) -> dict | None:
+    """The summary a finished recipe wrote, if it is there, readable and of this scale."""
+    try:
+        with open(summary_path) as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if summary.get("quick") is not bool(quick) or not isinstance(summary.get("wall_time_s"), (int, float)):
+        return None
+    return summary
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="run the smoke versions")
     p.add_argument("--only", nargs="*", help="recipe ids to run (default: all)")
     p.add_argument("--out", default=os.path.join("outputs", "reproduce"))
     p.add_argument("--update-figures", action="store_true", help="copy each <id>.png to docs/figures/")
+    p.add_argument("--skip-done", action="store_true",
+                   help="do not rerun a recipe whose <out>/<id>/<id>.json (written when it finishes) is there "
+                        "from a run at the same scale (--quick or not): continue an interrupted reproduction")
     a = p.parse_args(argv)
     ids = a.only or recipes()
     unknown = sorted(set(ids) - set(recipes()))
@@ -52,11 +68,16 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), f"hydra.run.dir={out}"]
         if a.quick:
             cmd.append("quick=true")
+        summary_path = os.path.join(out, f"{rid}.json")
+        done = _finished(summary_path, a.quick) if a.skip_done else None
+        if done is not None:
+            print(f"== {rid}: done earlier ({summary_path}), skipped", flush=True)
+            rows.append((rid, done["wall_time_s"], None, "done earlier (--skip-done): wall time of that run"))
+            continue
         print(f"== {rid}: {' '.join(cmd[1:])}", flush=True)
         t0, c0 = time.perf_counter(), _children_cpu()
         proc = subprocess.run(cmd, cwd=REPO)
         wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
-        summary_path = os.path.join(out, f"{rid}.json")
         if proc.returncode != 0 or not os.path.exists(summary_path):
             failed.append(rid)
             rows.append((rid, wall, cpu, "FAILED"))
@@ -70,9 +91,11 @@ def main(argv: list[str] | None = None) -> int:
                 if name.endswith(".png") and name.startswith(rid):
                     shutil.copy(os.path.join(out, name), os.path.join(REPO, "docs", "figures", name))
     lines = ["| recipe | wall time (process) | CPU time (user + system) | outcome |", "| --- | --- | --- | --- |"]
-    lines += [f"| {rid} | {wall:.1f} s | {cpu:.1f} s | {outcome} |" for rid, wall, cpu, outcome in rows]
-    total_wall, total_cpu = sum(r[1] for r in rows), sum(r[2] for r in rows)
-    lines.append(f"| **all** | {total_wall:.1f} s | {total_cpu:.1f} s | {len(rows) - len(failed)} of {len(rows)} ran |")
+    lines += [f"| {rid} | {wall:.1f} s | {'–' if cpu is None else f'{cpu:.1f} s'} | {outcome} |" for rid, wall, cpu, outcome in rows]
+    total_wall, total_cpu = sum(r[1] for r in rows), sum(r[2] or 0.0 for r in rows)
+    skipped = sum(r[2] is None for r in rows)
+    lines.append(f"| **all** | {total_wall:.1f} s | {total_cpu:.1f} s{' (this run)' if skipped else ''} | "
+                 f"{len(rows) - len(failed) - skipped} of {len(rows)} ran{f', {skipped} done earlier' if skipped else ''} |")
     table = "\n".join(lines)
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "summary.md"), "w") as f:
