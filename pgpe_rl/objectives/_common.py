@@ -265,7 +265,8 @@ def read_gaussian_records(
     check_record_batch(td, batch)
     raw = td.get(keys.features, None)
     if raw is None:
-        raise KeyError(f"records have no entry {keys.features!r} (features)")
+        raise KeyError(f"records have no entry {keys.features!r} (features); present: {sorted(map(str, td.keys(True, True)))} "
+                       "(records of episodes that end early hold their length and the trajectory statistics instead)")
     if raw.ndim != len(batch) + 3:
         raise ValueError(f"records entry {keys.features!r} must have shape [*B, n, T, ℓ]; got {list(raw.shape)}")
     t_len = raw.shape[-2]

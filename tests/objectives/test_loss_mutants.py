@@ -490,7 +490,10 @@ def test_read_gaussian_records_errors_name_the_key_and_the_shapes(gen):
             read_gaussian_records(records, keys, batch, 3, 2, D64)
         return err.value.args[0]
 
-    assert message(KeyError, td.exclude("features")) == "records have no entry 'features' (features)"
+    present = sorted(map(str, td.exclude("features").keys(True, True)))
+    assert message(KeyError, td.exclude("features")) == (
+        f"records have no entry 'features' (features); present: {present} (records of episodes that end early "
+        "hold their length and the trajectory statistics instead)")
     flat = td.clone()
     flat["features"] = torch.zeros(2, 6, 15, dtype=D64)
     assert message(ValueError, flat) == "records entry 'features' must have shape [*B, n, T, ℓ]; got [2, 6, 15]"
