@@ -108,6 +108,11 @@ def load_checkpoint(path: str) -> dict[str, Any]:
         with open(path, "rb") as f:
             state = torch.load(f, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises RuntimeError / UnpicklingError / EOFError variants
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if head and head != b"PK\x03\x04":  # torch.save writes a zip archive; a truncated one still starts so
+            raise CheckpointError(f"{path} is not a pgpe_rl checkpoint (not a file torch.save wrote; a run's "
+                                  "checkpoints are <run>/checkpoints/ckpt_*.pt)") from err
         raise CheckpointError(f"corrupt or truncated checkpoint {path}: {type(err).__name__}: {err}") from err
     if not isinstance(state, dict) or "format_version" not in state:
         raise CheckpointError(f"{path} is not a pgpe_rl checkpoint")

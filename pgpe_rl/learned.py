@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pgpe_rl.checkpoint import latest_checkpoint, load_checkpoint
+from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
 __all__ = ["LearnedPolicy", "can_render", "load_policy", "policy_from_state", "main"]
 
@@ -262,13 +262,24 @@ def parser():
     """``pgpe-eval``'s argument parser."""
     import argparse
 
+    def at_least(low: int):  # the argument's value checked as argparse parses it, before any work
+        def parse(text: str) -> int:
+            try:
+                value = int(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+            if value < low:
+                raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {value}")
+            return value
+        return parse
+
     parser = argparse.ArgumentParser(prog="pgpe-eval", description=main.__doc__)
     parser.add_argument("run", help="a run directory (its newest checkpoint) or a checkpoint file")
-    parser.add_argument("--trial", type=int, default=None, help="one trial (default: every trial)")
-    parser.add_argument("--episodes", type=int, default=10, help="fresh episodes per trial (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="the env's seed (default 0)")
+    parser.add_argument("--trial", type=at_least(0), default=None, help="one trial (default: every trial)")
+    parser.add_argument("--episodes", type=at_least(1), default=10, help="fresh episodes per trial (default 10)")
+    parser.add_argument("--seed", type=at_least(0), default=0, help="the env's seed (default 0)")
     parser.add_argument("--gif", default=None, help="env=gym or a reach task: write one episode of the trial (default 0) as a GIF")
-    parser.add_argument("--every", type=int, default=2, help="with --gif: every k-th frame (default 2)")
+    parser.add_argument("--every", type=at_least(1), default=2, help="with --gif: every k-th frame (default 2)")
     return parser
 
 
@@ -287,6 +298,6 @@ def _evaluate_run(args) -> None:
             print(f"trial {trial}: {float(r.mean()):.3f} ± {se:.3f}")
         if args.gif:
             print(f"wrote {first.save_animation(args.gif, seed=args.seed, every=args.every)}")
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, CheckpointError) as err:
         print(f"pgpe-eval: {type(err).__name__}: {err}", file=__import__("sys").stderr)
         raise SystemExit(1) from None

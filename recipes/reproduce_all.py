@@ -51,7 +51,7 @@ def _finished(summary_path: str, quick: bool) -> dict | None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="run the smoke versions")
-    p.add_argument("--only", nargs="*", help="recipe ids to run (default: all)")
+    p.add_argument("--only", nargs="+", metavar="ID", help="recipe ids to run (default: all)")
     p.add_argument("--out", default=os.path.join("outputs", "reproduce"))
     p.add_argument("--update-figures", action="store_true", help="copy each <id>.png to docs/figures/")
     p.add_argument("--skip-done", action="store_true",

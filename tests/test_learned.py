@@ -146,6 +146,30 @@ def test_the_console_script_prints_each_trials_mean_policy_return(point_run, cap
     assert not (tmp_path / "x.gif").exists()
 
 
+def test_the_console_scripts_bad_arguments_are_refused_before_any_work(point_run, capsys):
+    """--every 0 (a ZeroDivisionError after the evaluation, before session 41), --every −1 (an
+    error naming fps), --seed −1 (one not naming --seed), --episodes 0, --trial −1: argparse's
+    error naming the option, exit 2, nothing printed on stdout; a file that is not a checkpoint
+    (the run's config.yaml: a traceback of "pop from empty list" before) gets one line."""
+    import os
+
+    for argv, why in ((["--every", "0"], "argument --every: must be ≥ 1, got 0"),
+                      (["--every", "-1"], "argument --every: must be ≥ 1, got -1"),
+                      (["--seed", "-1"], "argument --seed: must be ≥ 0, got -1"),
+                      (["--episodes", "0"], "argument --episodes: must be ≥ 1, got 0"),
+                      (["--trial", "-1"], "argument --trial: must be ≥ 0, got -1"),
+                      (["--episodes", "two"], "argument --episodes: expected an integer, got 'two'")):
+        with pytest.raises(SystemExit) as stop:
+            main([point_run, *argv])
+        captured = capsys.readouterr()
+        assert stop.value.code == 2 and why in captured.err and not captured.out, (argv, captured)
+    with pytest.raises(SystemExit) as stop:
+        main([os.path.join(point_run, "config.yaml")])
+    captured = capsys.readouterr()
+    assert stop.value.code == 1 and "config.yaml is not a pgpe_rl checkpoint (not a file torch.save wrote" in captured.err
+    assert "Traceback" not in captured.err
+
+
 class _Drift:
     """A 1-D drift task without rendering: its ``__init__`` takes no ``render_mode``."""
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -60,6 +61,38 @@ def toy_returns(theta: torch.Tensor, horizon: int, gamma: float, seed: int) -> t
     return collect_linear(env, IdentityFeatures(1), theta, horizon=horizon, gamma=gamma).returns
 
 
+#: A recipe's sizes: counts of runs, episodes, iterations, samples, ... (each must be ≥ 1).
+COUNT_KEYS = frozenset({
+    "iterations", "horizon", "episodes", "runs", "trials", "n_samples", "eval_episodes", "true_samples", "eval_every",
+    "probes", "seeds", "repetitions", "repeats", "reference_episodes", "grid_episodes", "final_episodes", "bootstrap",
+    "bins", "frame_width", "frame_height",
+})
+
+
+def check_recipe_config(cfg: DictConfig, module: Any = None) -> None:
+    """The values Hydra's schema cannot check, before the recipe runs: every size (``COUNT_KEYS``)
+    ≥ 1, and each of ``methods`` a name of the recipe module's table of methods (``METHODS`` or
+    ``TOY_METHODS``, where it has one; the recipes over training configs check the algo names
+    themselves). Before session 41 ``runs=0`` failed deep inside ("num_envs must be a positive
+    int") and an unknown method with a bare ``KeyError``.
+
+    Raises:
+        ValueError: naming the key and the value.
+    """
+    for key in sorted(COUNT_KEYS & set(cfg.keys())):
+        value = cfg[key]
+        if isinstance(value, int) and not isinstance(value, bool) and value < 1:
+            raise ValueError(f"{key}={value!r}: must be ≥ 1")
+    table = next((getattr(module, name) for name in ("METHODS", "TOY_METHODS") if hasattr(module, name)), None)
+    if table is not None and "methods" in cfg:
+        unknown = [m for m in cfg.methods if m not in table]
+        if unknown:
+            raise ValueError(f"methods={list(cfg.methods)!r}: {', '.join(map(repr, unknown))} is not a method of this recipe; "
+                             f"it knows {', '.join(map(repr, table))}")
+        if not cfg.methods:
+            raise ValueError("methods=[]: name at least one method")
+
+
 def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str], dict[str, Any]]) -> Callable[[], None]:
     """The Hydra app of a recipe: primary config ``configs/experiment/<id>.yaml`` (its defaults:
     ``/<id>_schema``, ``_recipe``), typed by the dataclass ``schema``;
@@ -79,6 +112,11 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         def _app(cfg: DictConfig) -> None:
             from hydra.core.hydra_config import HydraConfig
 
+            try:
+                check_recipe_config(cfg, sys.modules.get(run.__module__))
+            except ValueError as err:  # the error alone, as pgpe-train refuses a config
+                sys.stderr.write(f"ValueError: {err}\n")
+                raise SystemExit(1) from None
             out = cfg.out_dir or HydraConfig.get().runtime.output_dir
             os.makedirs(out, exist_ok=True)
             t0 = time.perf_counter()

@@ -65,3 +65,28 @@ def test_quick_recipe_writes_csv_png_json(tmp_path, rid, request):
     summary = json.loads((out / f"{rid}.json").read_text())
     # the JSON reports its wall time (REPRODUCTION.md quotes it); its value is not tested
     assert summary["quick"] is True and isinstance(summary["wall_time_s"], (int, float))
+
+
+def test_a_recipes_sizes_and_methods_are_checked_before_it_runs(tmp_path):
+    """``runs=0`` failed deep inside ("num_envs must be a positive int") and an unknown method with a
+    bare KeyError before session 41: now one line naming the key, exit 1, and no recipe output."""
+    import pytest
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.experiments import fig3_1, fig4_4
+    from pgpe_rl.experiments.common import check_recipe_config
+
+    with pytest.raises(ValueError, match=r"runs=0: must be ≥ 1"):
+        check_recipe_config(OmegaConf.create({"runs": 0, "episodes": 5, "seed": 0}), fig3_1)
+    with pytest.raises(ValueError, match=r"n_samples=-2: must be ≥ 1"):
+        check_recipe_config(OmegaConf.create({"n_samples": -2}), fig4_4)
+    with pytest.raises(ValueError, match=r"'FOO' is not a method of this recipe; it knows 'REINFORCE', "):
+        check_recipe_config(OmegaConf.create({"methods": ["PGPE", "FOO"]}), fig3_1)
+    with pytest.raises(ValueError, match=r"'REINFORCE' is not a method of this recipe; it knows 'PGPE', 'PGPE-OB', 'NIW-PGPE'"):
+        check_recipe_config(OmegaConf.create({"methods": ["REINFORCE"]}), fig4_4)  # the toy's reuse methods
+    check_recipe_config(OmegaConf.create({"runs": 1, "seed": 0, "methods": ["PGPE-OB"]}), fig3_1)
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "recipes", "fig3_1.py"), "runs=0", f"hydra.run.dir={out}"],
+                          cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == "ValueError: runs=0: must be ≥ 1", proc.stderr
+    assert not (out / "fig3_1.csv").exists() and not (out / "fig3_1.json").exists()

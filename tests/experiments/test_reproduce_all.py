@@ -44,3 +44,12 @@ def test_skip_done_runs_only_the_recipes_without_a_summary_of_this_scale(tmp_pat
     launched.clear()  # without the flag every recipe runs again
     assert mod.main(["--quick", "--out", str(out), "--only", *ids]) == 0
     assert launched == ids
+
+
+def test_only_without_ids_is_an_error_not_every_recipe(capsys):
+    """``--only`` with nothing after it ran every recipe (17 minutes at full scale) before session 41."""
+    import pytest
+
+    with pytest.raises(SystemExit) as stop:
+        _module().main(["--quick", "--only"])
+    assert stop.value.code == 2 and "argument --only: expected at least one argument" in capsys.readouterr().err
