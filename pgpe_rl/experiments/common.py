@@ -93,6 +93,21 @@ def check_recipe_config(cfg: DictConfig, module: Any = None) -> None:
             raise ValueError("methods=[]: name at least one method")
 
 
+def check_quick_overrides(cfg: DictConfig, module: Any, overrides: Sequence[str], experiment_id: str) -> None:
+    """``quick=true`` runs the recipe's smoke sizes (its module's ``QUICK_FIXES``): a size given
+    beside it on the command line would not be used, so it is refused, naming it. Before session
+    41 ``fig4_4 quick=true seeds=3`` ran the 20 smoke seeds and saved ``seeds: 3``."""
+    fixed = set(getattr(module, "QUICK_FIXES", ()))
+    if not cfg.quick or not fixed:
+        return
+    given = [o for o in overrides if o.lstrip("+~").split("=", 1)[0] in fixed]
+    if given:
+        raise ValueError(
+            f"quick=true runs {experiment_id}'s smoke sizes ({', '.join(sorted(fixed))} fixed): {' '.join(given)} would not "
+            "be used; drop quick=true to set them"
+        )
+
+
 def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str], dict[str, Any]]) -> Callable[[], None]:
     """The Hydra app of a recipe: primary config ``configs/experiment/<id>.yaml`` (its defaults:
     ``/<id>_schema``, ``_recipe``), typed by the dataclass ``schema``;
@@ -112,8 +127,10 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         def _app(cfg: DictConfig) -> None:
             from hydra.core.hydra_config import HydraConfig
 
+            module = sys.modules.get(run.__module__)
             try:
-                check_recipe_config(cfg, sys.modules.get(run.__module__))
+                check_recipe_config(cfg, module)
+                check_quick_overrides(cfg, module, HydraConfig.get().overrides.task, experiment_id)
             except ValueError as err:  # the error alone, as pgpe-train refuses a config
                 sys.stderr.write(f"ValueError: {err}\n")
                 raise SystemExit(1) from None
@@ -126,6 +143,9 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
             with open(os.path.join(out, f"{experiment_id}.json"), "w") as f:
                 json.dump(summary, f, indent=2, default=float)
             with open(os.path.join(out, f"{experiment_id}.yaml"), "w") as f:
+                fixed = getattr(module, "QUICK_FIXES", ())
+                if cfg.quick and fixed:  # the file says which of its values the run did not use
+                    f.write(f"# quick=true: {', '.join(fixed)} were the recipe's smoke sizes, not the values below\n")
                 f.write(OmegaConf.to_yaml(cfg))
             print(f"{experiment_id}: {wall:.1f} s; wrote {out}/{experiment_id}.csv, .png, .json")
 

@@ -51,6 +51,9 @@ class Fig32Config:
     methods: list[str] = field(default_factory=lambda: list(METHODS))
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('repetitions', 'probes', 'iterations')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     with one_thread():  # small tensors on a shared 2-core machine: one thread is far faster
         return _run(cfg, out)

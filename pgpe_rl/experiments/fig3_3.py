@@ -46,6 +46,9 @@ class Fig33Config:
     near: float = 0.2  # a path "is at the maximum" when its final (η, τ) is within this distance
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('runs', 'iterations', 'grid')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     with one_thread():  # small tensors on a shared 2-core machine: one thread is far faster
         return _run(cfg, out)

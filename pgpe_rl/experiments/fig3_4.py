@@ -44,6 +44,9 @@ class Fig34Config:
     methods: list[str] = field(default_factory=lambda: ["REINFORCE", "REINFORCE-OB", "PGPE", "PGPE-MB", "PGPE-OB"])
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('runs', 'iterations', 'episodes')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     with one_thread():  # small tensors on a shared 2-core machine: one thread is far faster
         return _run(cfg, out)

@@ -63,6 +63,9 @@ def _compose(overrides: list[str]) -> DictConfig:
         return compose("config", overrides=overrides)
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('trials', 'episodes', 'eval_episodes', 'iterations', 'eval_every')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     with one_thread():  # small tensors on a shared 2-core machine: one thread is far faster
         return _run(cfg, out)

@@ -80,6 +80,9 @@ def _stats(g: torch.Tensor, ref: torch.Tensor, ref_var: torch.Tensor) -> tuple[f
     )
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('trials', 'iterations', 'true_samples')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     m, iters, n_true = (200, 4, 1000) if cfg.quick else (cfg.trials, cfg.iterations, cfg.true_samples)
     n, dt = cfg.n_samples, torch.float64

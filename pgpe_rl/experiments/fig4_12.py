@@ -26,6 +26,7 @@ from omegaconf import DictConfig
 from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
 from pgpe_rl.experiments.reach_report import reach_report
 from pgpe_rl.experiments.reaching import (
+    QUICK_FIXES,
     ReachingConfig,
     learned_policy_film,
     train_and_report,

@@ -50,6 +50,9 @@ class Fig42Config:
 TRUE_PATH = "true-gradient path"  # the Fig. 4.1-protocol series
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('runs', 'iterations', 'true_samples')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     runs, iters, n_true = (4, 5, 500) if cfg.quick else (cfg.runs, cfg.iterations, cfg.true_samples)
     dt = torch.float64

@@ -75,6 +75,9 @@ def interpolate(grid: torch.Tensor, eta_axis: torch.Tensor, tau_axis: torch.Tens
     return (1 - a) * (1 - b) * g(0, 0) + a * (1 - b) * g(1, 0) + (1 - a) * b * g(0, 1) + a * b * g(1, 1)
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('repeats', 'settings', 'grid_episodes', 'final_episodes')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     dt = torch.float64
     if cfg.quick:

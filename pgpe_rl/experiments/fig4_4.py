@@ -55,6 +55,9 @@ class Fig44Config:
     bins: int = 12  # histogram bins over [−180, 180]
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('seeds', 'true_samples')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     seeds, n_true = (20, 1000) if cfg.quick else (cfg.seeds, cfg.true_samples)
     dt = torch.float64

@@ -61,6 +61,9 @@ def compose_train_config(overrides: list[str]) -> DictConfig:
         return compose("config", overrides=overrides)
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('runs', 'iterations', 'eval_episodes')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     from pgpe_rl.train import train
 

@@ -55,6 +55,9 @@ def _label(name: str) -> str:
     return name.replace("R3", "R³")
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('trials', 'iterations', 'eval_every', 'eval_episodes')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     if cfg.quick:
         trials, iterations, eval_every, eval_episodes = 2, 3, 3, 5

@@ -107,6 +107,10 @@ class ReachingConfig:
     trace_iterations: list[int] = field(default_factory=list)
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (:func:`scaled`).
+QUICK_FIXES = ("iterations", "trials", "eval_episodes", "eval_every", "film_steps", "trace_iterations", "frame_width",
+               "frame_height")
+
 def scaled(cfg: DictConfig) -> dict[str, Any]:
     """The run's sizes: the config's, or a seconds-long version with ``quick=true``."""
     if not cfg.quick:

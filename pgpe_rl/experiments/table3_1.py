@@ -59,6 +59,9 @@ def _true_gradient(family: str, mean: float, std: float, horizon: int, gamma: fl
     return g.eta.item(), g.tau.item()
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('runs', 'episodes', 'reference_episodes')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     with one_thread():  # small tensors on a shared 2-core machine: one thread is far faster
         return _run(cfg, out)

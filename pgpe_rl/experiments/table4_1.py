@@ -54,6 +54,9 @@ def _block_var(g: torch.Tensor) -> torch.Tensor:
     return g.var(-2).sum(-1)
 
 
+#: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
+QUICK_FIXES = ('trials', 'bootstrap')
+
 def run(cfg: DictConfig, out: str) -> dict[str, Any]:
     m, boot = (20, 200) if cfg.quick else (cfg.trials, cfg.bootstrap)
     n = cfg.n_samples

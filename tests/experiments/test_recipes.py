@@ -90,3 +90,27 @@ def test_a_recipes_sizes_and_methods_are_checked_before_it_runs(tmp_path):
                           cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
     assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == "ValueError: runs=0: must be ≥ 1", proc.stderr
     assert not (out / "fig3_1.csv").exists() and not (out / "fig3_1.json").exists()
+
+
+@pytest.mark.parametrize("rid", RECIPES)
+def test_quick_refuses_the_sizes_it_replaces_and_names_only_fields_of_the_recipe(rid):
+    """``quick=true seeds=3`` ran fig4_4's 20 smoke seeds and saved ``seeds: 3`` before session 41.
+    Each recipe's QUICK_FIXES (the sizes its smoke version replaces) are fields of its config, and
+    one of them beside quick=true is refused naming it; other settings (the seed) pass."""
+    import dataclasses
+    import importlib
+
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.experiments.common import check_quick_overrides
+
+    module = importlib.import_module(f"pgpe_rl.experiments.{rid}")
+    fixed = module.QUICK_FIXES
+    fields = {f.name for obj in vars(module).values() if dataclasses.is_dataclass(obj) and isinstance(obj, type)
+              for f in dataclasses.fields(obj)}
+    assert fixed and set(fixed) <= fields, (rid, set(fixed) - fields)
+    quick, full = OmegaConf.create({"quick": True}), OmegaConf.create({"quick": False})
+    with pytest.raises(ValueError, match=rf"quick=true runs {rid}'s smoke sizes .*: {fixed[0]}=3 would not be used"):
+        check_quick_overrides(quick, module, ["quick=true", f"{fixed[0]}=3", "seed=1"], rid)
+    check_quick_overrides(quick, module, ["quick=true", "seed=1"], rid)
+    check_quick_overrides(full, module, [f"{fixed[0]}=3"], rid)
