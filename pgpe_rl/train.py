@@ -956,7 +956,7 @@ class ValidateFirst(Callback):
                 changes = resume_overrides(OmegaConf.to_container(config.hydra.overrides.task, resolve=False))
                 extend_resumed(saved, _CHECKED[str(job.resume)][1], changes, str(job.resume))
             else:
-                check_new_run_dir(str(job.out_dir or config.hydra.run.dir), "hydra.run.dir")
+                check_new_run_dir(str(job.out_dir or config.hydra.run.dir), "out_dir" if job.out_dir else "hydra.run.dir")
         except _REFUSED as err:
             _refuse(err)
         if job.resume:
@@ -964,6 +964,11 @@ class ValidateFirst(Callback):
             with read_write(config.hydra), open_dict(config.hydra):
                 config.hydra.run.dir = str(job.resume)
                 config.hydra.output_subdir = None
+        elif job.out_dir:
+            # the run's one directory: Hydra's .hydra/ and log go there too, not into a second
+            # directory under outputs/ (before session 41)
+            with read_write(config.hydra), open_dict(config.hydra):
+                config.hydra.run.dir = str(job.out_dir)
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         from hydra.core.global_hydra import GlobalHydra
@@ -980,6 +985,12 @@ class ValidateFirst(Callback):
                     with open_dict(sweep_cfg):
                         sweep_cfg.hydra.job.num = num  # as Hydra's launcher sets it
                     where = str(job_cfg.out_dir or os.path.join(sweep_cfg.hydra.sweep.dir, str(sweep_cfg.hydra.sweep.subdir)))
+                    if where in dirs and job_cfg.out_dir:
+                        raise RunDirectoryError(
+                            f"out_dir={job_cfg.out_dir} puts the jobs {' '.join(dirs[where])} and {' '.join(job)} in one "
+                            "directory: the second would overwrite the first; a sweep gives each job its own "
+                            "(drop out_dir, or make it differ per job, e.g. with ${hydra.job.num})"
+                        )
                     if where in dirs:
                         raise RunDirectoryError(
                             f"hydra.sweep.subdir={OmegaConf.to_container(config.hydra.sweep)['subdir']!r} puts the jobs "
@@ -987,7 +998,7 @@ class ValidateFirst(Callback):
                             "overwrite the first; make it differ per job (e.g. with ${hydra.job.num})"
                         )
                     dirs[where] = job
-                    check_new_run_dir(where, "hydra.sweep.dir/subdir")
+                    check_new_run_dir(where, "out_dir" if job_cfg.out_dir else "hydra.sweep.dir/subdir")
             except _REFUSED as err:
                 _refuse(err, job)
 

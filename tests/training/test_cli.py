@@ -237,3 +237,17 @@ def test_a_setting_beside_resume_is_refused_unless_it_is_iterations_or_progress(
         cfg = compose("config", overrides=[f"resume={run_dir}", "iterations=5", "logger.progress=false"],
                       return_hydra_config=True)
     ValidateFirst().on_run_start(config=cfg)  # passes: the run goes on to 5 iterations
+
+
+def test_out_dir_is_the_runs_one_directory(tmp_path):
+    """``out_dir=X``: Hydra's .hydra/ and log go to X with the run's files; before session 41 they
+    went to a second directory under outputs/ (and a refusal named hydra.run.dir, not out_dir)."""
+    out = tmp_path / "run"
+    p = cli([*TOY, f"out_dir={out}"], cwd=str(tmp_path))
+    text, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, text
+    assert (out / ".hydra" / "config.yaml").exists() and (out / "config.yaml").exists() and (out / "checkpoints").is_dir()
+    assert not (tmp_path / "outputs").exists(), sorted(os.listdir(tmp_path / "outputs"))
+    p = cli([*TOY, "seed=1", f"out_dir={out}"], cwd=str(tmp_path))
+    text, _ = p.communicate(timeout=600)
+    assert p.returncode == 1 and f"RunDirectoryError: out_dir {out} already holds a run" in text, text
