@@ -118,8 +118,9 @@ def _set_nested_batch_dims(rows: TensorDictBase, dims: list | None) -> None:
             continue  # dropped on load (keep_trajectories=False)
         value = rows.get(key)
         parent = rows if len(path) == 1 else rows.get(_key_of(list(path[:-1])))
-        leaf_shape = next(iter(value.values(include_nested=True, leaves_only=True))).shape
-        value.batch_size = leaf_shape[: parent.batch_dims + int(extra)]
+        leaf = next(iter(value.values(include_nested=True, leaves_only=True)), None)
+        if leaf is not None:  # an entry without leaves keeps the batch it has
+            value.batch_size = leaf.shape[: parent.batch_dims + int(extra)]
 
 
 def _key_path(key: NestedKey) -> list[str]:
@@ -269,7 +270,7 @@ class EpisodeStore(TensorDictReplayBuffer):
         """Drop every record and the schema, the θ dimension read from the first records included
         (a ``theta_dim`` given to the constructor stays)."""
         self._clear()
-        self.theta_dim = self._theta_dim_given
+        self.theta_dim = getattr(self, "_theta_dim_given", None)
 
     def __len__(self) -> int:
         """Number of records per trial in the window (n)."""
