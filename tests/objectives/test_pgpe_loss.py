@@ -822,7 +822,13 @@ def test_bad_input_is_refused_on_every_option_combination(gen, fault, baseline, 
     td = _records(gen, hp)
     loss = PGPELoss(hp, baseline=baseline, symmetric=symmetric, weighting=weighting, truncation=truncation,
                     self_normalize=self_normalize, leave_one_out=loo)
-    loss(td)  # one good call: the moving average holds a value
+    _assert_refused_before_any_change(loss, hp, td, fault)
+
+
+def _assert_refused_before_any_change(loss, hp, td, fault):
+    """One good call (the moving average then holds a value), the fault, then: the ValueError it
+    must give, no gradient written, the moving average as it was."""
+    loss(td)
     state = loss.moving_baseline.clone()
     match = _fault(fault, hp, td)
     with pytest.raises(ValueError, match=match):
@@ -846,14 +852,7 @@ def test_bad_input_is_refused_with_the_other_options(gen, fault, kwargs):
     into a finite rank), the natural gradient, the mixture proposal and the max-ESS window."""
     hp = _hp(gen)
     td = _with_samplers(gen, hp)
-    loss = PGPELoss(hp, **kwargs)
-    loss(td)
-    state = loss.moving_baseline.clone()
-    match = _fault(fault, hp, td)
-    with pytest.raises(ValueError, match=match):
-        loss(td)["loss_pgpe"].backward()
-    assert hp.eta.grad is None and hp.tau.grad is None
-    assert torch.equal(loss.moving_baseline, state) or (state.isnan().all() and loss.moving_baseline.isnan().all())
+    _assert_refused_before_any_change(PGPELoss(hp, **kwargs), hp, td, fault)
 
 
 @pytest.mark.parametrize("dtype", [torch.bool, torch.complex128])
