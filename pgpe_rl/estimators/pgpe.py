@@ -19,12 +19,7 @@ from typing import NamedTuple
 
 import torch
 
-from pgpe_rl.estimators._checks import (
-    check_hyper_params,
-    check_per_sample,
-    check_returns,
-    check_samples,
-)
+from pgpe_rl.estimators._checks import check_inputs, check_per_sample
 from pgpe_rl.estimators.baselines import (
     BaselineLike,
     advantage_coefficients,
@@ -61,9 +56,7 @@ class RhoGradient(NamedTuple):
 
 
 def _validate(theta, returns, eta, tau, log_weights=None) -> int:
-    check_hyper_params(eta, tau)
-    n = check_samples(theta, eta)
-    check_returns(returns, eta.shape[:-1], n)
+    n = check_inputs(theta, returns, eta, tau)
     if log_weights is not None:
         check_per_sample("log_weights", log_weights, eta.shape[:-1], n)
     return n
