@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 __all__ = ["recipe_main", "write_csv", "save_figure", "toy_returns", "experiment_figure", "compose_train_config"]
@@ -108,14 +109,51 @@ def check_quick_overrides(cfg: DictConfig, module: Any, overrides: Sequence[str]
         )
 
 
+_RECIPE_MODULES: dict[str, Any] = {}
+
+
+def _refuse_recipe(err: ValueError) -> None:
+    """Stop a recipe with the error alone on stderr and exit status 1, as pgpe-train refuses a config."""
+    sys.stderr.write(f"ValueError: {err}\nNothing was written: the config is checked before any run directory is made.\n")
+    raise SystemExit(1) from None
+
+
+class RecipeFirst(Callback):
+    """The Hydra callback of the recipes (``hydra.callbacks`` in ``configs/experiment/_recipe.yaml``):
+    a recipe's sizes, methods and quick overrides are checked before Hydra makes its run directory,
+    so a refusal leaves nothing behind; and ``out_dir=<dir>`` is the run's one directory (Hydra's
+    ``.hydra/`` goes there too; before session 42 it went to a second directory under ``outputs/``),
+    as for pgpe-train."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from omegaconf import read_write
+
+        experiment_id = str(config.hydra.job.config_name).rsplit("/", 1)[-1]
+        job = OmegaConf.create(OmegaConf.to_container(config, resolve=False))
+        with open_dict(job):
+            job.pop("hydra", None)
+        module = _RECIPE_MODULES.get(experiment_id)
+        try:
+            check_recipe_config(job, module)
+            check_quick_overrides(job, module, list(config.hydra.overrides.task), experiment_id)
+        except ValueError as err:
+            _refuse_recipe(err)
+        if job.get("out_dir"):
+            with read_write(config.hydra), open_dict(config.hydra):
+                config.hydra.run.dir = str(job.out_dir)
+
+
 def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str], dict[str, Any]]) -> Callable[[], None]:
     """The Hydra app of a recipe: primary config ``configs/experiment/<id>.yaml`` (its defaults:
     ``/<id>_schema``, ``_recipe``), typed by the dataclass ``schema``;
     ``run(cfg, out_dir)`` writes ``<id>.csv`` and ``<id>.png`` and returns headline numbers,
-    which are written with the wall time to ``<id>.json``."""
+    which are written with the wall time to ``<id>.json``. Its config is checked first
+    (:class:`RecipeFirst`)."""
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name=f"{experiment_id}_schema", node=schema)
+    module = sys.modules.get(run.__module__)
+    _RECIPE_MODULES[experiment_id] = module
 
     def main() -> None:
         import hydra
@@ -127,13 +165,6 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         def _app(cfg: DictConfig) -> None:
             from hydra.core.hydra_config import HydraConfig
 
-            module = sys.modules.get(run.__module__)
-            try:
-                check_recipe_config(cfg, module)
-                check_quick_overrides(cfg, module, HydraConfig.get().overrides.task, experiment_id)
-            except ValueError as err:  # the error alone, as pgpe-train refuses a config
-                sys.stderr.write(f"ValueError: {err}\n")
-                raise SystemExit(1) from None
             out = cfg.out_dir or HydraConfig.get().runtime.output_dir
             os.makedirs(out, exist_ok=True)
             t0 = time.perf_counter()

@@ -49,10 +49,13 @@ def test_quick_recipe_writes_csv_png_json(tmp_path, rid, request):
     if rid == OWN_PROCESS:
         out = tmp_path / rid
         proc = subprocess.run(
-            [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), "quick=true", f"hydra.run.dir={out}"],
+            [sys.executable, os.path.join(REPO, "recipes", f"{rid}.py"), "quick=true", f"out_dir={out}"],
             cwd=str(tmp_path), capture_output=True, text=True, timeout=600,
         )
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        # out_dir=<dir> is the run's one directory: Hydra's .hydra/ there too, nothing under
+        # outputs/ (before session 42 Hydra's files went to outputs/experiment/<id>/<time>)
+        assert (out / ".hydra" / "config.yaml").exists() and sorted(p.name for p in tmp_path.iterdir()) == [rid]
     else:
         root, outcomes, log = request.getfixturevalue("shared_run")
         assert rid in outcomes, f"{rid} did not run; the recipes' process ended with: {log}"
@@ -86,10 +89,11 @@ def test_a_recipes_sizes_and_methods_are_checked_before_it_runs(tmp_path):
         check_recipe_config(OmegaConf.create({"methods": ["REINFORCE"]}), fig4_4)  # the toy's reuse methods
     check_recipe_config(OmegaConf.create({"runs": 1, "seed": 0, "methods": ["PGPE-OB"]}), fig3_1)
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, os.path.join(REPO, "recipes", "fig3_1.py"), "runs=0", f"hydra.run.dir={out}"],
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "recipes", "fig3_1.py"), "runs=0", f"out_dir={out}"],
                           cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == "ValueError: runs=0: must be ≥ 1", proc.stderr
-    assert not (out / "fig3_1.csv").exists() and not (out / "fig3_1.json").exists()
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-2] == "ValueError: runs=0: must be ≥ 1", proc.stderr
+    # checked before Hydra makes a directory (session 42: before, .hydra/ was left in the run directory)
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("rid", RECIPES)
