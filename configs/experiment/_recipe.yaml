@@ -9,6 +9,7 @@ hydra:
     dir: outputs/${hydra:job.config_name}/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false
+    name: ${pgpe_rl_recipe_id:${hydra:job.config_name}}  # the log is <id>.log (Hydra's default name here was common.log)
   callbacks:
     # sizes, methods and quick overrides checked before Hydra makes a directory; out_dir=<dir> is the run directory
     recipe_first:

@@ -152,6 +152,8 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name=f"{experiment_id}_schema", node=schema)
+    if not OmegaConf.has_resolver("pgpe_rl_recipe_id"):  # _recipe.yaml's hydra.job.name: experiment/<id> -> <id>
+        OmegaConf.register_new_resolver("pgpe_rl_recipe_id", lambda name: str(name).rsplit("/", 1)[-1])
     module = sys.modules.get(run.__module__)
     _RECIPE_MODULES[experiment_id] = module
 

@@ -56,6 +56,7 @@ def test_quick_recipe_writes_csv_png_json(tmp_path, rid, request):
         # out_dir=<dir> is the run's one directory: Hydra's .hydra/ there too, nothing under
         # outputs/ (before session 42 Hydra's files went to outputs/experiment/<id>/<time>)
         assert (out / ".hydra" / "config.yaml").exists() and sorted(p.name for p in tmp_path.iterdir()) == [rid]
+        assert (out / f"{rid}.log").exists()  # Hydra's log named after the recipe (it was common.log)
     else:
         root, outcomes, log = request.getfixturevalue("shared_run")
         assert rid in outcomes, f"{rid} did not run; the recipes' process ended with: {log}"
