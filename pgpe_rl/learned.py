@@ -168,8 +168,9 @@ class LearnedPolicy:
                        every: int = 1, horizon: int | None = None, size: tuple[int, int] | None = None) -> Path:
         """:meth:`frames` as an animated GIF at ``path``, every ``every``-th frame, played in real
         time by default (``fps``: the task's ``render_fps``, else 30), resized to ``size`` (W, H) if given."""
-        from pgpe_rl.envs.render import MAX_GIF_FPS, save_animation
+        from pgpe_rl.envs.render import MAX_GIF_FPS, check_gif_path, save_animation
 
+        check_gif_path(path)  # before the episode is rendered
         frames = self.frames(seed, horizon)
         if fps is None and str(self.cfg.env.name).startswith("reach_"):
             from pgpe_rl.trainers.video import FPS
@@ -285,6 +286,10 @@ def parser():
 
 def _evaluate_run(args) -> None:
     try:
+        if args.gif:
+            from pgpe_rl.envs.render import check_gif_path
+
+            check_gif_path(args.gif, "--gif")  # before the run is loaded and evaluated
         first = load_policy(args.run, 0 if args.trial is None else args.trial)
         if args.gif and not can_render(first.cfg.env.name):  # before the evaluation, not after it
             raise ValueError(f"--gif renders env=gym and the reach tasks; this run's env.name is {str(first.cfg.env.name)!r}")

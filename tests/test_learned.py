@@ -125,6 +125,9 @@ def test_a_normalised_gym_policy_applies_its_trials_map_and_renders(tmp_path):
     assert frames.dtype == np.uint8 and frames.ndim == 4 and 2 <= frames.shape[0] <= 5 and frames.shape[-1] == 3
     assert frames.any()
     path = policy.save_animation(tmp_path / "ip.gif", seed=0, horizon=4, size=(96, 96))
+    with pytest.raises(ValueError, match=r"path='.*ip\.mp4': the animation is written as a GIF"):
+        policy.save_animation(tmp_path / "ip.mp4", seed=0, horizon=4)
+    assert not (tmp_path / "ip.mp4").exists()
     with Image.open(path) as gif:
         assert gif.size == (96, 96) and gif.n_frames == frames.shape[0]
 
@@ -138,12 +141,14 @@ def test_the_console_script_prints_each_trials_mean_policy_return(point_run, cap
     main([point_run, "--trial", "1", "--episodes", "1"])
     assert capsys.readouterr().out.splitlines()[1:] == [f"trial 1: {float(want[1][0]):.3f} ± 0.000"]
     for argv, why in (([point_run, "--gif", str(tmp_path / "x.gif")], "--gif renders env=gym and the reach tasks; this run's env.name is 'torchrl'"),
+                      # a GIF written into x.png before session 42
+                      ([point_run, "--gif", str(tmp_path / "x.png")], "x.png': the animation is written as a GIF; give a file name ending in .gif"),
                       ([str(tmp_path / "none")], "neither a run directory nor a checkpoint file"),
                       ([point_run, "--trial", "5"], "trial must be an int in [0, 2)")):
         with pytest.raises(SystemExit) as stop:
             main(argv)
         assert stop.value.code == 1 and why in capsys.readouterr().err
-    assert not (tmp_path / "x.gif").exists()
+    assert not (tmp_path / "x.gif").exists() and not (tmp_path / "x.png").exists()
 
 
 def test_the_console_scripts_bad_arguments_are_refused_before_any_work(point_run, capsys):
@@ -226,7 +231,7 @@ def test_a_task_whose_renderer_is_not_installed_gets_one_line_from_the_console_s
     assert out.err.strip().splitlines() == [
         f"pgpe-eval: ValueError: env.id='{env_id}' cannot be rendered: its render() needs a package that is not "
         'installed: pygame is not installed, run `pip install "gymnasium[classic-control]"`']
-    assert not (tmp_path / "x.gif").exists()
+    assert not (tmp_path / "x.gif").exists() and not (tmp_path / "x.png").exists()
 
 
 @pytest.mark.parametrize(("takes_render_mode", "why"), [

@@ -230,6 +230,12 @@ def animation_bytes(
     return buf.getvalue()
 
 
+def check_gif_path(path: str | Path, field: str = "path") -> None:
+    """Refuse a file name that does not end in ``.gif`` (what :func:`save_animation` writes), naming ``field``."""
+    if Path(path).suffix.lower() != ".gif":
+        raise ValueError(f"{field}={str(path)!r}: the animation is written as a GIF; give a file name ending in .gif")
+
+
 def save_animation(
     frames: np.ndarray,
     path: str | Path,
@@ -240,7 +246,9 @@ def save_animation(
     colors: int = 128,
 ) -> Path:
     """Save ``frames`` (``[T, H, W, 3]`` uint8) as an animated, looping GIF at ``path``; the
-    arguments are :func:`animation_bytes`'. Returns the path."""
+    arguments are :func:`animation_bytes`'. Returns the path. ``path`` must end in ``.gif``: the
+    data is a GIF whatever the name says (a ``.png`` or ``.mp4`` path got GIF bytes before session 42)."""
+    check_gif_path(path)
     data = animation_bytes(frames, fps, every=every, size=size, colors=colors)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
