@@ -171,17 +171,21 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
     Args:
         eta: the hyper-policy's η parameter; tau: its τ parameter (read for the metric, and
             stepped too unless ``step_tau=False``, e.g. when τ has its own optimizer).
-        lr: c. trial_dims: leading dims indexing independent trials (each its own norm).
+        lr: c. trial_dims: leading dims indexing independent trials (each its own norm); it can
+            only be ``eta.ndim - 1`` (η is ``[*B, d]``), which is its default (``None``; before
+            session 42 the default was 0, refused for a batched η).
         average: β of the direction average, 0 ≤ β < 1 (0: the step of the gradient alone).
     """
 
-    def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int = 0, step_tau: bool = True,
-                 average: float = 0.0):
+    def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int | None = None,
+                 step_tau: bool = True, average: float = 0.0):
         if not lr > 0:
             raise ValueError(f"lr (the step length c in the Fisher metric) must be > 0; got {lr!r}")
         if eta.shape != tau.shape:
             raise ValueError(f"eta and tau must have the same shape; got {tuple(eta.shape)} and {tuple(tau.shape)}")
-        if trial_dims != eta.ndim - 1:
+        if trial_dims is None:
+            trial_dims = eta.ndim - 1
+        if isinstance(trial_dims, bool) or trial_dims != eta.ndim - 1:
             raise ValueError(f"trial_dims must be eta.ndim - 1 = {eta.ndim - 1} (one norm per trial); got {trial_dims!r}")
         if not 0.0 <= average < 1.0:
             raise ValueError(f"average (β of the direction average) must be in [0, 1); got {average!r}")

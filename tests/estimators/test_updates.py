@@ -219,6 +219,12 @@ def test_fisher_normalized_optimizer_matches_the_pure_step(gen, step_tau):
     torch.testing.assert_close(hp.tau.detach(), tau0 + d_tau if step_tau else tau0, rtol=0, atol=1e-15)
     with pytest.raises(ValueError, match="trial_dims"):
         FisherNormalizedAscent(hp.eta, hp.tau, lr=0.7, trial_dims=0)
+    # the default is η's batch (it was 0, refused for this η, before session 42): the same step
+    again = GaussianHyperPolicy(eta0.clone(), tau0.clone())
+    default = FisherNormalizedAscent(again.eta, again.tau, lr=0.7, step_tau=step_tau)
+    again.eta.grad, again.tau.grad = -g_eta, -g_tau
+    default.step()
+    assert torch.equal(again.eta.detach(), hp.eta.detach()) and torch.equal(again.tau.detach(), hp.tau.detach())
     # by default one trial: ρ without trial dims steps as trial 2 of the batch did
     one = GaussianHyperPolicy(eta0[2].clone(), tau0[2].clone())
     single = FisherNormalizedAscent(one.eta, one.tau, lr=0.7, step_tau=step_tau)
