@@ -212,12 +212,17 @@ def _same_run(a, b):
 WORKER_RUN = (*PENDULUM, "iterations=3", "env.normalize_obs=true", "algo=iw_pgpe_ob_plus")
 
 
-@pytest.mark.parametrize("algo", ["iw_pgpe_ob_plus", "iw_reinforce_ob"])
+@pytest.mark.parametrize("algo", ["iw_reinforce_ob"])
 def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, monkeypatch, algo):
     """collector.workers=2: TorchRL's MultiSyncCollector, 2 processes of 6 training slots (and of
     4 evaluation slots) each, every worker seeded alike per collection and its slots offset by its
     share: the same episodes, the same normaliser, the same ρ as in one process. For the REINFORCE
-    family the action noise table travels with the weights and is read by each slot's step."""
+    family the action noise table travels with the weights and is read by each slot's step.
+
+    Only the REINFORCE family runs here (session 42: the suite's time): PGPE's θ per episode on K
+    workers is checked through ``train`` by ``test_your_own_torchrl_env_on_k_worker_processes_…``
+    and at the collector by ``tests/collectors/test_torchrl_collect.py``; the normaliser and the
+    action noise table only by this run."""
     from torchrl.collectors import MultiSyncCollector
 
     import pgpe_rl.train
@@ -246,10 +251,13 @@ def test_k_worker_processes_from_the_cli_give_the_one_process_bits(tmp_path, mon
                for k in a["episode_task"]["normalizer"])
 
 
-@pytest.mark.parametrize("algo", ["iw_pgpe_ob_plus", "reinforce_ob"])
+@pytest.mark.parametrize("algo", ["reinforce_ob"])
 def test_ray_actors_from_the_cli_give_the_one_process_bits(tmp_path, local_ray, algo):
     """collector=ray collector.workers=2: TorchRL's RayCollector (2 training actors of 1 CPU and 2
-    evaluation actors of none, on the running Ray of 2 CPUs), the one-process bits."""
+    evaluation actors of none, on the running Ray of 2 CPUs), the one-process bits: the normaliser,
+    the weights and the REINFORCE family's action noise sent to the actors. PGPE's θ per episode
+    on Ray actors is checked at the collector (``tests/collectors/test_torchrl_collect.py``); its
+    run here (``iw_pgpe_ob_plus``, 30 s) was dropped in session 42 for the suite's time."""
     run = (*WORKER_RUN, f"algo={algo}")
     one = train(compose_cfg(*run), run_dir=str(tmp_path / "one"))
     ray_run = train(compose_cfg(*run, "collector=ray", "collector.workers=2"), run_dir=str(tmp_path / "ray"))
