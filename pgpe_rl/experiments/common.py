@@ -112,9 +112,11 @@ def check_quick_overrides(cfg: DictConfig, module: Any, overrides: Sequence[str]
 _RECIPE_MODULES: dict[str, Any] = {}
 
 
-def _refuse_recipe(err: ValueError) -> None:
+def _refuse_recipe(err: ValueError, before_any_directory: bool = True) -> None:
     """Stop a recipe with the error alone on stderr and exit status 1, as pgpe-train refuses a config."""
-    sys.stderr.write(f"ValueError: {err}\nNothing was written: the config is checked before any run directory is made.\n")
+    sys.stderr.write(f"ValueError: {err}\n")
+    if before_any_directory:
+        sys.stderr.write("Nothing was written: the config is checked before any run directory is made.\n")
     raise SystemExit(1) from None
 
 
@@ -167,6 +169,11 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         def _app(cfg: DictConfig) -> None:
             from hydra.core.hydra_config import HydraConfig
 
+            try:  # again for the jobs of a multirun (-m), which RecipeFirst.on_run_start does not see
+                check_recipe_config(cfg, module)
+                check_quick_overrides(cfg, module, HydraConfig.get().overrides.task, experiment_id)
+            except ValueError as err:
+                _refuse_recipe(err, before_any_directory=False)
             out = cfg.out_dir or HydraConfig.get().runtime.output_dir
             os.makedirs(out, exist_ok=True)
             t0 = time.perf_counter()

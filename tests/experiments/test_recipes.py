@@ -95,6 +95,11 @@ def test_a_recipes_sizes_and_methods_are_checked_before_it_runs(tmp_path):
     assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-2] == "ValueError: runs=0: must be ≥ 1", proc.stderr
     # checked before Hydra makes a directory (session 42: before, .hydra/ was left in the run directory)
     assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
+    # a multirun's job is checked too (in the job: its directory exists by then)
+    proc = subprocess.run([sys.executable, os.path.join(REPO, "recipes", "fig3_1.py"), "-m", "runs=0",
+                           f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=str(tmp_path), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[-1] == "ValueError: runs=0: must be ≥ 1", proc.stderr
+    assert not list((tmp_path / "sweep").rglob("fig3_1.csv"))
 
 
 @pytest.mark.parametrize("rid", RECIPES)
