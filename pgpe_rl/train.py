@@ -891,9 +891,29 @@ def quiet_libraries() -> None:
     optional accelerator module.
     """
     import logging
+    import warnings
 
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    if not getattr(warnings.formatwarning, "_pgpe_rl", False):
+        warnings.formatwarning = _console_warning_format(warnings.formatwarning)
+
+
+def _console_warning_format(plain):
+    """``warnings.formatwarning`` for the console scripts: pgpe_rl's own warnings as one line,
+    ``<Category>: <message>``, which says what to do; before session 42 each came with the file,
+    the line number and the source line that raised it (``log_mean_policy_video(run, logger,
+    step)``), which a user of the command line has no use for. Other packages' warnings keep
+    ``plain``'s form."""
+    package = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+    def formatwarning(message, category, filename, lineno, line=None):
+        if os.path.abspath(str(filename)).startswith(package):
+            return f"{category.__name__}: {message}\n"
+        return plain(message, category, filename, lineno, line)
+
+    formatwarning._pgpe_rl = True  # type: ignore[attr-defined]
+    return formatwarning
 
 
 def _job_config(config: DictConfig) -> DictConfig:

@@ -251,3 +251,22 @@ def test_out_dir_is_the_runs_one_directory(tmp_path):
     p = cli([*TOY, "seed=1", f"out_dir={out}"], cwd=str(tmp_path))
     text, _ = p.communicate(timeout=600)
     assert p.returncode == 1 and f"RunDirectoryError: out_dir {out} already holds a run" in text, text
+
+
+def test_the_console_scripts_print_pgpe_rls_warnings_as_one_line(monkeypatch):
+    """pgpe-train and the recipes (quiet_libraries): a warning of pgpe_rl is one line, category and
+    message; before session 42 it came with the file, line and the source line that raised it.
+    Another package's warning keeps Python's form."""
+    import warnings
+
+    import pgpe_rl.train as train_module
+    from pgpe_rl.train import quiet_libraries
+
+    monkeypatch.setattr(warnings, "formatwarning", warnings.formatwarning)  # restored after the test
+    quiet_libraries()
+    quiet_libraries()  # idempotent: one wrapper
+    ours = warnings.formatwarning("logger.video_every=25: no video", RuntimeWarning, train_module.__file__, 867,
+                                  "log_mean_policy_video(run, logger, step)")
+    assert ours == "RuntimeWarning: logger.video_every=25: no video\n"
+    theirs = warnings.formatwarning("deprecated", DeprecationWarning, warnings.__file__, 3, "x = 1")
+    assert theirs.startswith(warnings.__file__ + ":3: DeprecationWarning: deprecated") and "x = 1" in theirs
