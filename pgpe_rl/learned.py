@@ -7,7 +7,7 @@ the same feature map φ, the same θ-policy (linear or MLP), the observation nor
 that checkpoint (``env.normalize_obs``), and the clip to the action bounds (``env.clip_actions``)::
 
     from pgpe_rl.learned import load_policy
-    policy = load_policy("outputs/2026-12-24/09-00-00_iw_pgpe_ob_plus_gym", trial=0)
+    policy = load_policy("outputs/2026-12-24/09-00-00_IW-PGPE-OB+_gym", trial=0)   # pgpe-train algo=iw_pgpe_ob_plus env=gym ...
     action = policy(observation)            # numpy in, numpy out; torch in, torch out; [o] or [B, o]
     returns = policy.evaluate(episodes=10, seed=123)      # fresh episodes of the run's env
     policy.save_animation("hopper.gif", seed=0)            # env=gym or a reach task: one episode, rendered

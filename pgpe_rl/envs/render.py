@@ -1,7 +1,7 @@
 """Pictures of reaching episodes: frames, filmstrips (Figs 4.11, 4.13, 4.15), traces (Fig 4.10).
 
 Offscreen rendering needs an OpenGL backend chosen before ``mujoco`` is first imported:
-``MUJOCO_GL=egl`` (``pgpe_rl.envs.humanoid`` sets it by default on a machine without a display).
+``MUJOCO_GL=egl`` (``import pgpe_rl`` sets it by default on a machine without a display).
 
 Typical use, from a rollout ``td = env.rollout(100, policy)`` of a :class:`HumanoidReachEnv`::
 
