@@ -134,3 +134,29 @@ def test_training_section_lists_every_env_config():
     names = set(re.findall(r"`(\w+)`", listed.group(1)))
     shipped = {f[:-5] for f in os.listdir(os.path.join(REPO, "configs", "env")) if f.endswith(".yaml")}
     assert names == shipped, f"README lists {sorted(names)}; configs/env has {sorted(shipped)}"
+
+
+def test_run_directories_in_the_docs_are_named_as_pgpe_train_names_them():
+    """``outputs/<date>/<time>_<algo.name>_<env.name>`` (configs/config.yaml's hydra.run.dir) in the
+    README, docs/ and the docstrings: each names an algo's ``name`` and an env's ``name``. The
+    docstring of pgpe_rl.learned had ``..._iw_pgpe_ob_plus_gym`` (the config file, not the run's
+    name) until session 42."""
+    import glob
+
+    names = {}
+    for group in ("algo", "env"):
+        names[group] = set()
+        for path in glob.glob(os.path.join(REPO, "configs", group, "*.yaml")):
+            with open(path, encoding="utf-8") as f:
+                names[group] |= set(re.findall(r"^\s*name:\s*([^\s#]+)", f.read(), flags=re.M))
+    files = [README, *glob.glob(os.path.join(REPO, "docs", "*.md")),
+             *glob.glob(os.path.join(REPO, "pgpe_rl", "**", "*.py"), recursive=True)]
+    pattern = re.compile(r"outputs/\d{4}-\d{2}-\d{2}/\d{2}-\d{2}-\d{2}_([^\s/`'\"]+)")
+    seen = 0
+    for path in files:
+        with open(path, encoding="utf-8") as f:
+            for tail in pattern.findall(f.read()):
+                seen += 1
+                ok = any(tail == f"{a}_{e}" for a in names["algo"] for e in names["env"])
+                assert ok, f"{os.path.relpath(path, REPO)}: a run directory ..._{tail} is not <algo.name>_<env.name>"
+    assert seen >= 3
