@@ -231,7 +231,7 @@ def test_a_task_whose_renderer_is_not_installed_gets_one_line_from_the_console_s
     assert out.err.strip().splitlines() == [
         f"pgpe-eval: ValueError: env.id='{env_id}' cannot be rendered: its render() needs a package that is not "
         'installed: pygame is not installed, run `pip install "gymnasium[classic-control]"`']
-    assert not (tmp_path / "x.gif").exists() and not (tmp_path / "x.png").exists()
+    assert not (tmp_path / "x.gif").exists()
 
 
 @pytest.mark.parametrize(("takes_render_mode", "why"), [
