@@ -23,11 +23,22 @@ def compose_cfg(*overrides: str):
         return compose("config", overrides=list(overrides))
 
 
-def cli(args: list[str], cwd: str, env: dict | None = None, **kw) -> subprocess.Popen:
-    """Start ``python -m pgpe_rl.train ARGS`` (the Hydra app of ``pgpe-train``)."""
+#: ``python -m pgpe_rl.train`` with SIGINT as a terminal gives it (KeyboardInterrupt). A process
+#: started in the background of a non-interactive shell inherits SIGINT *ignored*, and so do the
+#: pytest(-xdist) processes and the runs they start; Python then keeps ignoring it, and a Ctrl-C
+#: test waits for ever (session 42: it passed or hung depending on whether its xdist worker had
+#: run a Ray test first, which installs a SIGINT handler that exec resets to the default).
+_WITH_TERMINAL_SIGINT = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                         "sys.argv[0] = 'pgpe-train'; runpy.run_module('pgpe_rl.train', run_name='__main__', alter_sys=True)")
+
+
+def cli(args: list[str], cwd: str, env: dict | None = None, terminal_sigint: bool = False, **kw) -> subprocess.Popen:
+    """Start ``python -m pgpe_rl.train ARGS`` (the Hydra app of ``pgpe-train``); with
+    ``terminal_sigint``, SIGINT raises KeyboardInterrupt in it whatever this process inherited."""
     full_env = {**os.environ, **(env or {})}
+    start = ["-c", _WITH_TERMINAL_SIGINT] if terminal_sigint else ["-m", "pgpe_rl.train"]
     return subprocess.Popen(
-        [sys.executable, "-m", "pgpe_rl.train", *args], cwd=cwd, env=full_env,
+        [sys.executable, *start, *args], cwd=cwd, env=full_env,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw,
     )
 

@@ -183,7 +183,7 @@ def test_ctrl_c_inside_a_checkpoint_write_says_how_to_resume_and_the_resumed_run
     ref = train(compose_cfg(*args, "logger=none"), run_dir=str(tmp_path / "reference"))
     run_dir = str(tmp_path / "run")
     p = cli([*args, f"out_dir={run_dir}", f"hydra.run.dir={tmp_path / 'hydra'}"], cwd=str(tmp_path),
-            env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000004.pt:inside"})
+            env={"PGPE_RL_FAULT_PAUSE": "ckpt_00000004.pt:inside"}, terminal_sigint=True)
     _wait_for(os.path.join(run_dir, "checkpoints", "ckpt_00000004.pt.paused-inside"), p)
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=300)
