@@ -112,14 +112,6 @@ def check_quick_overrides(cfg: DictConfig, module: Any, overrides: Sequence[str]
 _RECIPE_MODULES: dict[str, Any] = {}
 
 
-def _refuse_recipe(err: ValueError, before_any_directory: bool = True) -> None:
-    """Stop a recipe with the error alone on stderr and exit status 1, as pgpe-train refuses a config."""
-    sys.stderr.write(f"ValueError: {err}\n")
-    if before_any_directory:
-        sys.stderr.write("Nothing was written: the config is checked before any run directory is made.\n")
-    raise SystemExit(1) from None
-
-
 class RecipeFirst(Callback):
     """The Hydra callback of the recipes (``hydra.callbacks`` in ``configs/experiment/_recipe.yaml``):
     a recipe's sizes, methods and quick overrides are checked before Hydra makes its run directory,
@@ -130,16 +122,16 @@ class RecipeFirst(Callback):
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         from omegaconf import read_write
 
+        from pgpe_rl.train import _job_config, _refuse
+
         experiment_id = str(config.hydra.job.config_name).rsplit("/", 1)[-1]
-        job = OmegaConf.create(OmegaConf.to_container(config, resolve=False))
-        with open_dict(job):
-            job.pop("hydra", None)
+        job = _job_config(config)
         module = _RECIPE_MODULES.get(experiment_id)
         try:
             check_recipe_config(job, module)
             check_quick_overrides(job, module, list(config.hydra.overrides.task), experiment_id)
         except ValueError as err:
-            _refuse_recipe(err)
+            _refuse(err)  # as pgpe-train refuses a config: the error, "Nothing was written", exit 1
         if job.get("out_dir"):
             with read_write(config.hydra), open_dict(config.hydra):
                 config.hydra.run.dir = str(job.out_dir)
@@ -168,12 +160,15 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
         @hydra.main(config_path="pkg://pgpe_rl.configs", config_name=f"experiment/{experiment_id}", version_base="1.3")
         def _app(cfg: DictConfig) -> None:
             from hydra.core.hydra_config import HydraConfig
+            from hydra.types import RunMode
 
-            try:  # again for the jobs of a multirun (-m), which RecipeFirst.on_run_start does not see
-                check_recipe_config(cfg, module)
-                check_quick_overrides(cfg, module, HydraConfig.get().overrides.task, experiment_id)
-            except ValueError as err:
-                _refuse_recipe(err, before_any_directory=False)
+            if HydraConfig.get().mode == RunMode.MULTIRUN:  # RecipeFirst.on_run_start checked a single run
+                try:
+                    check_recipe_config(cfg, module)
+                    check_quick_overrides(cfg, module, HydraConfig.get().overrides.task, experiment_id)
+                except ValueError as err:  # in the job, whose directory exists by now
+                    sys.stderr.write(f"ValueError: {err}\n")
+                    raise SystemExit(1) from None
             out = cfg.out_dir or HydraConfig.get().runtime.output_dir
             os.makedirs(out, exist_ok=True)
             t0 = time.perf_counter()
