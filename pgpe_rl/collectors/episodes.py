@@ -429,8 +429,10 @@ def pgpe_records(
         batch_size=full,
     )
     if eta is not None:
-        records.set("sampler_eta", eta.detach().unsqueeze(-2).expand(*full, d))
-        records.set("sampler_tau", tau.detach().unsqueeze(-2).expand(*full, d))
+        # a copy of ρ′, not a view of the parameter: an optimizer steps η and τ in place, and the
+        # records must keep the sampler that drew their θ (the REINFORCE records' (M, σ) likewise)
+        records.set("sampler_eta", eta.detach().clone().unsqueeze(-2).expand(*full, d))
+        records.set("sampler_tau", tau.detach().clone().unsqueeze(-2).expand(*full, d))
         records.set("sample_log_prob", hyper_log_prob(theta.detach(), eta.detach(), tau.detach()))
     return records
 
@@ -526,8 +528,8 @@ def gaussian_batch(
             "action_sq": stats.action_sq,
             "return": returns,
             "sample_log_prob": _sum_last(trajectories.get("action_log_prob").to(mu.dtype)),
-            "sampler_mu": mu.detach().unsqueeze(-3).expand(*full, *mu.shape[-2:]),
-            "sampler_sigma": sigma.detach().unsqueeze(-2).expand(*full, k),
+            "sampler_mu": mu.detach().clone().unsqueeze(-3).expand(*full, *mu.shape[-2:]),
+            "sampler_sigma": sigma.detach().clone().unsqueeze(-2).expand(*full, k),
             "iteration": torch.full(full, iteration, dtype=torch.int64, device=mu.device),
         },
         batch_size=full,

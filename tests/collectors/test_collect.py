@@ -358,3 +358,29 @@ def test_seeded_collections_are_bit_identical_and_seeds_matter():
     assert_same_tensordict(a.trajectories, b.trajectories)
     assert torch.equal(a.returns, b.returns)
     assert not torch.equal(a.returns, c.returns)
+
+
+def test_records_keep_their_sampler_when_the_parameters_are_stepped_in_place():
+    """The records' ρ′ (and (M, σ)) are copies: the optimizer steps η, τ (M, σ) in place after the
+    collection, and records kept outside the store (a concatenation of past batches for the
+    mixture proposal, a remap) must still hold the sampler that drew their θ. Before session 43
+    they were views of the tensors passed in and moved with every step."""
+    m, n, d = 2, 4, 12
+    eta = torch.randn(m, d, dtype=torch.float64)
+    tau = torch.rand(m, d, dtype=torch.float64) + 0.5
+    eta0, tau0 = eta.clone(), tau.clone()
+    theta = eta.unsqueeze(-2) + tau.unsqueeze(-2) * torch.randn(m, n, d, dtype=torch.float64)
+    rec = collect_linear(MountainCarEnv(m * n), MountainCarKernels(), theta, horizon=10, gamma=0.95,
+                         eta=eta, tau=tau).records
+    eta.add_(1.0), tau.mul_(2.0)  # what opt.step() and clamp_tau_() do to the parameters
+    assert torch.equal(rec["sampler_eta"], eta0.unsqueeze(1).expand(m, n, d))
+    assert torch.equal(rec["sampler_tau"], tau0.unsqueeze(1).expand(m, n, d))
+    torch.testing.assert_close(rec["sample_log_prob"], hyper_log_prob(rec["theta"], rec["sampler_eta"][:, 0], rec["sampler_tau"][:, 0]))
+
+    mu, sigma = torch.randn(m, 12, 1, dtype=torch.float64), torch.full((m, 1), 0.7, dtype=torch.float64)
+    mu0, sigma0 = mu.clone(), sigma.clone()
+    rec = collect_gaussian(MountainCarEnv(m * n, dtype=torch.float64), MountainCarKernels(), mu, sigma, horizon=10,
+                           gamma=0.95, generator=torch.Generator().manual_seed(0)).records
+    mu.add_(1.0), sigma.mul_(2.0)
+    assert torch.equal(rec["sampler_mu"], mu0.unsqueeze(1).expand(m, n, 12, 1))
+    assert torch.equal(rec["sampler_sigma"], sigma0.unsqueeze(1).expand(m, n, 1))

@@ -175,10 +175,13 @@ def test_records_store_with_their_mask_and_weigh_by_theta_only(gen):
         for it in range(3):
             theta = hp.sample(n, generator=gen)
             theta[:, 1] = theta[:, 0]  # one θ, two episodes (different initial states)
+            drawn = hp.eta.detach().clone()
             batch = collector.collect(theta, gamma=1.0, iteration=it, eta=hp.eta.detach(), tau=hp.tau.detach())
             store.add(batch.records)
             with torch.no_grad():
                 hp.eta.add_(0.05)
+    # the last batch's sampler is the ρ′ that drew it, not the ρ stepped in place since
+    assert torch.equal(batch.records["sampler_eta"], drawn.unsqueeze(1).expand(trials, n, 5))
     window = store.read()
     assert window.batch_size == (trials, 2 * n) and window["iteration"][0].tolist() == [1] * n + [2] * n
     assert torch.equal(window["trajectory", "mask"][:, n:], batch.records["trajectory", "mask"])

@@ -103,6 +103,12 @@ def test_the_records_of_episodes_that_end_early_are_the_statistics_of_the_steps_
     collector.set_seed(3)
     batch = collector.collect(mu.flatten(-2).unsqueeze(-2).expand(2, 3, 5), gamma=1.0, gaussian=(mu, sigma))
     collector.shutdown()
+    # the records' (M, σ) are copies, not views: stepping the parameters in place leaves them
+    mu_step, sigma_step = mu.clone(), sigma.clone()
+    mu.add_(1.0), sigma.mul_(2.0)
+    assert torch.equal(batch.records["sampler_mu"], mu_step.unsqueeze(1).expand(2, 3, 5, 1))
+    assert torch.equal(batch.records["sampler_sigma"], sigma_step.unsqueeze(1).expand(2, 3, 1))
+    mu.copy_(mu_step), sigma.copy_(sigma_step)
     rec, traj = batch.records, batch.trajectories
     assert "features" not in rec.keys() and "action" not in rec.keys()
     length, f, a = rec["length"], traj["features"], traj["action_sample"]
