@@ -359,11 +359,13 @@ class EpisodeStore(TensorDictReplayBuffer):
                 )
 
     def _incoming(self, records: TensorDictBase) -> TensorDictBase:
-        """A shallow copy without torchrl's ``index`` and, unless kept, the trajectory."""
+        """A shallow copy without torchrl's ``index`` and, unless kept, the trajectory, detached:
+        the store holds data, never an autograd graph (a θ drawn by reparameterisation from a
+        parameter would otherwise chain every iteration's graph into the storage)."""
         if not isinstance(records, TensorDictBase):
             raise TypeError(f"records must be a TensorDict; got {type(records).__name__}")
         drop = ["index"] if self.keep_trajectories else ["index", self.trajectory_key]
-        return records.exclude(*drop)
+        return records.exclude(*drop).detach()
 
     # ------------------------------------------------------------------ writing
     def add(self, records: TensorDictBase) -> None:

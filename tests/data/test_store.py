@@ -623,3 +623,24 @@ def test_empty_drops_the_theta_dimension_read_from_records_but_not_a_given_one()
     given.empty()
     with pytest.raises(StoreSchemaError, match=r"\(3,\)"):
         given.add(records(0, d=7))
+
+
+def test_records_that_require_grad_are_stored_as_data_without_their_graph(tmp_path):
+    """A θ drawn by reparameterisation from a parameter requires grad. The store keeps the values
+    only: before session 43 its storage took the records' graph, chained one node per add while
+    window=1 held 4 records, and read() and load() handed back tensors that required grad."""
+    eta = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    store = EpisodeStore(window=1)
+    for it in range(3):
+        rec = records(it)
+        rec["theta"] = rec["theta"] + eta  # a graph back to eta
+        store.add(rec)
+        store.extend(records(it).movedim(-1, 0).apply(lambda x: x + 0 * eta.sum() if x.is_floating_point() else x))
+    window = store.read()
+    assert not any(v.requires_grad for v in window.values(True, True))
+    assert all(v.grad_fn is None and not v.requires_grad for v in store._storage._storage.values(True, True))
+    assert_equal(window, cat([records(2), records(2)]))
+    store.save(tmp_path / "s.pt")
+    loaded = EpisodeStore(window=1)
+    loaded.load(tmp_path / "s.pt")
+    assert not any(v.requires_grad for v in loaded.read().values(True, True))
