@@ -34,22 +34,24 @@ def check_finite(name: str, x: torch.Tensor) -> None:
         )
 
 
-def check_hyper_params(eta: torch.Tensor, tau: torch.Tensor) -> None:
-    """Check ρ = (η, τ): same shape ``[*B, d]``, finite, τ > 0."""
+def check_hyper_params(eta: torch.Tensor, tau: torch.Tensor, names: tuple[str, str] = ("eta", "tau")) -> None:
+    """Check ρ = (η, τ): same shape ``[*B, d]``, finite, τ > 0; ``names`` are the arguments'
+    names in the messages (e.g. a window's ``sampler_eta``/``sampler_tau``, ``[*B, N, d]``)."""
+    e, t = names
     if eta.ndim < 1:
-        raise ValueError(f"eta must have shape [*B, d], got a scalar of shape {tuple(eta.shape)}")
+        raise ValueError(f"{e} must have shape [*B, d], got a scalar of shape {tuple(eta.shape)}")
     if eta.shape != tau.shape:
         raise ValueError(
-            f"eta and tau must have the same shape [*B, d]; got eta {tuple(eta.shape)} "
-            f"and tau {tuple(tau.shape)}"
+            f"{e} and {t} must have the same shape [*B, d]; got {e} {tuple(eta.shape)} "
+            f"and {t} {tuple(tau.shape)}"
         )
-    check_finite("eta", eta)
-    check_finite("tau", tau)
+    check_finite(e, eta)
+    check_finite(t, tau)
     if not bool((tau > 0).all()):
         idx = tuple(int(i) for i in (tau <= 0).nonzero()[0])
         raise ValueError(
-            f"tau must be > 0 everywhere (standard deviations); got {tau[idx].item()!r} at "
-            f"index {idx}"
+            f"{t} must be > 0 everywhere (standard deviations); got {tau[idx].item()!r} at "
+            f"index {idx} (shape {tuple(tau.shape)})"
         )
 
 

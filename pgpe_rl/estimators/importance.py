@@ -90,7 +90,7 @@ def mixture_log_prob(
         raise ValueError(f"sampler_eta and sampler_tau must have theta's shape [*B, N, d] = {list(theta.shape)}; "
                          f"got {tuple(sampler_eta.shape)} and {tuple(sampler_tau.shape)}")
     n = theta.shape[-2]
-    check_hyper_params(sampler_eta.reshape(-1, theta.shape[-1]), sampler_tau.reshape(-1, theta.shape[-1]))
+    check_hyper_params(sampler_eta, sampler_tau, names=("sampler_eta", "sampler_tau"))
     check_finite("theta", theta)
     if groups is None:
         first = torch.arange(n, device=theta.device)

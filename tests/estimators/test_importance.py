@@ -184,6 +184,21 @@ def test_the_mixture_density_is_the_count_weighted_mean_of_the_samplers(gen):
         mixture_log_prob(theta, eta_p, tau_p)
 
 
+def test_a_bad_sampler_of_the_mixture_is_named_at_its_record(gen):
+    """The error names the records' entry (sampler_eta / sampler_tau) and the record's index in
+    its own shape [*B, N, d]; before session 43 it said "eta"/"tau" at an index of a reshape."""
+    theta, _, _, _, eta_p, tau_p, _ = _reuse(gen)
+    s_eta, s_tau = eta_p.unsqueeze(-2).expand_as(theta).clone(), tau_p.unsqueeze(-2).expand_as(theta).clone()
+    bad = s_eta.clone()
+    bad[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"^sampler_eta contains a non-finite value nan at index \(1, 2, 0\)"):
+        mixture_log_prob(theta, bad, s_tau)
+    bad = s_tau.clone()
+    bad[1, 4, 2] = 0.0
+    with pytest.raises(ValueError, match=r"^sampler_tau must be > 0 everywhere .* at index \(1, 4, 2\) \(shape \(2, 8, "):
+        mixture_log_prob(theta, s_eta, bad)
+
+
 def test_max_ess_window_keeps_the_suffix_of_largest_ess():
     """Per trial the newest K iterations whose weights have the largest Kish ESS (the library's
     effective_sample_size on exactly those records), the smallest such K on a tie; the newest
