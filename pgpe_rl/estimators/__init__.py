@@ -53,6 +53,7 @@ from pgpe_rl.estimators.pgpe import (
 )
 from pgpe_rl.estimators.reinforce import (
     PolicyGradient,
+    reinforce_estimate,
     reinforce_gradient,
     reinforce_optimal_baseline,
     trajectory_log_weights,
@@ -131,6 +132,7 @@ __all__ = [
     "policy_log_prob",
     "policy_mean",
     "policy_score",
+    "reinforce_estimate",
     "reinforce_gradient",
     "reinforce_ob_reduction_bounds",
     "reinforce_optimal_baseline",

@@ -43,7 +43,7 @@ from typing import NamedTuple
 import torch
 
 from pgpe_rl.estimators._checks import check_finite, check_per_sample, check_returns
-from pgpe_rl.estimators.baselines import advantage_coefficients, optimal_constant_baseline
+from pgpe_rl.estimators.baselines import optimal_constant_baseline, scaled_advantage_coefficients, unscale
 from pgpe_rl.estimators.scores import _LOG_SQRT_2PI, policy_log_prob, policy_mean
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "statistics_terms",
     "trajectory_statistics",
     "trajectory_scores",
+    "reinforce_estimate",
     "reinforce_gradient",
     "reinforce_optimal_baseline",
     "trajectory_log_weights",
@@ -153,8 +154,35 @@ def reinforce_gradient(
     if isinstance(baseline, torch.Tensor) and baseline.ndim > returns.ndim:
         raise ValueError(f"a REINFORCE baseline must be a float, [*B] or [*B, N]; got {tuple(baseline.shape)}")
     g_mu, g_sigma = trajectory_scores(action, features, mu, sigma)
-    c, _ = advantage_coefficients(returns, baseline, log_weights)  # [*B, N, 1]
-    return PolicyGradient((c[..., None] * g_mu).mean(-3), (c * g_sigma).mean(-2))
+    return reinforce_estimate(g_mu, g_sigma, returns, baseline, log_weights)
+
+
+def reinforce_estimate(
+    score_mu: torch.Tensor,
+    score_sigma: torch.Tensor,
+    returns: torch.Tensor,
+    baseline: float | torch.Tensor = 0.0,
+    log_weights: torch.Tensor | None = None,
+) -> PolicyGradient:
+    """1/N Σₙ wₙ (Rₙ − b) ∇ log p(hⁿ) from the trajectories' scores (Eq. 2.2, §4.3.2): the sum of
+    :func:`reinforce_gradient`, in log space to the end.
+
+    Where a weight may leave the floating-point range (|log w| beyond ~700 in float64: a stale
+    trajectory of T·k steps, off-policy) the coefficients are exp(m)·ĉ with m the largest
+    log-weight of the trial (:func:`~pgpe_rl.estimators.scaled_advantage_coefficients`), and the
+    sum is formed on ĉ before it is scaled back: a coordinate is then ±inf with the sign of the
+    estimate, never +inf − inf = NaN, as the PGPE estimators are.
+
+    Args:
+        score_mu, score_sigma: Σₜ ∇ log π per trajectory, ``[*B, N, ℓ, k]`` and ``[*B, N, k]``
+            (:func:`trajectory_scores`, or the statistics form's).
+        returns, baseline, log_weights: as :func:`reinforce_gradient`.
+    """
+    c, _, scale, _ = scaled_advantage_coefficients(returns, baseline, log_weights)  # [*B, N, 1]
+    g_mu, g_sigma = (c[..., None] * score_mu).mean(-3), (c * score_sigma).mean(-2)
+    if scale is not None:  # [*B, 1, 1]: one scale per trial
+        g_mu, g_sigma = unscale(g_mu, scale), unscale(g_sigma, scale[..., 0])
+    return PolicyGradient(g_mu, g_sigma)
 
 
 def reinforce_optimal_baseline(

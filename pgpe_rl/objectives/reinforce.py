@@ -16,15 +16,15 @@ from tensordict.utils import NestedKey
 
 from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
-    PolicyGradient,
-    advantage_coefficients,
     optimal_constant_baseline,
     policy_log_prob,
+    reinforce_estimate,
     reinforce_optimal_baseline,
     trajectory_log_weights,
     trajectory_scores,
 )
 from pgpe_rl.estimators._checks import check_returns
+from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
 from pgpe_rl.estimators.reinforce import _validate as validate_trajectories
 from pgpe_rl.estimators.reinforce import statistics_terms
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_family_records, read_per_record
@@ -58,8 +58,9 @@ class GaussianReinforceLoss(SampleReuseLoss):
     (not read where ``length`` is present): every term is that of the steps taken
     (``statistics_terms`` with T per record).
     Output: ``loss_reinforce`` = −Σ_trials 1/n Σₙ cₙ Σₜ log π(aₜ|sₜ; M, σ) with the coefficients
-    cₙ = wₙ (Rₙ − b) computed without gradient, so −∇ loss is exactly the estimator; and the
-    diagnostics of :class:`pgpe_rl.objectives.PGPELoss`.
+    cₙ = wₙ (Rₙ − b) computed without gradient, so −∇ loss is exactly the estimator
+    (:func:`~pgpe_rl.estimators.reinforce_estimate`: where a weight leaves the float range, ±inf
+    with the estimate's sign, never NaN); and the diagnostics of :class:`pgpe_rl.objectives.PGPELoss`.
 
     Args:
         policy: holds M ``[*B, ℓ, k]`` and σ ``[*B, k]``.
@@ -155,8 +156,30 @@ class GaussianReinforceLoss(SampleReuseLoss):
             else:
                 q = s_mu.square().sum((-1, -2)) + s_sigma.square().sum(-1)
                 b = optimal_constant_baseline(returns, q, log_w, self.leave_one_out)
-            c, _ = advantage_coefficients(returns, b, log_w)
+            c, _, scale, _ = scaled_advantage_coefficients(returns, b, log_w)
             c = c[..., 0]  # [*B, n]
-            grad = PolicyGradient((c[..., None, None] * s_mu).mean(-3), (c[..., None] * s_sigma).mean(-2))
-        surrogate = (c * logp).mean(-1)
-        return self._output(-surrogate.sum(), b, log_w, truncated, grad.norm(), returns.shape[-1], batch, mu)
+            grad = reinforce_estimate(s_mu, s_sigma, returns, b, log_w)
+        if scale is None:
+            surrogate = (c * logp).mean(-1)
+            loss = -surrogate.sum()
+        else:  # a weight beyond the float range: S = exp(m) Σ ĉ log π per trial, its gradient the estimate's ±inf
+            scale = scale[..., 0, 0]  # [*B]
+            top = scale.amax() if scale.ndim else scale  # trials on one scale: ±inf, never +inf − inf
+            value = -unscale(((c * logp.detach()).mean(-1) * (scale - top).exp()).sum(), top)
+            loss = _GivenGradient.apply(mu, sigma, value, grad.mu.neg(), grad.sigma.neg())
+        return self._output(loss, b, log_w, truncated, grad.norm(), returns.shape[-1], batch, mu)
+
+
+class _GivenGradient(torch.autograd.Function):
+    """``value`` whose gradient with respect to (M, σ) is the given one (the loss of a REINFORCE
+    estimate whose weights overflow: autograd through Σ cₙ log π would form +inf − inf)."""
+
+    @staticmethod
+    def forward(ctx, mu, sigma, value, grad_mu, grad_sigma):
+        ctx.save_for_backward(grad_mu, grad_sigma)
+        return value.clone()
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        grad_mu, grad_sigma = ctx.saved_tensors
+        return grad_output * grad_mu, grad_output * grad_sigma, None, None, None

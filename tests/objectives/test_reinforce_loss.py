@@ -295,3 +295,33 @@ def test_the_records_of_in_keys_give_the_loss_of_the_whole_records(gen, cls, wei
     for key in ("n_records", "grad_norm", "baseline"):
         assert torch.equal(whole[key], selected[key]), key
     assert int(whole["n_records"]) == (N if weighting == "none" else ITERS * N)
+
+
+@pytest.mark.parametrize("stats", [False, True], ids=["trajectories", "statistics"])
+def test_two_stale_trajectories_beyond_the_float_range_give_signed_infinity_not_nan(gen, stats):
+    """IW-REINFORCE-OB with two stale trajectories at log w = 800 and 799 (beyond float64's e^709;
+    the module docstring of pgpe_rl.estimators.reinforce measures |log w| up to 1.6·10⁴ off-policy).
+    b* lies between their returns, so their coefficients are +inf and −inf; the estimate is
+    e^800 · ĝ with ĝ the library's own estimate at log w − 800 (b* does not change under a
+    common shift of log w), i.e. ±inf with the sign of ĝ, and the loss is −Σ of it: no NaN in the
+    estimator, the loss or its gradient. Before session 43 both formed +inf − inf = NaN."""
+    pol = _policy(gen)
+    td = _records(gen, pol)
+    mu, sigma = pol.mu.detach(), pol.sigma.detach()
+    a, f, r = td["action"], td["features"], td["return"]
+    log_p = policy_log_prob(a, f, mu, sigma).sum(-1)
+    td["sample_log_prob"] = log_p - torch.tensor([800.0, 799.0] + [0.0] * (td.shape[-1] - 2), dtype=D64)
+    if stats:
+        td = _with_statistics(td)
+    lw = trajectory_log_weights(a, f, mu, sigma, td["sample_log_prob"])
+    b = reinforce_optimal_baseline(a, f, mu, sigma, r, lw)
+    torch.testing.assert_close(b, reinforce_optimal_baseline(a, f, mu, sigma, r, lw - 800.0), rtol=1e-12, atol=0)
+    scaled = reinforce_gradient(a, f, mu, sigma, r, b, lw - 800.0)
+    assert (scaled.mu != 0).all() and (scaled.sigma != 0).all()
+    g = reinforce_gradient(a, f, mu, sigma, r, b, lw)
+    assert torch.equal(g.mu, scaled.mu.sign() * torch.inf) and torch.equal(g.sigma, scaled.sigma.sign() * torch.inf)
+    out = GaussianReinforceLoss(pol, baseline="optimal", weighting="importance")(td)
+    out["loss_reinforce"].backward()
+    assert not out["loss_reinforce"].isnan() and out["loss_reinforce"].isinf()
+    assert torch.equal(-pol.mu.grad, g.mu) and torch.equal(-pol.sigma.grad, g.sigma)
+    assert torch.equal(out["grad_norm"], torch.full(B, torch.inf, dtype=D64))
