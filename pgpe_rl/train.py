@@ -760,9 +760,13 @@ def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None, iterations: int
     run_dir = run_dir or cfg.out_dir
     if not run_dir:
         raise ValueError("no run directory: set out_dir (Hydra sets it to its output directory)")
-    if state is None:
-        check_new_run_dir(run_dir)
-    os.makedirs(run_dir, exist_ok=True)
+    claim_run_dir(run_dir)  # one process per run directory (pgpe-train's callback may hold it already)
+    try:
+        if state is None:
+            check_new_run_dir(run_dir)
+    except RunDirectoryError:
+        release_run_dir(run_dir)
+        raise
     return cfg, state, run_dir
 
 
@@ -780,6 +784,92 @@ def check_new_run_dir(run_dir: str, field: str = "the run directory") -> None:
             f"{field} {run_dir} already holds a run (checkpoints of iterations {found[0][0]}-{found[-1][0]}); a new "
             f"run does not write over it: continue it with resume={run_dir}, or give the new run another directory"
         )
+
+
+#: The file that marks a run directory as in use by one process (:func:`claim_run_dir`).
+RUN_LOCK = ".pgpe_rl.lock"
+_HELD: set[str] = set()  # the run directories this process holds
+
+
+def claim_run_dir(run_dir: str, field: str = "the run directory") -> None:
+    """Take ``run_dir`` for this process, or refuse: one process per run directory.
+
+    Two runs in one directory (two ``pgpe-train`` started in the same second get the same default
+    ``outputs/<date>/<time>_<algo>_<env>``, or ``resume=<dir>`` while that run still goes) prune
+    each other's checkpoints and write every TensorBoard (tag, step) twice. The claim is a file
+    ``<run_dir>/.pgpe_rl.lock`` created exclusively and holding ``<host> <pid>``; it is removed
+    when the run ends (:func:`release_run_dir`, also at exit). One left by a process that is gone
+    (``kill -9``) is taken over. Claiming a directory this process holds already is a no-op.
+
+    Raises:
+        RunDirectoryError: another live process (or a process on another host) holds it.
+    """
+    import socket
+
+    path = os.path.realpath(run_dir)
+    if path in _HELD:
+        return
+    os.makedirs(path, exist_ok=True)
+    lock = os.path.join(path, RUN_LOCK)
+    host, me = socket.gethostname(), os.getpid()
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                with open(lock) as f:
+                    owner = f.read().split()
+            except FileNotFoundError:
+                continue  # released meanwhile
+            if not _lock_is_stale(owner, host, me):
+                raise RunDirectoryError(
+                    f"{field} {run_dir} is in use by another run ({' pid '.join(owner) or 'unknown process'}): two runs in "
+                    f"one directory would prune each other's checkpoints; wait for it to end, or give this run another "
+                    f"directory (if no run uses it, delete {lock})"
+                ) from None
+            try:
+                os.unlink(lock)  # left by a process that is gone
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{host} {me}\n")
+        break
+    else:
+        raise RunDirectoryError(f"{field} {run_dir}: could not take {lock} (another run is taking it)")
+    if not _HELD:
+        import atexit
+
+        atexit.register(lambda: [release_run_dir(p) for p in list(_HELD)])
+    _HELD.add(path)
+
+
+def _lock_is_stale(owner: list[str], host: str, me: int) -> bool:
+    """A lock of this host whose process is gone (or this very process's)."""
+    if len(owner) != 2 or owner[0] != host or not owner[1].isdigit():
+        return False  # another host's, or unreadable: not ours to judge
+    pid = int(owner[1])
+    if pid == me:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False  # alive, another user's
+    return False
+
+
+def release_run_dir(run_dir: str) -> None:
+    """Give ``run_dir`` back (:func:`claim_run_dir`); nothing if this process does not hold it."""
+    path = os.path.realpath(run_dir)
+    if path not in _HELD:
+        return
+    _HELD.discard(path)
+    try:
+        os.unlink(os.path.join(path, RUN_LOCK))
+    except FileNotFoundError:
+        pass
 
 
 class _Progress:
@@ -829,9 +919,12 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: 
     pgpe_rl's own draws all come from generators of their own streams.
     """
     cfg, state, run_dir = _prepare(cfg, run_dir, iterations, progress)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(_seed(int(cfg.seed), "torch_global"))
-        return _train(cfg, state, run_dir, params_at)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(_seed(int(cfg.seed), "torch_global"))
+            return _train(cfg, state, run_dir, params_at)
+    finally:
+        release_run_dir(run_dir)
 
 
 def _train(cfg: DictConfig, state: dict[str, Any] | None, run_dir: str, params_at: Sequence[int]) -> TrainResult:
@@ -977,6 +1070,9 @@ class ValidateFirst(Callback):
                 extend_resumed(saved, _CHECKED[str(job.resume)][1], changes, str(job.resume))
             else:
                 check_new_run_dir(str(job.out_dir or config.hydra.run.dir), "out_dir" if job.out_dir else "hydra.run.dir")
+            # before Hydra writes .hydra/ there: a second run into the directory stops here
+            field = "resume" if job.resume else "out_dir" if job.out_dir else "hydra.run.dir"
+            claim_run_dir(str(job.resume or job.out_dir or config.hydra.run.dir), field)
         except _REFUSED as err:
             _refuse(err)
         if job.resume:

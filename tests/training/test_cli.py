@@ -18,7 +18,7 @@ from hydra.types import RunMode
 from omegaconf import open_dict
 
 from pgpe_rl.config import register_configs
-from pgpe_rl.train import ValidateFirst, train
+from pgpe_rl.train import ValidateFirst, release_run_dir, train
 
 from ._util import cli, compose_cfg
 
@@ -61,13 +61,58 @@ def test_a_bad_config_is_refused_by_the_callback_naming_the_key(capsys, override
     assert "Nothing was written" in err
 
 
-def test_a_good_config_passes_the_callback_unchanged():
+def test_a_good_config_passes_the_callback_unchanged(tmp_path):
+    from pgpe_rl.train import RUN_LOCK, release_run_dir
+
     register_configs()
     with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
-        cfg = compose("config", overrides=TOY, return_hydra_config=True)
+        cfg = compose("config", overrides=[*TOY, f"hydra.run.dir={tmp_path / 'run'}"], return_hydra_config=True)
     before = cfg.hydra.run.dir
     ValidateFirst().on_run_start(config=cfg)
     assert cfg.hydra.run.dir == before and cfg.hydra.output_subdir == ".hydra"
+    # the run's directory is taken for this process before Hydra writes into it
+    assert os.listdir(tmp_path / "run") == [RUN_LOCK]
+    release_run_dir(before)
+    assert os.listdir(tmp_path / "run") == []
+
+
+def test_a_run_directory_in_use_by_another_process_is_refused_and_a_dead_ones_is_taken_over(tmp_path, capsys):
+    """Two pgpe-train started in the same second got one default directory (its name is to the
+    second), pruned each other's checkpoints and wrote every (tag, step) twice; resume=<dir> while
+    the run still went was accepted too. Now a run takes its directory (<dir>/.pgpe_rl.lock: host
+    and pid) before anything is written, and a second process is refused; a lock left by a process
+    that is gone (kill -9) is taken over, and the lock goes when the run ends."""
+    import socket
+    import subprocess
+
+    from pgpe_rl.train import RUN_LOCK, RunDirectoryError
+
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY, "iterations=2"), run_dir=str(run_dir))
+    assert not (run_dir / RUN_LOCK).exists()
+    other = subprocess.Popen(["sleep", "60"])  # a live process of this host: "the other run"
+    try:
+        (run_dir / RUN_LOCK).write_text(f"{socket.gethostname()} {other.pid}\n")
+        before = _files(run_dir)
+        busy = rf"is in use by another run \({re.escape(socket.gethostname())} pid {other.pid}\)"
+        with pytest.raises(RunDirectoryError, match=rf"the run directory {re.escape(str(run_dir))} {busy}"):
+            train(compose_cfg(*TOY, f"resume={run_dir}"), iterations=3)
+        err = _refused(capsys, f"resume={run_dir}", "iterations=3")  # the CLI: before Hydra writes a file
+        assert f"RunDirectoryError: resume {run_dir} " in err and "in use by another run" in err, err
+        fresh = tmp_path / "fresh"
+        fresh.mkdir()
+        (fresh / RUN_LOCK).write_text(f"{socket.gethostname()} {other.pid}\n")
+        err = _refused(capsys, *TOY, f"hydra.run.dir={fresh}")
+        assert f"RunDirectoryError: hydra.run.dir {fresh} " in err and "in use by another run" in err, err
+        assert _files(run_dir) == before and os.listdir(fresh) == [RUN_LOCK]
+    finally:
+        other.kill()
+        other.wait()
+    # the other process is gone (as after kill -9): its lock is taken over, and released at the end
+    from pgpe_rl.checkpoint import latest_checkpoint
+
+    train(compose_cfg(*TOY, f"resume={run_dir}"), iterations=3)
+    assert latest_checkpoint(str(run_dir))["iteration"] == 3 and not (run_dir / RUN_LOCK).exists()
 
 
 def test_the_packaged_config_runs_the_callback():
@@ -109,6 +154,7 @@ def test_resume_continues_in_its_own_directory(tmp_path):
     ValidateFirst().on_run_start(config=cfg)
     # Hydra's run_job creates hydra.run.dir and writes hydra.output_subdir there
     assert cfg.hydra.run.dir == str(run_dir) and cfg.hydra.output_subdir is None
+    release_run_dir(str(run_dir))  # the callback took it for this process
 
 
 def test_a_checked_resume_reads_its_checkpoint_once(tmp_path, monkeypatch):
@@ -237,6 +283,7 @@ def test_a_setting_beside_resume_is_refused_unless_it_is_iterations_or_progress(
         cfg = compose("config", overrides=[f"resume={run_dir}", "iterations=5", "logger.progress=false"],
                       return_hydra_config=True)
     ValidateFirst().on_run_start(config=cfg)  # passes: the run goes on to 5 iterations
+    release_run_dir(str(run_dir))
 
 
 def test_out_dir_is_the_runs_one_directory(tmp_path):
