@@ -189,6 +189,9 @@ class OptimConfig:
     # directions, stepped along at the same Fisher length lr (pgpe_rl.estimators.averaged_fisher_step;
     # 0: off; measured, not on by default: docs/gym.md).
     direction_average: float = 0.0
+    # trust_region only, beyond the thesis: η and τ each take a Fisher step of length lr (KL ≈ lr²/2
+    # each) instead of sharing one (τ's noise took about half of it: docs/gym.md); measured, off.
+    separate_tau_step: bool = False
 
 
 @dataclass
@@ -533,6 +536,11 @@ def _validate_algo(c: DictConfig) -> None:
         _fail("algo.optim.direction_average", o.direction_average,
               f"averages the trust region's step directions: it needs algo.optim.kind=trust_region, not {o.kind} "
               "(ClipUp has algo.optim.momentum)")
+    if o.separate_tau_step and (o.kind != "trust_region" or o.tau_lr is not None or o.direction_average > 0):
+        why = (f"is a form of algo.optim.kind=trust_region, not {o.kind}" if o.kind != "trust_region" else
+               "gives τ its own trust-region step: not with algo.optim.tau_lr (τ stepped by SGD)" if o.tau_lr is not None else
+               "is not combined with algo.optim.direction_average")
+        _fail("algo.optim.separate_tau_step", o.separate_tau_step, why)
     # -- algo.explore (τ₀ and η₀'s scale: the task's where null, and the error names where each came from)
     tau0, eta0_std = explore_start(c)
     tau0_key = "algo.explore.tau0" if x.tau0 is not None else "env.default_tau0"

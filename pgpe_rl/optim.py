@@ -175,10 +175,12 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
             only be ``eta.ndim - 1`` (η is ``[*B, d]``), which is its default (``None``; before
             session 42 the default was 0, refused for a batched η).
         average: β of the direction average, 0 ≤ β < 1 (0: the step of the gradient alone).
+        separate_tau: η and τ each take a step of Fisher length ``lr`` instead of sharing one
+            (:func:`pgpe_rl.estimators.fisher_normalized_step`; not with ``average``).
     """
 
     def __init__(self, eta: torch.Tensor, tau: torch.Tensor, lr: float = 0.1, trial_dims: int | None = None,
-                 step_tau: bool = True, average: float = 0.0):
+                 step_tau: bool = True, average: float = 0.0, separate_tau: bool = False):
         if not lr > 0:
             raise ValueError(f"lr (the step length c in the Fisher metric) must be > 0; got {lr!r}")
         if eta.shape != tau.shape:
@@ -189,8 +191,11 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
             raise ValueError(f"trial_dims must be eta.ndim - 1 = {eta.ndim - 1} (one norm per trial); got {trial_dims!r}")
         if not 0.0 <= average < 1.0:
             raise ValueError(f"average (β of the direction average) must be in [0, 1); got {average!r}")
+        if separate_tau and (average > 0 or not step_tau):
+            raise ValueError("separate_tau gives τ a step of its own: it needs step_tau=True and average=0")
         self._tau = tau
         self.step_tau = bool(step_tau)
+        self.separate_tau = bool(separate_tau)
         super().__init__([eta, tau] if step_tau else [eta], {"lr": lr, "average": float(average)})
 
     @torch.no_grad()
@@ -215,7 +220,7 @@ class FisherNormalizedAscent(torch.optim.Optimizer):
                 if m_tau is not None:
                     state["average_tau"] = m_tau
             else:
-                d_eta, d_tau = fisher_normalized_step(tau.detach(), -eta.grad, g_tau, group["lr"])
+                d_eta, d_tau = fisher_normalized_step(tau.detach(), -eta.grad, g_tau, group["lr"], self.separate_tau)
             eta.add_(d_eta)
             if d_tau is not None:
                 tau.add_(d_tau)

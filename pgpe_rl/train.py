@@ -340,7 +340,7 @@ class _Run:
 
         if o.kind == "trust_region":  # PGPE only (validate): both = [eta, tau]
             return FisherNormalizedAscent(both[0], both[1], lr=lr, trial_dims=1, step_tau=len(tensors) == 2,
-                                         average=o.direction_average)
+                                         average=o.direction_average, separate_tau=o.separate_tau_step)
         if o.kind == "normalized":
             return NormalizedGradientAscent(tensors, lr=lr, trial_dims=1)
         if o.kind == "clipup":

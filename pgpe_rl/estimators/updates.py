@@ -93,6 +93,7 @@ def fisher_normalized_step(
     grad_eta: torch.Tensor,
     grad_tau: torch.Tensor | None,
     c: float,
+    separate_tau: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The thesis' step ε = c/‖∇ρĴ‖ measured in the Fisher metric of p(θ|ρ) (not in the thesis).
 
@@ -110,23 +111,30 @@ def fisher_normalized_step(
         grad_eta, grad_tau: the plain gradient ∇ρĴ, ``[*B, d]`` each; ``grad_tau=None`` steps η
             alone (τ stepped elsewhere): Δη = c · τ²g_η / ‖τ g_η‖.
         c: the step length in the Fisher metric.
+        separate_tau: η and τ each take a step of Fisher length c of their own,
+            Δη = c · τ²g_η/‖τ g_η‖ and Δτ = c · (τ²/2) g_τ/‖τ g_τ/√2‖ (each block's KL ≈ c²/2),
+            instead of sharing one. Measured (``docs/gym.md``): on a linear policy over d
+            coordinates the τ block's noise takes about half of a shared step (40–65 % on
+            HalfCheetah-v5, d = 108), which slows η by √2 or more.
 
     Returns:
-        ``(Δη, Δτ)`` (``Δτ`` is ``None`` when ``grad_tau`` is); zero where g = 0.
+        ``(Δη, Δτ)`` (``Δτ`` is ``None`` when ``grad_tau`` is); zero where g = 0 (per block
+        with ``separate_tau``).
     """
     if not c > 0:
         raise ValueError(f"step constant c must be > 0; got {c!r}")
     t2 = tau.square()
     sq = (t2 * grad_eta.square()).sum(-1)
-    if grad_tau is not None:
-        sq = sq + (0.5 * t2 * grad_tau.square()).sum(-1)
-    norm = sq.sqrt()
-    if not bool(torch.isfinite(norm).all()):
+    sq_tau = None if grad_tau is None else (0.5 * t2 * grad_tau.square()).sum(-1)
+    norm = sq.sqrt() if sq_tau is None or separate_tau else (sq + sq_tau).sqrt()
+    if not bool(torch.isfinite(norm).all()) or (sq_tau is not None and not bool(torch.isfinite(sq_tau).all())):
         raise ValueError("the gradient is not finite; refusing to update rho")
     eps = normalized_step_size(norm, c)[..., None]
     d_eta = eps * t2 * grad_eta
-    d_tau = None if grad_tau is None else eps * 0.5 * t2 * grad_tau
-    return d_eta, d_tau
+    if grad_tau is None:
+        return d_eta, None
+    eps_tau = normalized_step_size(sq_tau.sqrt(), c)[..., None] if separate_tau else eps
+    return d_eta, eps_tau * 0.5 * t2 * grad_tau
 
 
 def averaged_fisher_step(

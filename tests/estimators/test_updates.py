@@ -234,6 +234,41 @@ def test_fisher_normalized_optimizer_matches_the_pure_step(gen, step_tau):
     torch.testing.assert_close(one.tau.detach(), hp.tau.detach()[2], rtol=0, atol=1e-15)
 
 
+def test_a_separate_tau_step_gives_each_block_its_own_fisher_length(gen):
+    """separate_tau: Δη and Δτ each have Fisher length c (Σ Δη²/τ² = c², Σ 2Δτ²/τ² = c²), each along
+    its block of the natural gradient; a block whose gradient is 0 does not step (no NaN) and
+    leaves the other's step whole; the optimizer takes the same step."""
+    from pgpe_rl.estimators import fisher_normalized_step, natural_gradient_scale
+    from pgpe_rl.optim import FisherNormalizedAscent
+
+    tau = 0.2 + 3 * torch.rand(5, 4, generator=gen, dtype=D64)
+    g_eta, g_tau = torch.randn(5, 4, generator=gen, dtype=D64), torch.randn(5, 4, generator=gen, dtype=D64)
+    g_tau[3] = 0.0
+    d_eta, d_tau = fisher_normalized_step(tau, g_eta, g_tau, 0.3, separate_tau=True)
+    len_eta = (d_eta.square() / tau.square()).sum(-1).sqrt()
+    len_tau = (2 * d_tau.square() / tau.square()).sum(-1).sqrt()
+    torch.testing.assert_close(len_eta, torch.full((5,), 0.3, dtype=D64), rtol=1e-12, atol=0)
+    torch.testing.assert_close(len_tau[[0, 1, 2, 4]], torch.full((4,), 0.3, dtype=D64), rtol=1e-12, atol=0)
+    assert torch.equal(d_tau[3], torch.zeros(4, dtype=D64))
+    s_eta, s_tau = natural_gradient_scale(tau)
+    for d, g in ((d_eta, s_eta * g_eta), (d_tau[[0, 1, 2, 4]], (s_tau * g_tau)[[0, 1, 2, 4]])):
+        cos = torch.nn.functional.cosine_similarity(d, g, dim=-1)
+        torch.testing.assert_close(cos, torch.ones(len(d), dtype=D64), rtol=1e-12, atol=0)
+    # η's step alone is that of a step of η alone; the joint step is shorter in η (it shares c)
+    torch.testing.assert_close(d_eta, fisher_normalized_step(tau, g_eta, None, 0.3)[0], rtol=1e-14, atol=0)
+    joint, _ = fisher_normalized_step(tau, g_eta, g_tau, 0.3)
+    assert bool(((joint.square() / tau.square()).sum(-1).sqrt()[[0, 1, 2, 4]] < 0.3 - 1e-9).all())
+    hp = GaussianHyperPolicy(torch.randn(5, 4, generator=gen, dtype=D64), tau.clone())
+    eta0 = hp.eta.detach().clone()
+    opt = FisherNormalizedAscent(hp.eta, hp.tau, lr=0.3, separate_tau=True)
+    hp.eta.grad, hp.tau.grad = -g_eta, -g_tau
+    opt.step()
+    torch.testing.assert_close(hp.eta.detach(), eta0 + d_eta, rtol=0, atol=1e-15)
+    torch.testing.assert_close(hp.tau.detach(), tau + d_tau, rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="separate_tau gives τ a step of its own"):
+        FisherNormalizedAscent(hp.eta, hp.tau, lr=0.3, separate_tau=True, average=0.5)
+
+
 def _fisher_coordinates(tau, d_eta, d_tau):
     """A displacement of (η, τ) in the Fisher metric's own coordinates: F^½ Δρ = (Δη/τ, √2 Δτ/τ)."""
     return torch.cat([d_eta / tau, 2**0.5 * d_tau / tau], -1)

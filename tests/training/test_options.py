@@ -353,6 +353,23 @@ def test_training_with_a_direction_average_acts_and_resumes_bit_identical(tmp_pa
         assert torch.equal(ref.params[k], res.params[k]), k
 
 
+def test_a_separate_tau_step_reaches_the_runs_optimizer_acts_and_is_refused_where_it_has_no_meaning(tmp_path):
+    """algo.optim.separate_tau_step: off by default (IW-PGPE-OB+ on every task), on it reaches the
+    run's FisherNormalizedAscent and changes ρ; refused without the trust region, with a τ
+    stepped by SGD (tau_lr) and with the direction average, naming the key."""
+    args = ("algo=iw_pgpe_ob_plus", "env=toy", "trials=3", "episodes=4", "iterations=4", "eval_episodes=2", "logger=none")
+    assert _Run(compose_cfg(*args), str(tmp_path / "a")).opts[0].separate_tau is False
+    assert _Run(compose_cfg(*args, "algo.optim.separate_tau_step=true"), str(tmp_path / "b")).opts[0].separate_tau is True
+    on = train(compose_cfg(*args, "algo.optim.separate_tau_step=true"), run_dir=str(tmp_path / "on"))
+    off = train(compose_cfg(*args), run_dir=str(tmp_path / "off"))
+    assert not torch.equal(on.params["eta"], off.params["eta"])  # (τ is at its 20 % bound per iteration in both)
+    for extra, why in ((("algo=iw_pgpe_ob",), "a form of algo.optim.kind=trust_region, not normalized"),
+                       (("algo=iw_pgpe_ob_plus", "algo.optim.tau_lr=0.1"), "not with algo.optim.tau_lr"),
+                       (("algo=iw_pgpe_ob_plus", "algo.optim.direction_average=0.5"), "not combined with algo.optim.direction_average")):
+        with pytest.raises(ConfigError, match=rf"algo\.optim\.separate_tau_step.*{why}"):
+            validate(compose_cfg(*extra, "algo.optim.separate_tau_step=true"))
+
+
 def test_an_env_default_of_ties_are_progress_needs_no_restarts():
     """env=gym's default applies to restarts only: a method without them validates and has none."""
     cfg = compose_cfg("algo=iw_pgpe_ob", "env=gym")
@@ -479,7 +496,8 @@ def _as_flat_layout(state: dict) -> dict:
         algo[old] = algo[section].pop(key)
     for added in ("ties_are_progress", "skip_late"):  # added after the split: no flat name
         algo["restart"].pop(added)
-    algo["optim"].pop("direction_average")
+    for added in ("direction_average", "separate_tau_step"):
+        algo["optim"].pop(added)
     for section in ("optim", "explore", "restart"):
         assert not algo.pop(section)
     plain.pop("store")
