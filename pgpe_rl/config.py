@@ -653,6 +653,11 @@ def _validate_run(c: DictConfig) -> None:
         _fail("env.horizon", e.horizon, "must be ≥ 1")
     if not 0 < e.gamma <= 1:
         _fail("env.gamma", e.gamma, "must be in (0, 1]")
+    # a kernel map is laid out on its own task's state (centres and widths of its variables)
+    kernels_of = {"cartpole_kernels": "cartpole", "mountain_car_kernels": "mountain_car"}
+    if e.name not in EPISODE_TASKS and e.features in kernels_of and e.name != kernels_of[e.features]:
+        _fail("env.features", e.features, f"are the kernels of env={kernels_of[e.features]}'s state; env={e.name} takes "
+              "auto (its own features), identity or identity_bias")
     if e.force_bound is not None and not e.force_bound > 0:
         _fail("env.force_bound", e.force_bound, "must be > 0")
     if e.name in EPISODE_TASKS:

@@ -256,3 +256,19 @@ def test_every_algo_name_is_one_plain_path_component(algo):
     directory a shell needs quoting for."""
     name = compose_cfg(f"algo={algo}").algo.name
     assert re.fullmatch(r"[A-Za-z0-9+_.-]+", name), name
+
+
+@pytest.mark.parametrize("env,features", [("toy", "cartpole_kernels"), ("reach_2dof", "mountain_car_kernels"),
+                                          ("mountain_car", "cartpole_kernels"), ("cartpole", "mountain_car_kernels")])
+def test_kernel_features_of_another_task_are_refused_naming_the_key(env, features):
+    """The kernels are laid out on their own task's state. Before session 43 toy/reach with another
+    task's kernels stopped with a shape error after the run directory's files were written, and
+    mountain car / cart-pole with each other's kernels trained on them without a word."""
+    with pytest.raises(ConfigError, match=rf"env\.features={features!r}: are the kernels of env=\w+'s state; env={env} takes"):
+        validate(compose_cfg(f"env={env}", f"env.features={features}"))
+
+
+@pytest.mark.parametrize("env,features", [("cartpole", "cartpole_kernels"), ("mountain_car", "mountain_car_kernels"),
+                                          ("mountain_car", "identity"), ("toy", "identity_bias")])
+def test_a_tasks_own_kernels_and_the_identity_maps_validate(env, features):
+    validate(compose_cfg(f"env={env}", f"env.features={features}"))
