@@ -660,6 +660,15 @@ def _validate_run(c: DictConfig) -> None:
               "auto (its own features), identity or identity_bias")
     if e.force_bound is not None and not e.force_bound > 0:
         _fail("env.force_bound", e.force_bound, "must be > 0")
+    # the keys of one env group that another would ignore (env.id without env=gym trained mountain car)
+    owners = {"id": ("gym", "env=gym env.id=<Gymnasium id>"), "make": ("torchrl", "env=torchrl env.make=<module:function>"),
+              "max_episode_steps": ("gym", "env=gym")}
+    for key, (owner, usage) in owners.items():
+        if e[key] is not None and e.name != owner and not (key == "max_episode_steps" and e.name == "torchrl"):  # (below)
+            _fail(f"env.{key}", e[key], f"is read by env={owner} only; env={e.name} would ignore it (use {usage})")
+    if e.normalize_obs and e.name not in EPISODE_TASKS:
+        _fail("env.normalize_obs", e.normalize_obs, f"the observation normaliser is one of env=gym and env=torchrl; "
+              f"env={e.name} would ignore it")
     if e.name in EPISODE_TASKS:
         name = f"env.name={e.name}"
         if e.name == "gym":

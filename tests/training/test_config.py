@@ -272,3 +272,14 @@ def test_kernel_features_of_another_task_are_refused_naming_the_key(env, feature
                                           ("mountain_car", "identity"), ("toy", "identity_bias")])
 def test_a_tasks_own_kernels_and_the_identity_maps_validate(env, features):
     validate(compose_cfg(f"env={env}", f"env.features={features}"))
+
+
+@pytest.mark.parametrize("overrides,key,owner", [
+    (["env.id=Hopper-v5"], "env.id='Hopper-v5'", "env=gym"),  # env=gym forgotten: it trained mountain car
+    (["env=toy", "env.max_episode_steps=5"], "env.max_episode_steps=5", "env=gym"),
+    (["env=gym", "env.id=Pendulum-v1", "env.make=a:b"], "env.make='a:b'", "env=torchrl"),
+    (["env=cartpole", "env.normalize_obs=true"], "env.normalize_obs=True", "env=gym and env=torchrl"),
+])
+def test_a_key_the_chosen_env_would_ignore_is_refused_naming_it(overrides, key, owner):
+    with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: .*{re.escape(owner)}"):
+        validate(compose_cfg(*overrides))
