@@ -1096,7 +1096,13 @@ class ValidateFirst(Callback):
             try:
                 sweep_cfg = loader.load_sweep_config(config, job)
                 job_cfg = _job_config(sweep_cfg)
-                check_config(job_cfg)
+                if job_cfg.resume:  # what on_run_start checks of a resume: beside it only RESUME_OVERRIDES
+                    validate(job_cfg)
+                    state, saved = _resume_state(str(job_cfg.resume))
+                    changes = resume_overrides(OmegaConf.to_container(sweep_cfg.hydra.overrides.task, resolve=False))
+                    extend_resumed(saved, state, changes, str(job_cfg.resume))
+                else:
+                    check_config(job_cfg)
                 if not job_cfg.resume:
                     with open_dict(sweep_cfg):
                         sweep_cfg.hydra.job.num = num  # as Hydra's launcher sets it

@@ -140,6 +140,30 @@ def test_every_job_of_a_sweep_is_checked_before_the_first_runs(capsys):
         ValidateFirst().on_multirun_start(config=good)  # both jobs pass
 
 
+def test_a_sweep_of_resumes_is_checked_as_a_resume_before_any_directory(tmp_path, capsys):
+    """-m resume=<dir> seed=0,1: each job would change the resumed run's seed. Before session 43
+    Hydra made the sweep's directories and each job then stopped with a traceback; now the sweep
+    stops before any, naming the key, as a single resume does. iterations=N is allowed."""
+    run_dir = tmp_path / "run"
+    train(compose_cfg(*TOY), run_dir=str(run_dir))
+    register_configs()
+    with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+        hydra = GlobalHydra.instance().hydra
+        cfg = hydra.compose_config("config", [f"resume={run_dir}", "seed=0,1", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+                                   run_mode=RunMode.MULTIRUN)
+        with pytest.raises(SystemExit) as stop:
+            ValidateFirst().on_multirun_start(config=cfg)
+        err = capsys.readouterr().err
+        assert stop.value.code == 1 and "ConfigError: seed: resume=<dir> continues the run with the config" in err, err
+        assert "(the multirun job resume=" in err and err.count(" seed=0)") == 1 and not (tmp_path / "sweep").exists(), err
+        ok = hydra.compose_config("config", [f"resume={run_dir}", "iterations=3,4"], run_mode=RunMode.MULTIRUN)
+        ValidateFirst().on_multirun_start(config=ok)
+        bad = hydra.compose_config("config", [f"resume={run_dir}", "iterations=1,4"], run_mode=RunMode.MULTIRUN)
+        with pytest.raises(SystemExit):
+            ValidateFirst().on_multirun_start(config=bad)
+        assert f"iterations=1: the run resume={run_dir} has finished 2 iterations" in capsys.readouterr().err
+
+
 def test_resume_without_a_checkpoint_is_refused(tmp_path, capsys):
     err = _refused(capsys, f"resume={tmp_path / 'nowhere'}")
     assert f"resume='{tmp_path / 'nowhere'}': no checkpoint" in err, err
