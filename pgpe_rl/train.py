@@ -809,6 +809,8 @@ def claim_run_dir(run_dir: str, field: str = "the run directory") -> None:
     path = os.path.realpath(run_dir)
     if path in _HELD:
         return
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise RunDirectoryError(f"{field} {run_dir} is a file, not a directory: give the run a directory")
     os.makedirs(path, exist_ok=True)
     lock = os.path.join(path, RUN_LOCK)
     host, me = socket.gethostname(), os.getpid()

@@ -140,6 +140,14 @@ def test_every_job_of_a_sweep_is_checked_before_the_first_runs(capsys):
         ValidateFirst().on_multirun_start(config=good)  # both jobs pass
 
 
+def test_an_out_dir_that_is_a_file_is_refused_in_one_line(tmp_path, capsys):
+    """Hydra's FileExistsError traceback before session 43."""
+    (tmp_path / "f").write_text("mine")
+    err = _refused(capsys, *TOY, f"out_dir={tmp_path / 'f'}")
+    assert f"RunDirectoryError: out_dir {tmp_path / 'f'} is a file, not a directory" in err, err
+    assert (tmp_path / "f").read_text() == "mine"
+
+
 def test_a_sweep_of_resumes_is_checked_as_a_resume_before_any_directory(tmp_path, capsys):
     """-m resume=<dir> seed=0,1: each job would change the resumed run's seed. Before session 43
     Hydra made the sweep's directories and each job then stopped with a traceback; now the sweep
