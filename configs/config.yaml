@@ -1,7 +1,7 @@
 # The training system's root config. Groups: algo/ (the method: the estimator's options and its
 # sections algo.optim, algo.explore, algo.restart), env/ (the task), logger/,
 # collector/ (where episodes are collected: local processes or Ray; docs/scaling_out.md),
-# experiment/ (overrides for one thesis experiment). The schema (types, key names, choices) is
+# experiment/ (smoke: a short run; the other files are the recipes' configs, python recipes/<id>.py). The schema (types, key names, choices) is
 # pgpe_rl.config.TrainConfig; ranges are checked by pgpe_rl.config.validate, for every job of a
 # run or sweep, before Hydra makes a directory (the callback below).
 defaults:
