@@ -179,8 +179,12 @@ def reinforce_estimate(
         returns, baseline, log_weights: as :func:`reinforce_gradient`.
     """
     c, _, scale, _ = scaled_advantage_coefficients(returns, baseline, log_weights)  # [*B, N, 1]
-    g_mu, g_sigma = (c[..., None] * score_mu).mean(-3), (c * score_sigma).mean(-2)
     if scale is not None:  # [*B, 1, 1]: one scale per trial
+        plain = unscale(c, scale)
+        if bool(torch.isfinite(plain).all()):  # no coefficient overflows: the plain sum, its bits as before
+            c, scale = plain, None
+    g_mu, g_sigma = (c[..., None] * score_mu).mean(-3), (c * score_sigma).mean(-2)
+    if scale is not None:
         g_mu, g_sigma = unscale(g_mu, scale), unscale(g_sigma, scale[..., 0])
     return PolicyGradient(g_mu, g_sigma)
 

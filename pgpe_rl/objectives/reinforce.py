@@ -157,6 +157,8 @@ class GaussianReinforceLoss(SampleReuseLoss):
                 q = s_mu.square().sum((-1, -2)) + s_sigma.square().sum(-1)
                 b = optimal_constant_baseline(returns, q, log_w, self.leave_one_out)
             c, _, scale, _ = scaled_advantage_coefficients(returns, b, log_w)
+            if scale is not None and bool(torch.isfinite(unscale(c, scale)).all()):
+                c, scale = unscale(c, scale), None  # no coefficient overflows: the plain form, its bits as before
             c = c[..., 0]  # [*B, n]
             grad = reinforce_estimate(s_mu, s_sigma, returns, b, log_w)
         if scale is None:
