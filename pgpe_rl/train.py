@@ -788,7 +788,7 @@ def check_new_run_dir(run_dir: str, field: str = "the run directory") -> None:
 
 #: The file that marks a run directory as in use by one process (:func:`claim_run_dir`).
 RUN_LOCK = ".pgpe_rl.lock"
-_HELD: set[str] = set()  # the run directories this process holds
+_HELD: dict[str, int] = {}  # the run directories this process holds, and its pid (a forked child holds none)
 
 
 def claim_run_dir(run_dir: str, field: str = "the run directory") -> None:
@@ -807,7 +807,7 @@ def claim_run_dir(run_dir: str, field: str = "the run directory") -> None:
     import socket
 
     path = os.path.realpath(run_dir)
-    if path in _HELD:
+    if _HELD.get(path) == os.getpid():
         return
     if os.path.exists(path) and not os.path.isdir(path):
         raise RunDirectoryError(f"{field} {run_dir} is a file, not a directory: give the run a directory")
@@ -843,7 +843,7 @@ def claim_run_dir(run_dir: str, field: str = "the run directory") -> None:
         import atexit
 
         atexit.register(lambda: [release_run_dir(p) for p in list(_HELD)])
-    _HELD.add(path)
+    _HELD[path] = me
 
 
 def _lock_is_stale(owner: list[str], host: str, me: int) -> bool:
@@ -864,12 +864,17 @@ def _lock_is_stale(owner: list[str], host: str, me: int) -> bool:
 
 def release_run_dir(run_dir: str) -> None:
     """Give ``run_dir`` back (:func:`claim_run_dir`); nothing if this process does not hold it."""
+    import socket
+
     path = os.path.realpath(run_dir)
-    if path not in _HELD:
-        return
-    _HELD.discard(path)
+    if _HELD.pop(path, None) != os.getpid():
+        return  # not held, or held by the parent of this forked process
+    lock = os.path.join(path, RUN_LOCK)
     try:
-        os.unlink(os.path.join(path, RUN_LOCK))
+        with open(lock) as f:
+            if f.read().split() != [socket.gethostname(), str(os.getpid())]:
+                return  # taken over meanwhile (a lock is only taken over from a process that is gone)
+        os.unlink(lock)
     except FileNotFoundError:
         pass
 

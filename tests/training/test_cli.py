@@ -140,6 +140,26 @@ def test_every_job_of_a_sweep_is_checked_before_the_first_runs(capsys):
         ValidateFirst().on_multirun_start(config=good)  # both jobs pass
 
 
+def test_a_forked_child_leaves_its_parents_run_directory_held(tmp_path):
+    """A collection worker forked from the run inherits the table of held directories; its exit
+    must not remove the run's lock (release_run_dir acts in the process that claimed only)."""
+    from pgpe_rl.train import RUN_LOCK, claim_run_dir
+
+    import warnings
+
+    claim_run_dir(str(tmp_path / "r"))
+    with warnings.catch_warnings():  # an xdist worker has threads: Python warns of fork there; the child only exits
+        warnings.simplefilter("ignore", DeprecationWarning)
+        pid = os.fork()
+    if pid == 0:  # the child
+        release_run_dir(str(tmp_path / "r"))
+        os._exit(0)
+    os.waitpid(pid, 0)
+    assert (tmp_path / "r" / RUN_LOCK).exists()
+    release_run_dir(str(tmp_path / "r"))
+    assert not (tmp_path / "r" / RUN_LOCK).exists()
+
+
 def test_an_out_dir_that_is_a_file_is_refused_in_one_line(tmp_path, capsys):
     """Hydra's FileExistsError traceback before session 43."""
     (tmp_path / "f").write_text("mine")
