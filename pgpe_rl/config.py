@@ -190,7 +190,8 @@ class OptimConfig:
     # 0: off; measured, not on by default: docs/gym.md).
     direction_average: float = 0.0
     # trust_region only, beyond the thesis: η and τ each take a Fisher step of length lr (KL ≈ lr²/2
-    # each) instead of sharing one (τ's noise took about half of it: docs/gym.md); measured, off.
+    # each) instead of sharing one (τ's noise took about half of it: docs/gym.md); measured, off
+    # (on HalfCheetah a shared step of length √2·lr gained as much: the length, not the split).
     separate_tau_step: bool = False
 
 

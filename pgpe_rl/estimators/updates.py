@@ -115,7 +115,8 @@ def fisher_normalized_step(
             Δη = c · τ²g_η/‖τ g_η‖ and Δτ = c · (τ²/2) g_τ/‖τ g_τ/√2‖ (each block's KL ≈ c²/2),
             instead of sharing one. Measured (``docs/gym.md``): on a linear policy over d
             coordinates the τ block's noise takes about half of a shared step (40–65 % on
-            HalfCheetah-v5, d = 108), which slows η by √2 or more.
+            HalfCheetah-v5, d = 108), which slows η by √2 or more; there a shared step of
+            length √2·c gained as much as the split (not adopted either way).
 
     Returns:
         ``(Δη, Δτ)`` (``Δτ`` is ``None`` when ``grad_tau`` is); zero where g = 0 (per block
