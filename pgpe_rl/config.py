@@ -662,11 +662,11 @@ def _validate_run(c: DictConfig) -> None:
     if e.force_bound is not None and not e.force_bound > 0:
         _fail("env.force_bound", e.force_bound, "must be > 0")
     # the keys of one env group that another would ignore (env.id without env=gym trained mountain car)
-    owners = {"id": ("gym", "env=gym env.id=<Gymnasium id>"), "make": ("torchrl", "env=torchrl env.make=<module:function>"),
-              "max_episode_steps": ("gym", "env=gym")}
-    for key, (owner, usage) in owners.items():
-        if e[key] is not None and e.name != owner and not (key == "max_episode_steps" and e.name == "torchrl"):  # (below)
-            _fail(f"env.{key}", e[key], f"is read by env={owner} only; env={e.name} would ignore it (use {usage})")
+    owners = {"id": ("gym", "is the Gymnasium id"), "make": ("torchrl", "is the TorchRL env factory, 'module:function'"),
+              "max_episode_steps": ("gym", "is Gymnasium's time limit (elsewhere an episode ends at the env's done or at env.horizon)")}
+    for key, (owner, what) in owners.items():
+        if e[key] is not None and e.name != owner:
+            _fail(f"env.{key}", e[key], f"{what}, read by env={owner} only; env={e.name} would ignore it")
     if e.normalize_obs and e.name not in EPISODE_TASKS:
         _fail("env.normalize_obs", e.normalize_obs, f"the observation normaliser is one of env=gym and env=torchrl; "
               f"env={e.name} would ignore it")
@@ -680,9 +680,6 @@ def _validate_run(c: DictConfig) -> None:
             if not e.make:
                 _fail("env.make", e.make, "env.name=torchrl needs an env factory, 'module:function' "
                       "(function(num_envs) returns a TorchRL EnvBase of batch [num_envs])")
-            if e.max_episode_steps is not None:
-                _fail("env.max_episode_steps", e.max_episode_steps, "is Gymnasium's time limit; on env=torchrl an "
-                      "episode ends at the env's done or at env.horizon")
         col = c.collector
         if col.shards is not None and col.shards != col.workers:
             _fail("collector.shards", col.shards, f"{name}: its bits never depend on the workers, so there are no "

@@ -57,9 +57,11 @@ __all__ = [
     "statistics_terms",
     "trajectory_statistics",
     "trajectory_scores",
+    "reinforce_coefficients",
     "reinforce_estimate",
     "reinforce_gradient",
     "reinforce_optimal_baseline",
+    "scaled_estimate",
     "trajectory_log_weights",
 ]
 
@@ -178,11 +180,26 @@ def reinforce_estimate(
             (:func:`trajectory_scores`, or the statistics form's).
         returns, baseline, log_weights: as :func:`reinforce_gradient`.
     """
-    c, _, scale, _ = scaled_advantage_coefficients(returns, baseline, log_weights)  # [*B, N, 1]
-    if scale is not None:  # [*B, 1, 1]: one scale per trial
+    return scaled_estimate(*reinforce_coefficients(returns, baseline, log_weights), score_mu, score_sigma)
+
+
+def reinforce_coefficients(
+    returns: torch.Tensor, baseline: float | torch.Tensor = 0.0, log_weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(ĉ ``[*B, N, 1]``, m ``[*B, 1, 1]`` or None) with wₙ(Rₙ − b) = exp(m)·ĉₙ: the plain
+    coefficients (m None, their bits as :func:`~pgpe_rl.estimators.advantage_coefficients`'s)
+    unless one of them overflows, then scaled by the trial's largest log-weight
+    (:func:`~pgpe_rl.estimators.scaled_advantage_coefficients`)."""
+    c, _, scale, _ = scaled_advantage_coefficients(returns, baseline, log_weights)
+    if scale is not None:
         plain = unscale(c, scale)
-        if bool(torch.isfinite(plain).all()):  # no coefficient overflows: the plain sum, its bits as before
-            c, scale = plain, None
+        if bool(torch.isfinite(plain).all()):
+            return plain, None
+    return c, scale
+
+
+def scaled_estimate(c: torch.Tensor, scale: torch.Tensor | None, score_mu: torch.Tensor, score_sigma: torch.Tensor) -> PolicyGradient:
+    """exp(m) · 1/N Σₙ ĉₙ ∇ log p(hⁿ) from :func:`reinforce_coefficients`' (ĉ, m)."""
     g_mu, g_sigma = (c[..., None] * score_mu).mean(-3), (c * score_sigma).mean(-2)
     if scale is not None:
         g_mu, g_sigma = unscale(g_mu, scale), unscale(g_sigma, scale[..., 0])

@@ -127,9 +127,10 @@ def fisher_normalized_step(
     t2 = tau.square()
     sq = (t2 * grad_eta.square()).sum(-1)
     sq_tau = None if grad_tau is None else (0.5 * t2 * grad_tau.square()).sum(-1)
-    norm = sq.sqrt() if sq_tau is None or separate_tau else (sq + sq_tau).sqrt()
-    if not bool(torch.isfinite(norm).all()) or (sq_tau is not None and not bool(torch.isfinite(sq_tau).all())):
+    total = sq if sq_tau is None else sq + sq_tau
+    if not bool(torch.isfinite(total).all()):
         raise ValueError("the gradient is not finite; refusing to update rho")
+    norm = sq.sqrt() if separate_tau else total.sqrt()
     eps = normalized_step_size(norm, c)[..., None]
     d_eta = eps * t2 * grad_eta
     if grad_tau is None:

@@ -18,15 +18,14 @@ from pgpe_rl.distributions import LinearGaussianPolicyParams
 from pgpe_rl.estimators import (
     optimal_constant_baseline,
     policy_log_prob,
-    reinforce_estimate,
     reinforce_optimal_baseline,
     trajectory_log_weights,
     trajectory_scores,
 )
 from pgpe_rl.estimators._checks import check_returns
-from pgpe_rl.estimators.baselines import scaled_advantage_coefficients, unscale
+from pgpe_rl.estimators.baselines import unscale
 from pgpe_rl.estimators.reinforce import _validate as validate_trajectories
-from pgpe_rl.estimators.reinforce import statistics_terms
+from pgpe_rl.estimators.reinforce import reinforce_coefficients, scaled_estimate, statistics_terms
 from pgpe_rl.objectives._common import SampleReuseLoss, newest_iteration, read_family_records, read_per_record
 
 __all__ = ["GaussianReinforceLoss"]
@@ -156,11 +155,9 @@ class GaussianReinforceLoss(SampleReuseLoss):
             else:
                 q = s_mu.square().sum((-1, -2)) + s_sigma.square().sum(-1)
                 b = optimal_constant_baseline(returns, q, log_w, self.leave_one_out)
-            c, _, scale, _ = scaled_advantage_coefficients(returns, b, log_w)
-            if scale is not None and bool(torch.isfinite(unscale(c, scale)).all()):
-                c, scale = unscale(c, scale), None  # no coefficient overflows: the plain form, its bits as before
+            c, scale = reinforce_coefficients(returns, b, log_w)  # plain unless one overflows
+            grad = scaled_estimate(c, scale, s_mu, s_sigma)
             c = c[..., 0]  # [*B, n]
-            grad = reinforce_estimate(s_mu, s_sigma, returns, b, log_w)
         if scale is None:
             surrogate = (c * logp).mean(-1)
             loss = -surrogate.sum()
