@@ -50,12 +50,36 @@ from tensordict.utils import NestedKey
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
 from pgpe_rl._io import atomic_torch_save
+from pgpe_rl.checkpoint import content_digest
 from pgpe_rl.data.window import IterationWindowWriter, WindowSampler
 
 __all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
 
 _FORMAT = "pgpe_rl.EpisodeStore"
 _VERSION = 2  # 2: nested keys (the trajectory), schema as a list; 1 had flat keys only
+_CHECKSUM = "checksum"  # a saved file's digest of its content (not part of state_dict)
+# every entry a saved file may hold: an unknown one is damage (a flipped byte in the key "checksum"
+# would otherwise pass as a file from before the checksum)
+_FILE_KEYS = frozenset({"format", "version", "window", "theta_key", "iteration_key", "theta_dim", "batch_shape",
+                        "schema", "groups", "nested_batch_dims", "data", "rng", _CHECKSUM})
+
+
+def _check_file_digest(payload: dict, path: Path) -> None:
+    """A saved store file's content against its ``"checksum"`` (:meth:`EpisodeStore.save`)."""
+    unknown = sorted(str(k) for k in payload if k not in _FILE_KEYS)
+    if unknown:
+        raise StoreCorruptError(f"{path}: corrupt store file: unknown entries {unknown}")
+    stored = payload.pop(_CHECKSUM, None)
+    if stored is None:
+        return  # written before stores carried a checksum
+    try:
+        actual = content_digest(payload)
+    except TypeError as err:
+        raise StoreCorruptError(f"{path}: corrupt store file: {err}") from err
+    if stored != actual:
+        raise StoreCorruptError(
+            f"{path}: corrupt store file: its content does not match its checksum (stored {stored}, computed {actual})"
+        )
 
 Schema = dict[NestedKey, tuple[tuple[int, ...], torch.dtype]]
 
@@ -499,8 +523,13 @@ class EpisodeStore(TensorDictReplayBuffer):
         }
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the window to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
-        atomic_torch_save(self.state_dict(), path)
+        """Write the window to ``path`` atomically (temporary file, fsync, ``os.replace``), with a
+        SHA-256 digest of its content (``"checksum"``, :func:`pgpe_rl.checkpoint.content_digest`)
+        that :meth:`load` checks: a flipped byte in the records' data, which ``torch.load`` does
+        not notice, is refused instead of read as other records."""
+        state = self.state_dict()
+        state[_CHECKSUM] = content_digest(state)
+        atomic_torch_save(state, path)
 
     def load(self, path: str | os.PathLike) -> None:
         """Replace the store's content by the file's.
@@ -511,7 +540,9 @@ class EpisodeStore(TensorDictReplayBuffer):
         ``keep_trajectories``.
 
         Raises:
-            StoreCorruptError: unreadable, truncated, not a store, another format version.
+            StoreCorruptError: unreadable, truncated, not a store, another format version, content
+                that does not match the file's checksum (files :meth:`save` wrote before the
+                checksum, which have none, are read without it).
             StoreSchemaError: θ dimension or schema mismatch. The store is then unchanged.
         """
         path = Path(path)
@@ -525,6 +556,8 @@ class EpisodeStore(TensorDictReplayBuffer):
                 f"{path}: not a readable pgpe_rl store file (truncated or corrupt): "
                 f"{type(err).__name__}: {err}"
             ) from err
+        if isinstance(payload, dict) and payload.get("format") == _FORMAT and payload.get("version") == _VERSION:
+            _check_file_digest(payload, path)  # (another version: load_state_dict says which)
         self.load_state_dict(payload, where=str(path))
 
     def load_state_dict(self, payload: dict, where: str = "state_dict") -> None:

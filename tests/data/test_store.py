@@ -644,3 +644,52 @@ def test_records_that_require_grad_are_stored_as_data_without_their_graph(tmp_pa
     loaded = EpisodeStore(window=1)
     loaded.load(tmp_path / "s.pt")
     assert not any(v.requires_grad for v in loaded.read().values(True, True))
+
+
+def test_a_damaged_store_file_is_refused_never_read_as_other_records(tmp_path):
+    """save() writes a SHA-256 digest of the content and load() checks it. Before, a flipped bit in
+    a record's bytes (which torch.load does not notice) loaded as other records without a word (18
+    of 60 random flips in an outside probe, session 44). Every single-bit flip of a sample of the
+    file's bytes is now either refused (StoreCorruptError or StoreSchemaError, naming the file)
+    or leaves the records exactly as saved (bytes torch.load does not read: zip padding); never
+    other data."""
+    import random
+
+    store = EpisodeStore(window=2)
+    store.add(records(0, n=4, batch=(2,)))
+    store.add(records(1, n=4, batch=(2,)))
+    path = tmp_path / "store.pt"
+    store.save(path)
+    saved = store.read()
+    raw = path.read_bytes()
+    rng = random.Random(0)
+    outcomes = {"refused": 0, "same": 0}
+    for i, pos in enumerate(sorted(rng.sample(range(len(raw)), 150))):
+        damaged = bytearray(raw)
+        damaged[pos] ^= 1 << (i % 8)
+        flipped = tmp_path / "flipped.pt"
+        flipped.write_bytes(bytes(damaged))
+        target = EpisodeStore(window=2)
+        try:
+            target.load(flipped)
+        except (StoreCorruptError, StoreSchemaError) as err:
+            assert str(flipped) in str(err), err
+            outcomes["refused"] += 1
+            continue
+        assert_equal(target.read(), saved)  # read without error: must be the saved records
+        outcomes["same"] += 1
+    assert outcomes["refused"] > 0, outcomes
+    # a flip inside a record's θ bytes is caught by the digest alone: the same file re-saved
+    # with torch.save and one θ changed, its checksum left as it was
+    payload = torch.load(path, weights_only=True)
+    payload["data"]["theta"][0, 0, 0] += 1.0
+    torch.save(payload, tmp_path / "edited.pt")
+    with pytest.raises(StoreCorruptError, match="does not match its checksum"):
+        EpisodeStore(window=2).load(tmp_path / "edited.pt")
+    # a file from before the checksum (none in it) still loads
+    del payload["checksum"]
+    payload["data"]["theta"][0, 0, 0] -= 1.0
+    torch.save(payload, tmp_path / "old.pt")
+    old = EpisodeStore(window=2)
+    old.load(tmp_path / "old.pt")
+    assert_equal(old.read(), saved)
