@@ -34,6 +34,24 @@ from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoi
 __all__ = ["LearnedPolicy", "can_render", "load_policy", "policy_from_state", "main"]
 
 
+def _check_seed(seed: Any) -> int:
+    """An evaluation's ``seed``: an int in [0, 2**32) (the collectors' and Gymnasium's range; before,
+    -1 failed inside torchrl without naming it, 1.5 was cut to 1 and 2**40 accepted)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**32:
+        raise ValueError(f"seed must be an int in [0, 2**32); got {seed!r}")
+    return int(seed)
+
+
+def _check_horizon(horizon: Any, default: int) -> int:
+    """An evaluation's ``horizon``: None (the run's ``env.horizon``) or a positive int (before, 0 ran
+    the run's horizon without a word)."""
+    if horizon is None:
+        return int(default)
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+        raise ValueError(f"horizon must be a positive int or None (the run's env.horizon = {default}); got {horizon!r}")
+    return int(horizon)
+
+
 class LearnedPolicy:
     """Trial ``trial``'s mean policy θ = η of a run (module docstring).
 
@@ -63,6 +81,10 @@ class LearnedPolicy:
         rows = obs.reshape(1, -1) if single else obs
         if rows.ndim != 2 or (self.obs_dim is not None and rows.shape[-1] != self.obs_dim):
             raise ValueError(f"observation must be [o] or [B, o] with o = {self.obs_dim}; got {tuple(obs.shape)}")
+        if rows.is_floating_point() and not bool(torch.isfinite(rows).all()):
+            bad = (~torch.isfinite(rows)).nonzero()[0].tolist()
+            raise ValueError(f"observation is not finite at [row, coordinate] {bad}: {rows[bad[0], bad[1]].item()} "
+                             "(a linear policy would act on it with a NaN or ±inf action)")
         index = torch.zeros(rows.shape[0], dtype=torch.int64)  # every row is the one episode's
         action = self.policy.act(rows, index)["action"]
         action = action[0] if single else action
@@ -78,14 +100,15 @@ class LearnedPolicy:
 
         if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
             raise ValueError(f"episodes must be a positive int; got {episodes!r}")
+        seed, horizon = _check_seed(seed), _check_horizon(horizon, self.cfg.env.horizon)
         env = build_env(self.cfg.env, episodes)
-        env.set_seed(int(seed))
+        env.set_seed(seed)
         p = self.policy
         bounds = {"action_low": p.action_low, "action_high": p.action_high} if p.clip else {}
         many = EpisodePolicy(p.policy, episodes, dtype=p.dtype, normalizer=p.normalizer,
                              action_dtype=p.action_dtype, **bounds)
         try:
-            with EpisodeCollector(env, many, horizon=int(horizon or self.cfg.env.horizon)) as collector:
+            with EpisodeCollector(env, many, horizon=horizon) as collector:
                 theta = self.theta.expand(episodes, -1)
                 return collector.collect(theta, gamma=float(self.cfg.env.gamma), update_normalizer=False).returns
         finally:
@@ -106,6 +129,8 @@ class LearnedPolicy:
         from pgpe_rl.envs.gym import _make_one, is_mujoco_task
 
         e = self.cfg.env
+        seed = _check_seed(seed)
+        horizon = None if horizon is None else _check_horizon(horizon, e.horizon)
         if str(e.name).startswith("reach_"):  # the thesis' humanoid: MuJoCo's offscreen renderer
             from pgpe_rl.trainers.video import reach_frames
 

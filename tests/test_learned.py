@@ -69,6 +69,18 @@ def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
         load_policy(point_run).frames()
     with pytest.raises(ValueError, match="episodes must be a positive int"):
         load_policy(point_run).evaluate(episodes=0)
+    # before session 44: horizon=0 ran the run's horizon, seed=-1 failed inside torchrl without
+    # naming it, 1.5 was cut to 1 and 2**40 accepted
+    policy = load_policy(point_run)
+    for horizon in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match=r"horizon must be a positive int or None \(the run's env.horizon = "):
+            policy.evaluate(episodes=1, horizon=horizon)
+    for seed in (-1, 1.5, 2**40, None, True):
+        with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*32\)"):
+            policy.evaluate(episodes=1, seed=seed)
+    assert policy.evaluate(episodes=1, seed=2**32 - 1, horizon=1).shape == (1,)
+    with pytest.raises(ValueError, match=r"observation is not finite at \[row, coordinate\] \[0, 0\]: nan"):
+        policy(np.array([np.nan] * policy.obs_dim))
 
 
 @pytest.mark.parametrize("algo", ["reinforce_ob", "iw_reinforce_ob"])
