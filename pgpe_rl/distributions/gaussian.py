@@ -22,7 +22,9 @@ class GaussianHyperPolicy(nn.Module):
     Args:
         eta: initial means ``[*B, d]``.
         tau: initial standard deviations: a float or a tensor broadcastable to ``eta``; > 0.
-        tau_floor: the floor applied by :meth:`clamp_tau_` (0.05 in the thesis).
+        tau_floor: the floor applied by :meth:`clamp_tau_` (0.05 in the thesis), a rule of the
+            update: an initial τ below it is kept until the first :meth:`clamp_tau_` (a run's
+            config refuses ``algo.explore.tau0 < algo.explore.tau_floor``).
     """
 
     def __init__(self, eta: torch.Tensor, tau: torch.Tensor | float = 1.0, tau_floor: float = DEFAULT_TAU_FLOOR):
@@ -30,7 +32,12 @@ class GaussianHyperPolicy(nn.Module):
         eta = torch.as_tensor(eta)
         if not eta.is_floating_point():
             eta = eta.to(torch.get_default_dtype())
-        tau = torch.as_tensor(tau, dtype=eta.dtype, device=eta.device).expand_as(eta).clone()
+        tau = torch.as_tensor(tau, dtype=eta.dtype, device=eta.device)
+        try:
+            tau = tau.expand_as(eta).clone()
+        except RuntimeError:
+            raise ValueError(f"tau must be a number or broadcast to eta's shape [*B, d] = {tuple(eta.shape)}; "
+                             f"got tau of shape {tuple(tau.shape)}") from None
         check_hyper_params(eta, tau)
         if not tau_floor > 0:
             raise ValueError(f"tau_floor must be > 0; got {tau_floor!r}")

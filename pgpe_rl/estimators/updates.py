@@ -43,6 +43,9 @@ def clamp_tau(tau: torch.Tensor, floor: float = DEFAULT_TAU_FLOOR) -> tuple[torc
     """
     if not floor > 0:
         raise ValueError(f"tau floor must be > 0; got {floor!r}")
+    if bool(torch.isnan(tau).any()):  # NaN < floor is False: it would pass the floor unclamped and uncounted
+        idx = tuple(int(i) for i in torch.isnan(tau).nonzero()[0])
+        raise ValueError(f"tau is NaN at index {idx} (shape {tuple(tau.shape)}): the step that set it was not finite")
     below = tau < floor
     return torch.where(below, torch.full_like(tau, floor), tau), below.sum(-1)
 

@@ -56,6 +56,11 @@ def test_clamp_tau_in_place():
     assert n.tolist() == [1, 1] and hp.tau.min().item() == pytest.approx(0.05)
 
 
+def test_a_tau_that_does_not_broadcast_to_eta_is_refused_naming_both():
+    with pytest.raises(ValueError, match=r"tau must be a number or broadcast to eta's shape \[\*B, d\] = \(2, 3\); got tau of shape \(4,\)"):
+        GaussianHyperPolicy(torch.zeros(2, 3), tau=torch.ones(4))
+
+
 @pytest.mark.parametrize("tau", [0.0, -1.0])
 def test_nonpositive_tau0_is_rejected(tau):
     with pytest.raises(ValueError, match="tau must be > 0"):

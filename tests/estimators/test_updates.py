@@ -48,6 +48,9 @@ def test_tau_floor_clamps_and_counts():
     assert tau2.item() == pytest.approx(0.05) and clamped.item() == 1
     with pytest.raises(ValueError, match="tau floor"):
         clamp_tau(tau, 0.0)
+    # a NaN τ (NaN < floor is False) passed the floor unclamped and uncounted before session 44
+    with pytest.raises(ValueError, match=r"tau is NaN at index \(1, 2\) \(shape \(2, 3\)\)"):
+        clamp_tau(torch.tensor([[0.5, 0.5, 0.5], [0.5, 0.5, float("nan")]]), 0.05)
 
 
 def test_non_finite_gradient_is_refused():
