@@ -64,6 +64,21 @@ _FILE_KEYS = frozenset({"format", "version", "window", "theta_key", "iteration_k
                         "schema", "groups", "nested_batch_dims", "data", "rng", _CHECKSUM})
 
 
+def _check_finite_records(records: TensorDictBase, where: str) -> None:
+    """Refuse a record whose θ, return or other per-record float entry (not the trajectory's
+    steps) is NaN or ±inf: before session 44 the store took it and every loss over the window
+    then raised until it left the window. The store is unchanged."""
+    for key, value in records.items():
+        if is_tensor_collection(value) or not value.is_floating_point():
+            continue
+        bad = ~torch.isfinite(value)
+        if bool(bad.any()):
+            idx = [int(i) for i in bad.nonzero()[0]]
+            raise ValueError(f"{where}: the records' {key!r} is not finite at index {idx} (shape {tuple(value.shape)}): "
+                             f"{value[tuple(idx)].item()}; the store keeps only finite records (a loss over the window "
+                             "could not use it)")
+
+
 def _check_file_digest(payload: dict, path: Path) -> None:
     """A saved store file's content against its ``"checksum"`` (:meth:`EpisodeStore.save`)."""
     unknown = sorted(str(k) for k in payload if k not in _FILE_KEYS)
@@ -419,6 +434,7 @@ class EpisodeStore(TensorDictReplayBuffer):
                 f"one add takes the records of one iteration; got iterations "
                 f"{sorted(set(its.reshape(-1).tolist()))}"
             )
+        _check_finite_records(records, "add")
         self._write(records.movedim(-1, 0), schema, batch_shape)  # [N, *B]: records first
 
     def extend(self, tensordicts: TensorDictBase, *, update_priority: bool | None = None) -> torch.Tensor:
@@ -433,6 +449,7 @@ class EpisodeStore(TensorDictReplayBuffer):
         batch_shape = tuple(records.batch_size[1:])
         schema = self._schema_of(records)
         self._check_schema(schema, batch_shape, "extend")
+        _check_finite_records(records, "extend")
         return self._write(records, schema, batch_shape)
 
     def _write(self, rows: TensorDictBase, schema: Schema, batch_shape: tuple[int, ...]) -> torch.Tensor:

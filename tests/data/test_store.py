@@ -693,3 +693,20 @@ def test_a_damaged_store_file_is_refused_never_read_as_other_records(tmp_path):
     old = EpisodeStore(window=2)
     old.load(tmp_path / "old.pt")
     assert_equal(old.read(), saved)
+
+
+@pytest.mark.parametrize("how", ["add", "extend"])
+@pytest.mark.parametrize("key, value", [("return", float("nan")), ("theta", float("inf")), ("sampler_tau", -float("inf"))])
+def test_a_non_finite_record_is_refused_and_changes_nothing(how, key, value):
+    """Before session 44 add took a NaN return, and every loss over the window raised until the
+    record left it. The store refuses it, names the entry and index, and keeps what it held."""
+    store = EpisodeStore(window=2)
+    store.add(records(0, batch=(2,)))
+    before = store.read()
+    bad = records(1, batch=(2,))
+    bad.get(key)[1, 2] = value  # trial 1, episode 2
+    where = r"\[1, 2" if how == "add" else r"\[2, 1"  # extend takes records first, [N, *B]
+    with pytest.raises(ValueError, match=rf"{how}: the records' '{key}' is not finite at index {where}"):
+        store.add(bad) if how == "add" else store.extend(bad.movedim(-1, 0))
+    assert_equal(store.read(), before)
+    assert store.iterations == [0]
