@@ -739,6 +739,79 @@ def resume_overrides(overrides: Sequence[str]) -> dict[str, Any]:
     return {o.key_or_group: o.value() for o in parsed}
 
 
+def _flat(cfg: DictConfig) -> dict[str, Any]:
+    """``{dotted key: value}`` of a config's leaves (lists as values), unresolved."""
+    out: dict[str, Any] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        else:
+            out[prefix[:-1]] = node
+
+    walk(OmegaConf.to_container(cfg, resolve=False, enum_to_str=True), "")
+    return out
+
+
+_DEFAULTS: list[tuple[dict[str, Any], dict[str, Any]]] = []  # _default_configs' one result
+
+
+def _default_configs() -> tuple[dict[str, Any], dict[str, Any]]:
+    """The flat packaged config with no overrides (what ``compose("config")`` gives) and the schema's
+    defaults (``TrainConfig()``): the values of a config that asks nothing of a resumed run.
+    (Cached in a list, not functools.lru_cache: a launcher pickles ``python -m pgpe_rl.train``'s
+    functions by value, and an lru_cache wrapper only by a reference to ``__main__``, which a
+    worker cannot resolve.)"""
+    if _DEFAULTS:
+        return _DEFAULTS[0]
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+
+    from pgpe_rl.config import register_configs
+
+    register_configs()
+    backup = get_gh_backup()  # a caller's own Hydra (an app, a compose context) is left as it was
+    try:
+        GlobalHydra.instance().clear()
+        with initialize_config_module("pgpe_rl.configs", version_base="1.3"):
+            packaged = compose("config")
+    finally:
+        restore_gh_from_backup(backup)
+    _DEFAULTS.append((_flat(packaged), _flat(OmegaConf.structured(TrainConfig))))
+    return _DEFAULTS[0]
+
+
+def _resume_request(asked: DictConfig, saved: DictConfig, changes: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """What ``train(cfg)`` with ``cfg.resume`` asks of the resumed run beside ``changes`` (its
+    ``iterations=``/``progress=`` arguments): the keys where ``cfg`` differs from the run's own
+    config and is not at a default (the packaged config's or the schema's, which a config composed
+    from ``resume=<dir>`` alone holds). ``iterations`` is taken as ``pgpe-train resume=<dir>
+    iterations=N`` takes it, ``logger.progress`` too; any other such key is refused, naming it, as
+    the command line refuses it (before session 44 the Python path dropped them without a word:
+    ``episodes``, ``seed``, even ``iterations``)."""
+    mine, theirs = _flat(asked), _flat(saved)
+    different = [k for k, v in mine.items() if k not in ("resume", "out_dir") and (k not in theirs or theirs[k] != v)]
+    if not different:
+        return changes
+    defaults = _default_configs()
+    request = {k: mine[k] for k in different if all(k not in d or d[k] != mine[k] for d in defaults)}
+    other = [k for k in request if k not in RESUME_OVERRIDES]
+    if other:
+        raise ConfigError(
+            f"{', '.join(other)}: train(cfg) with cfg.resume={run_dir} continues the run with the config it was started with "
+            "(its config.yaml), so cfg's setting would not apply; drop it, or start a new run (beside resume only "
+            "iterations=N, to run a finished run on to N iterations, and logger.progress)"
+        )
+    for key, value in request.items():
+        if key in changes and changes[key] != value:
+            arg = "iterations" if key == "iterations" else "progress"
+            raise ConfigError(f"{key}: cfg asks {value!r} and train({arg}=...) {changes[key]!r}; give one")
+        changes = {**changes, key: value}
+    return changes
+
+
 def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None, iterations: int | None = None,
              progress: bool | None = None) -> tuple[DictConfig, dict[str, Any] | None, str]:
     """The run's config (with ``resume``, the resumed run's own, validated, run on to
@@ -751,10 +824,14 @@ def _prepare(cfg: DictConfig | TrainConfig, run_dir: str | None, iterations: int
     if (iterations is not None or progress is not None) and not cfg.resume:
         raise ValueError("train(iterations=..., progress=...) change a resumed run (cfg.resume); a new run takes its config's")
     if cfg.resume:
-        run_dir = cfg.resume
+        if run_dir is not None and os.path.abspath(run_dir) != os.path.abspath(cfg.resume):
+            raise ValueError(f"run_dir={run_dir!r} and cfg.resume={cfg.resume!r}: a resumed run continues in its own "
+                             "directory (cfg.resume); leave run_dir out")
+        asked, run_dir = cfg, cfg.resume
         state, cfg = _resume_state(run_dir)  # it continues as configured
         changes = {"iterations": iterations, "logger.progress": progress}
-        cfg = extend_resumed(cfg, state, {k: v for k, v in changes.items() if v is not None}, run_dir)
+        changes = _resume_request(asked, cfg, {k: v for k, v in changes.items() if v is not None}, run_dir)
+        cfg = extend_resumed(cfg, state, changes, run_dir)
         for stale in glob.glob(os.path.join(run_dir, "checkpoints", ".*.tmp")):
             os.unlink(stale)  # a checkpoint write killed half-way
     run_dir = run_dir or cfg.out_dir
@@ -905,10 +982,13 @@ def train(cfg: DictConfig | TrainConfig, run_dir: str | None = None, params_at: 
 
     With ``cfg.resume`` the run keeps the config it was started with; ``iterations`` (≥ the
     iterations its checkpoint has finished) runs it on to that many (``pgpe-train resume=<dir>
-    iterations=N``). It then takes the same steps as a run started with ``iterations=N``, but
-    for what a run does at its last iteration (``algo.restart.keep_best`` ends on the best search
-    there; ``algo.restart.skip_late`` holds restarts near it). ``progress`` (with ``cfg.resume``):
-    show or hide the progress bar, whatever the run was started with.
+    iterations=N``). It then takes the same steps as a run started with ``iterations=N``
+    (``algo.restart.keep_best``: it goes on from the search as it was, not from the best one the
+    finished run ended on, whose evaluation stays in the history), but where
+    ``algo.restart.skip_late`` held restarts near the first run's end. ``progress`` (with
+    ``cfg.resume``): show or hide the progress bar, whatever the run was started with. Any other
+    key of ``cfg`` that differs from the run's own config, and is not at the packaged or the
+    schema's default, is refused naming it (``cfg.iterations`` is taken as ``iterations``).
 
     Each iteration: collect → store → loss → step (:meth:`_Run.iterate`, where the options of
     :mod:`pgpe_rl.trainers.options` act after the step) → evaluate → log → checkpoint. Every

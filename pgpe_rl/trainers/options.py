@@ -234,6 +234,10 @@ class Restarts:
         self.low = torch.full(batch, math.inf, dtype=dtype)  # the present search's lowest sampled return
         self.stale = torch.zeros(batch, dtype=torch.int64)
         self.incumbent: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        # with keep_best, the search as it was at the last iteration before the run ended on the best:
+        # (iteration, η, τ), which a run resumed with more iterations continues (as the longer run would)
+        self.live: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._params = params
         if keep_best:
             self.incumbent = (torch.full(batch, -math.inf, dtype=dtype), params.eta.detach().clone(), params.tau.detach().clone())
 
@@ -265,6 +269,7 @@ class Restarts:
                 if self.normalizer is not None:
                     self._keep_map(self.incumbent[0] != previous)
                 if it == self.last_iteration:  # the last update: end on the best search
+                    self.live = (torch.tensor(it), hp.eta.detach().clone(), hp.tau.detach().clone())
                     last = torch.where(restarted, torch.full_like(ended[0], -math.inf), ended[0])
                     back = self.incumbent[0] > last
                     best_eta, best_tau = self._in_present_map(self.incumbent[1], self.incumbent[2])
@@ -301,6 +306,8 @@ class Restarts:
             state["incumbent"] = [t.clone() for t in self.incumbent]
         if self.incumbent_map is not None:
             state["incumbent_map"] = [t.clone() for t in self.incumbent_map]
+        if self.live is not None:
+            state["live"] = [t.clone() for t in self.live]
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -313,6 +320,16 @@ class Restarts:
         # a checkpoint from before the maps were kept: the next replacement sets them (until then
         # the kept η is taken as of the present map, as it was before)
         self.incumbent_map = tuple(t.clone() for t in state["incumbent_map"]) if "incumbent_map" in state else None
+        # a finished run resumed with more iterations (pgpe-train resume=<dir> iterations=N): it goes on
+        # from the search as it was, not from the best one it ended on, as a run started with N does
+        # (before session 44 it went on from the best: other steps from there on). The checkpoint's own
+        # ρ stays the best search's, for load_policy.
+        self.live = tuple(t.clone() for t in state["live"]) if "live" in state else None
+        if self.live is not None and self.last_iteration is not None and self.last_iteration > int(self.live[0]):
+            with torch.no_grad():
+                self._params.eta.copy_(self.live[1])
+                self._params.tau.copy_(self.live[2])
+            self.live = None
 
 
 def iteration_options(cfg: DictConfig, params: GaussianHyperPolicy | LinearGaussianPolicyParams,

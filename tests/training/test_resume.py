@@ -198,3 +198,56 @@ def test_ctrl_c_inside_a_checkpoint_write_says_how_to_resume_and_the_resumed_run
     assert final["iteration"] == 8
     assert torch.equal(final["loss"]["hyper_policy.eta"], ref.params["eta"])
     assert torch.equal(final["loss"]["hyper_policy.tau"], ref.params["tau"])
+
+
+def test_train_with_cfg_resume_applies_iterations_and_refuses_what_it_would_not_apply(tmp_path):
+    """From Python, train(cfg) with cfg.resume dropped every other setting of cfg without a word
+    before session 44: ``iterations=6`` ran nothing, ``episodes``/``seed``/``algo.optim.lr`` were
+    ignored, and run_dir= was replaced by cfg.resume (an outside probe). It now does what
+    pgpe-train resume=<dir> does with the same settings: iterations runs the run on, any other
+    changed key is refused naming it, and a config that asks nothing (resume=<dir> alone, or the
+    run's own overrides again) continues as before."""
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.config import ConfigError, TrainConfig
+
+    args = ["env=toy", "trials=2", "episodes=4", "eval_episodes=4", "logger=none"]
+    ref = train(compose_cfg(*args, "iterations=5"), run_dir=str(tmp_path / "ref"))
+    run_dir = str(tmp_path / "run")
+    train(compose_cfg(*args, "iterations=2"), run_dir=run_dir)
+    for bad, keys in [(["episodes=6"], "episodes"), (["seed=7", "algo.optim.lr=0.3"], "algo.optim.lr, seed")]:
+        with pytest.raises(ConfigError, match=rf"^{keys}: train\(cfg\) with cfg.resume={run_dir} continues the run"):
+            train(compose_cfg(*args, "iterations=3", f"resume={run_dir}", *bad))
+    with pytest.raises(ConfigError, match=r"iterations: cfg asks 3 and train\(iterations=...\) 4; give one"):
+        train(compose_cfg(*args, "iterations=3", f"resume={run_dir}"), iterations=4)
+    with pytest.raises(ValueError, match=r"a resumed run continues in its own directory"):
+        train(compose_cfg(*args, f"resume={run_dir}"), run_dir=str(tmp_path / "elsewhere"))
+    assert _ckpt_iters(run_dir)[-1] == 2  # every refusal before anything ran
+    train(compose_cfg(*args, "iterations=3", f"resume={run_dir}"))  # the run's own overrides, iterations=3: on to 3
+    assert _ckpt_iters(run_dir)[-1] == 3
+    train(OmegaConf.structured(TrainConfig(resume=run_dir)))  # asks nothing: 3 stays 3
+    cfg = compose_cfg(f"resume={run_dir}")
+    cfg.iterations = 5
+    res = train(cfg, run_dir=run_dir)  # resume=<dir> alone with iterations=5: on to 5
+    assert _ckpt_iters(run_dir)[-1] == 5
+    assert torch.equal(res.params["eta"], ref.params["eta"]) and torch.equal(res.params["tau"], ref.params["tau"])
+
+
+def test_a_finished_keep_best_run_resumed_with_more_iterations_goes_on_from_its_search(tmp_path):
+    """IW-PGPE-OB+ (algo.restart.keep_best) ends a run on its best search: the last checkpoint's ρ
+    is that search's. Before session 44 ``resume=<dir> iterations=N`` went on from there, and took
+    other steps than a run started with N (an outside probe: toy, iteration 7 on). The checkpoint
+    now keeps the search as it was, and the resumed run goes on from it: ρ at the end equals the
+    longer run's bit for bit, and so does every evaluation after the first run's last one (which
+    scored the best search it ended on)."""
+    args = ["env=toy", "algo=iw_pgpe_ob_plus", "trials=2", "episodes=4", "eval_episodes=4", "logger=none"]
+    ref = train(compose_cfg(*args, "iterations=10"), run_dir=str(tmp_path / "ref"))
+    run_dir = str(tmp_path / "run")
+    first = train(compose_cfg(*args, "iterations=6"), run_dir=run_dir)
+    ended = latest_checkpoint(run_dir)["options"]["restart"]
+    assert int(ended["live"][0]) == 5
+    assert bool((ended["live"][1] != first.params["eta"]).any()), "no trial ended on an earlier search: the test shows nothing"
+    res = train(compose_cfg(f"resume={run_dir}"), iterations=10)
+    assert torch.equal(res.params["eta"], ref.params["eta"]) and torch.equal(res.params["tau"], ref.params["tau"])
+    assert torch.equal(res.mean_policy_return[-4:], ref.mean_policy_return[-4:])
+    assert torch.equal(res.expected_return[-4:], ref.expected_return[-4:])
