@@ -1,5 +1,5 @@
 # @package _global_
-# (the file sets env.* and, beside it, the top-level eval_episodes)
+# (the file sets env.* and, beside it, the top-level eval_episodes and store.keep_trajectories)
 # Any Gymnasium task with a continuous action space, e.g.
 #   pgpe-train env=gym env.id=InvertedPendulum-v5 env.horizon=1000
 # Episodes may end early (a fallen pendulum, a reached goal): each slot is retired at its end and
@@ -43,3 +43,13 @@ env:
 # training ones: a default Hopper-v5 run spent ~45 s of each iteration evaluating (docs/gym.md).
 # eval_episodes=100 on the command line restores it.
 eval_episodes: 10
+
+# The store keeps the records' θ, return, length and sampler, not each episode's trajectory: no
+# loss reads it (the REINFORCE family's use the per-record statistics the store keeps), and padded
+# to the horizon it made the store, and every checkpoint that holds it, grow with the history:
+# Hopper-v5 at the defaults (IW-PGPE-OB, the whole history; trials=10 episodes=10) wrote
+# checkpoints of 55 MB after 5 iterations (+11 MB per iteration, ~1.1 GB by iteration 100) against
+# 0.47 MB, and Humanoid-v5 +300 MB per iteration; the same returns, bit for bit (session 44).
+# store.keep_trajectories=true keeps them.
+store:
+  keep_trajectories: false

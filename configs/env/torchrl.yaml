@@ -1,5 +1,5 @@
 # @package _global_
-# (the file sets env.* and, beside it, the top-level eval_episodes)
+# (the file sets env.* and, beside it, the top-level eval_episodes and store.keep_trajectories)
 # Your own TorchRL env, e.g.
 #   pgpe-train env=torchrl env.make=my_envs:make_env env.horizon=200
 # env.make names 'module:function'; function(num_envs) (or function(num_envs, first_index=i), which
@@ -30,3 +30,13 @@ env:
 
 # The evaluation: 10 test episodes per trial (see configs/env/gym.yaml).
 eval_episodes: 10
+
+# The store keeps the records' θ, return, length and sampler, not each episode's trajectory: no
+# loss reads it (the REINFORCE family's use the per-record statistics the store keeps), and padded
+# to the horizon it made the store, and every checkpoint that holds it, grow with the history:
+# (as configs/env/gym.yaml) Hopper-v5 at the defaults (IW-PGPE-OB, the whole history; trials=10 episodes=10) wrote
+# checkpoints of 55 MB after 5 iterations (+11 MB per iteration, ~1.1 GB by iteration 100) against
+# 0.47 MB, and Humanoid-v5 +300 MB per iteration; the same returns, bit for bit (session 44).
+# store.keep_trajectories=true keeps them.
+store:
+  keep_trajectories: false

@@ -27,7 +27,7 @@ PENDULUM = ("env=gym", "env.id=InvertedPendulum-v5", "env.horizon=200", "trials=
 
 
 def test_inverted_pendulum_trains_with_episodes_that_end_early(tmp_path):
-    res = train(compose_cfg(*PENDULUM, "iterations=4", "algo=iw_pgpe_ob_plus"), run_dir=str(tmp_path))
+    res = train(compose_cfg(*PENDULUM, "iterations=4", "algo=iw_pgpe_ob_plus", "store.keep_trajectories=true"), run_dir=str(tmp_path))
     # φ(s) = [s, 1] (features=auto is identity_bias for env=gym): d = (4 + 1) · 1
     assert res.params["eta"].shape == (2, 5)
     assert bool((res.params["eta"] != 0).any(-1).all())  # every trial left env=gym's η₀ = 0
@@ -274,7 +274,7 @@ def test_your_own_torchrl_env_trains_from_the_cli_config(tmp_path):
     steps and pays the action received (clipped to [−10, 10]) per step; a = clip(Θᵀ[s; 1])."""
     from tests.collectors._gym_workers import countdown_length
 
-    res = train(compose_cfg(*OWN, "iterations=6"), run_dir=str(tmp_path))
+    res = train(compose_cfg(*OWN, "iterations=6", "store.keep_trajectories=true"), run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, (2 + 1) * 1)
     ckpt = latest_checkpoint(str(tmp_path))
     lengths = [v for tag, _, v in ckpt["history"] if tag == "train/episode_length"]
@@ -297,7 +297,8 @@ def test_a_serial_env_factory_trains_from_the_cli_config(tmp_path):
     deterministic sent torchrl's SerialEnv, not yet started, into endless recursion, and closing it
     unstarted (the config check, ``load_policy``) raised "trying to close a closed environment"."""
     res = train(compose_cfg("env=torchrl", "env.make=tests.envs._factories:serial", "env.horizon=20", "trials=1",
-                            "episodes=4", "eval_episodes=2", "iterations=2", "logger=none"), run_dir=str(tmp_path))
+                            "episodes=4", "eval_episodes=2", "iterations=2", "logger=none", "store.keep_trajectories=true"),
+                run_dir=str(tmp_path))
     assert res.mean_policy_return.shape == (3, 1) and bool(torch.isfinite(res.mean_policy_return).all())
     lengths = [v for tag, _, v in latest_checkpoint(str(tmp_path))["history"] if tag == "train/episode_length"]
     assert lengths == [20.0, 20.0]  # Pendulum-v1 never ends early: every slot runs the horizon
@@ -440,3 +441,19 @@ def test_a_scalar_action_is_refused_and_the_fix_the_error_names_trains(tmp_path)
                 run_dir=str(tmp_path))
     assert res.params["eta"].shape == (2, 3) and bool(torch.isfinite(res.expected_return).all())
     assert bool((res.params["eta"] != 0).any(-1).all())  # every trial stepped from η₀ = 0
+
+
+@pytest.mark.parametrize("env", ["gym", "torchrl"])
+def test_the_episode_envs_store_no_trajectories_by_default_and_the_same_rho(tmp_path, env):
+    """configs/env/gym.yaml and torchrl.yaml set store.keep_trajectories=false: padded to the horizon,
+    the trajectories made the store and every checkpoint grow with the history (Hopper-v5 at the
+    defaults: +11 MB per iteration, 55 MB after 5; Humanoid-v5 +300 MB, an outside probe), and no
+    loss reads them. ρ is the same bit for bit with them kept; the thesis' tasks keep them."""
+    args = (*PENDULUM, "iterations=3") if env == "gym" else (*OWN, "iterations=3")
+    lean = train(compose_cfg(*args), run_dir=str(tmp_path / "lean"))
+    assert "trajectory" not in latest_checkpoint(str(tmp_path / "lean"))["store"]["data"]
+    full = train(compose_cfg(*args, "store.keep_trajectories=true"), run_dir=str(tmp_path / "full"))
+    assert "trajectory" in latest_checkpoint(str(tmp_path / "full"))["store"]["data"]
+    for k in full.params:
+        assert torch.equal(lean.params[k], full.params[k]), k
+    assert compose_cfg("env=mountain_car").store.keep_trajectories is True
