@@ -706,6 +706,10 @@ def _validate_run(c: DictConfig) -> None:
         if e.name == "gym":
             from pgpe_rl.envs.gym import GymSpaceError, check_gym_id
 
+            if kwargs.get("render_mode") not in (None, "rgb_array"):  # "human": a window per slot, or SIGABRT headless
+                _fail("env.kwargs.render_mode", kwargs["render_mode"], "the run's slots do not render on screen; "
+                      "logger.video_every logs the mean policy's episodes and pgpe-eval --gif writes one: drop it")
+
             steps = {} if e.max_episode_steps is None else {"max_episode_steps": e.max_episode_steps}
             try:  # an unknown id or a discrete action space, before anything is built
                 check_gym_id(e.id, field="env.id", **steps, **kwargs)

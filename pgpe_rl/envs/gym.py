@@ -111,8 +111,10 @@ def _make_one(env_id: str, field: str, make_kwargs: Mapping[str, Any]) -> Any:
     try:
         env = gym.make(env_id, **make_kwargs)
     except (gym.error.DependencyNotInstalled, ImportError) as err:
+        import importlib.util
+
         hint = ("; Gymnasium's MuJoCo tasks need pip install -c constraints.txt 'gymnasium[mujoco]'"
-                if is_mujoco_task(env_id) else "")
+                if is_mujoco_task(env_id) and importlib.util.find_spec("mujoco") is None else "")  # not for Hopper-v2's mujoco-py
         raise ModuleNotFoundError(f"{field}={env_id!r} needs a package that is not installed ({err}){hint}") from err
     except gym.error.Error as err:  # NameNotFound, VersionNotFound, NamespaceNotFound, ...
         raise GymSpaceError(f"{field}={env_id!r} is not a Gymnasium id this install knows: {err}") from err

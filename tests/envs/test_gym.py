@@ -159,12 +159,19 @@ def test_is_an_envbase_with_one_process():
     assert issubclass(GymEpisodesEnv, __import__("torchrl").envs.EnvBase)
 
 
-@pytest.mark.parametrize(("env_id", "mujoco_hint"), [("HalfCheetah-v5", True), ("LunarLanderContinuous-v3", False)])
-def test_a_missing_dependency_names_the_field_and_gives_the_mujoco_hint_only_for_a_mujoco_task(monkeypatch, env_id, mujoco_hint):
+@pytest.mark.parametrize(("env_id", "mujoco_installed", "mujoco_hint"),
+                         [("HalfCheetah-v5", False, True), ("HalfCheetah-v5", True, False), ("LunarLanderContinuous-v3", False, False)])
+def test_a_missing_dependency_names_the_field_and_gives_the_mujoco_hint_only_for_a_mujoco_task(monkeypatch, env_id, mujoco_installed, mujoco_hint):
+    """The hint to install gymnasium[mujoco] only where mujoco is missing: with it installed,
+    Hopper-v2 (mujoco-py, moved to gymnasium-robotics) got it before session 44."""
+    import importlib.util
+
     def make(*args, **kwargs):
         raise gym.error.DependencyNotInstalled("somepackage is not installed")
 
+    find_spec = importlib.util.find_spec
     monkeypatch.setattr(gym, "make", make)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: (find_spec(name, *a) if mujoco_installed or name != "mujoco" else None))
     with pytest.raises(ModuleNotFoundError, match=rf"env.id='{env_id}' needs a package that is not installed") as info:
         make_gym_env(env_id, 1)
     assert ("gymnasium[mujoco]" in str(info.value)) is mujoco_hint

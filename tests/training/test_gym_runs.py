@@ -159,6 +159,8 @@ def test_actions_are_clipped_to_the_bounds_of_the_action_space(tmp_path):
         (("env.max_episode_steps=0",), "env.max_episode_steps=0", "≥ 1"),
         (("env.normalizer_clear_shift=0",), "env.normalizer_clear_shift=0.0", "> 0"),
         (("+env.kwargs.nonsense=3",), "env.kwargs={'nonsense': 3}", "gymnasium.make('InvertedPendulum-v5', **env.kwargs) refused"),
+        # before session 44 it passed the check and the run died of SIGABRT headless (a window per slot otherwise)
+        (("env.id=Hopper-v5", "+env.kwargs.render_mode=human"), "env.kwargs.render_mode='human'", "do not render on screen"),
     ],
 )
 def test_a_bad_gym_config_names_its_key_before_anything_is_built(tmp_path, overrides, key, why):
