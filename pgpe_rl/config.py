@@ -641,6 +641,14 @@ def _validate_run(c: DictConfig) -> None:
         _fail("episodes", c.episodes, "must be ≥ 1")
     if a.symmetric and c.episodes % 2:
         _fail("episodes", c.episodes, "symmetric sampling needs an even number of episodes (pairs)")
+    if c.episodes == 1 and a.window == 1:  # one record per estimate: these give exactly zero, every iteration
+        why = ("its optimal baseline is that episode's own return (b = R)" if a.baseline in ("optimal", "optimal_per_coordinate") and not a.leave_one_out
+               else "the shift of its rewards by their minimum makes the one weight 0" if a.update_rule == "em" and a.reward_transform == "shift"
+               else "the centred rank of one return is 0" if a.shaping != "none" else None)
+        if why is not None:
+            _fail("episodes", c.episodes, f"{a.name} estimates each step from this iteration's episodes only (algo.window=1), and "
+                  f"with one of them {why}: it would never move (before session 44 it ran without a word). Use episodes ≥ 2, "
+                  "or a method that reuses earlier iterations (algo.window > 1 or null)")
     if c.trials < 1:
         _fail("trials", c.trials, "must be ≥ 1")
     if c.iterations < 0:

@@ -283,3 +283,24 @@ def test_a_tasks_own_kernels_and_the_identity_maps_validate(env, features):
 def test_a_key_the_chosen_env_would_ignore_is_refused_naming_it(overrides, key, owner):
     with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: .*{re.escape(owner)}"):
         validate(compose_cfg(*overrides))
+
+
+@pytest.mark.parametrize("algo, why", [("pgpe_ob", "its optimal baseline is that episode's own return"),
+                                       ("reinforce_ob", "its optimal baseline is that episode's own return"),
+                                       ("rwr", "the shift of its rewards by their minimum makes the one weight 0"),
+                                       ("pgpe", None), ("iw_pgpe_ob", None), ("r3", None)])
+def test_one_episode_per_iteration_is_refused_where_the_estimate_is_zero_every_iteration(algo, why):
+    """episodes=1 with an on-policy method (algo.window=1) whose estimate from one episode is
+    exactly zero ran without a word before session 44 and never moved (an outside probe:
+    PGPE-OB, REINFORCE-OB and RWR on InvertedDoublePendulum-v5). The methods that learn from one
+    episode (no baseline; reuse of earlier iterations) are accepted, and the refused ones are,
+    with two."""
+    from pgpe_rl.config import ConfigError, validate
+
+    cfg = compose_cfg("env=toy", f"algo={algo}", "episodes=1")
+    if why is None:
+        validate(cfg)
+    else:
+        with pytest.raises(ConfigError, match=rf"^episodes=1: .* with one of them {why}"):
+            validate(cfg)
+        validate(compose_cfg("env=toy", f"algo={algo}", "episodes=2"))
