@@ -189,6 +189,33 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
     return main
 
 
+def start_over(run_dir: str) -> None:
+    """Empty a recipe's own method run directory ``<out>/runs/<method>`` before the method trains
+    again: a rerun of the recipe into the same ``out_dir`` (``recipes/reproduce_all.py --skip-done``
+    after a Ctrl-C, or the same command twice) regenerates its runs, as it regenerates its CSV and
+    figures. Before session 44 the run refused a directory holding the earlier run's checkpoints
+    (``RunDirectoryError``, pointing at a ``resume=`` the recipes do not take). A directory that
+    another process holds (its run lock) is left alone, and the error says so."""
+    import shutil
+
+    from pgpe_rl.train import RUN_LOCK, claim_run_dir, release_run_dir
+
+    if not os.path.isdir(run_dir) or not os.listdir(run_dir):
+        return
+    claim_run_dir(run_dir)  # refuses a directory a live process holds
+    try:
+        for name in os.listdir(run_dir):
+            if name == RUN_LOCK:
+                continue
+            path = os.path.join(run_dir, name)
+            if os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path)
+            else:
+                os.unlink(path)
+    finally:
+        release_run_dir(run_dir)
+
+
 def compose_train_config(*overrides: str) -> DictConfig:
     """The training config ``configs/config.yaml`` with Hydra overrides (``"algo=r3"``,
     ``"trials=10"``, ...), composed as ``pgpe-train`` would (``hydra:`` removed), for a recipe

@@ -29,7 +29,7 @@ import torch
 from omegaconf import DictConfig
 
 from pgpe_rl.experiments.ch3_toy import one_thread
-from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
+from pgpe_rl.experiments.common import experiment_figure, save_figure, start_over, write_csv
 
 __all__ = ["Fig36Config", "run"]
 
@@ -85,7 +85,9 @@ def _run(cfg: DictConfig, out: str) -> dict[str, Any]:
             f"eval_episodes={n_eval}", f"iterations={iters}", f"eval_every={every}", f"checkpoint_every={iters}",
             f"algo.optim.lr={cfg.lr}",
         ])
-        res = train(tc, os.path.join(out, "runs", algo))
+        run_dir = os.path.join(out, "runs", algo)
+        start_over(run_dir)  # a rerun into the same out_dir regenerates the run
+        res = train(tc, run_dir)
         names[algo] = tc.algo.name
         y = res.expected_return.to(torch.float64)  # [E, trials]
         curves[algo] = (res.eval_steps.tolist(), y)

@@ -22,7 +22,7 @@ from typing import Any, Optional
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
+from pgpe_rl.experiments.common import experiment_figure, save_figure, start_over, write_csv
 from pgpe_rl.experiments.toy_reuse import METHOD_STYLE
 
 __all__ = ["Fig45Config", "run", "compose_train_config"]
@@ -75,7 +75,9 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
             f"iterations={iters}", f"episodes={cfg.episodes}", f"eval_episodes={n_eval}",
             f"checkpoint_every={max(iters, 1)}", "algo.explore.tau0=1.0", "algo.explore.eta0_std=1.0",
         ])
-        res = train(tc, run_dir=os.path.join(out, "runs", ALGOS[name]))
+        run_dir = os.path.join(out, "runs", ALGOS[name])
+        start_over(run_dir)  # a rerun into the same out_dir regenerates the run
+        res = train(tc, run_dir=run_dir)
         curves[name] = res.expected_return.to(torch.float64)  # [iters+1, runs]
     rows = []
     for name, y in curves.items():

@@ -28,7 +28,7 @@ from typing import Any, Optional
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import compose_train_config, experiment_figure, save_figure, write_csv
+from pgpe_rl.experiments.common import compose_train_config, experiment_figure, save_figure, start_over, write_csv
 
 __all__ = ["Fig47Config", "METHODS", "run"]
 
@@ -74,7 +74,9 @@ def run(cfg: DictConfig, out: str) -> dict[str, Any]:
             f"eval_episodes={eval_episodes}", f"checkpoint_every={max(iterations, 1)}",
             *cfg.overrides,
         )
-        res = train(tcfg, run_dir=os.path.join(out, "runs", method))
+        run_dir = os.path.join(out, "runs", method)
+        start_over(run_dir)  # a rerun into the same out_dir regenerates the run
+        res = train(tcfg, run_dir=run_dir)
         name = str(tcfg.algo.name)
         y = res.expected_return.to(torch.float64)  # [E, M]
         ym = res.mean_policy_return.to(torch.float64)

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import experiment_figure, save_figure
+from pgpe_rl.experiments.common import experiment_figure, save_figure, start_over
 
 __all__ = [
     "ReachingConfig",
@@ -165,6 +165,7 @@ def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, i
         f"out_dir={run_dir}", *cfg.train_overrides,
     ])
     t0 = time.perf_counter()
+    start_over(run_dir)  # a rerun into the same out_dir regenerates the run
     res = train(tcfg, run_dir, params_at=params_at)
     wall = time.perf_counter() - t0
     if not cfg.keep_checkpoints:

@@ -53,3 +53,34 @@ def test_only_without_ids_is_an_error_not_every_recipe(capsys):
     with pytest.raises(SystemExit) as stop:
         _module().main(["--quick", "--only"])
     assert stop.value.code == 2 and "argument --only: expected at least one argument" in capsys.readouterr().err
+
+
+def test_a_recipe_rerun_into_its_own_out_dir_regenerates_its_method_runs(tmp_path):
+    """Before session 44 a recipe that trains per method (fig4_7, fig3_6, fig4_5, the reach
+    recipes) failed when rerun into an out_dir holding its runs: RunDirectoryError pointing at a
+    resume= the recipes do not take, so reproduce_all.py --skip-done could not go on after a
+    Ctrl-C (an outside probe). The rerun now starts each method's run over, and ends with the same
+    results; a run directory that a live process holds is left alone."""
+    import socket
+    import sys
+
+    import pytest
+
+    from pgpe_rl.experiments.common import start_over
+    from pgpe_rl.train import RUN_LOCK, RunDirectoryError
+
+    out = tmp_path / "fig4_5"
+    cmd = [sys.executable, os.path.join(REPO, "recipes", "fig4_5.py"), "quick=true", f"out_dir={out}"]
+    first = subprocess.run(cmd, capture_output=True, text=True, cwd=str(tmp_path))
+    assert first.returncode == 0, first.stderr[-2000:]
+    before = (out / "fig4_5.csv").read_text()
+    again = subprocess.run(cmd, capture_output=True, text=True, cwd=str(tmp_path))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (out / "fig4_5.csv").read_text() == before
+    held = out / "runs" / "held"
+    held.mkdir(parents=True)
+    (held / "keep.txt").write_text("x")
+    (held / RUN_LOCK).write_text(f"{socket.gethostname()} {os.getppid()}\n")  # a live process's claim
+    with pytest.raises(RunDirectoryError):
+        start_over(str(held))
+    assert (held / "keep.txt").exists()
