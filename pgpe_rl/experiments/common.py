@@ -92,6 +92,9 @@ def check_recipe_config(cfg: DictConfig, module: Any = None) -> None:
                              f"it knows {', '.join(map(repr, table))}")
         if not cfg.methods:
             raise ValueError("methods=[]: name at least one method")
+    own = getattr(module, "check_config", None)  # a recipe's own checks (the reach recipes')
+    if own is not None:
+        own(cfg)
 
 
 def check_quick_overrides(cfg: DictConfig, module: Any, overrides: Sequence[str], experiment_id: str) -> None:

@@ -25,9 +25,10 @@ from omegaconf import DictConfig
 
 from pgpe_rl.experiments.common import experiment_figure, save_figure, write_csv
 from pgpe_rl.experiments.reach_report import reach_report
-from pgpe_rl.experiments.reaching import (
+from pgpe_rl.experiments.reaching import (  # check_config: the recipe's checks (check_recipe_config)
     QUICK_FIXES,
     ReachingConfig,
+    check_config,
     learned_policy_film,
     train_and_report,
 )

@@ -15,7 +15,13 @@ from typing import Any
 from omegaconf import DictConfig
 
 from pgpe_rl.experiments.reach_report import reach_report
-from pgpe_rl.experiments.reaching import QUICK_FIXES, ReachingConfig, learned_policy_film, train_and_report
+from pgpe_rl.experiments.reaching import (  # check_config: the recipe's checks (check_recipe_config)
+    QUICK_FIXES,
+    ReachingConfig,
+    check_config,
+    learned_policy_film,
+    train_and_report,
+)
 
 __all__ = ["Fig414Config", "run"]
 

@@ -107,6 +107,39 @@ class ReachingConfig:
     trace_iterations: list[int] = field(default_factory=list)
 
 
+#: The cameras of ``pgpe_rl/envs/assets/upper_body.xml``.
+CAMERAS = ("side", "front")
+
+
+def check_config(cfg: DictConfig) -> None:
+    """What a reach recipe uses only after training, checked before it (:func:`check_recipe_config`
+    calls it): before session 44 ``methods=[pgpe_ob]`` (without the film method), ``film_method=nope``,
+    ``camera=top`` and ``film_steps=[500]`` failed after every run had trained (fig4_14: ~9 min), with
+    a bare KeyError for the first two (an outside probe).
+
+    Raises:
+        ValueError: naming the key and the value.
+    """
+    if cfg.film_method not in cfg.methods:
+        raise ValueError(f"film_method={cfg.film_method!r}: the filmstrip and the paired comparison show one of the "
+                         f"methods the recipe trains, methods={list(cfg.methods)!r}: add it there, or name one of them")
+    if cfg.camera not in CAMERAS:
+        raise ValueError(f"camera={cfg.camera!r}: the model's cameras are {', '.join(CAMERAS)}")
+    if not cfg.reach_radius > 0:
+        raise ValueError(f"reach_radius={cfg.reach_radius!r}: must be > 0 [m]")
+    if len(set(cfg.methods)) != len(cfg.methods):
+        raise ValueError(f"methods={list(cfg.methods)!r}: a method is named twice (each trains into runs/<method>)")
+    if cfg.quick:  # the smoke sizes replace film_steps and trace_iterations
+        return
+    horizon = int(compose_train_config([f"env={cfg.env}", *cfg.train_overrides]).env.horizon)
+    bad = [s for s in cfg.film_steps if not 0 <= s <= horizon]
+    if bad:
+        raise ValueError(f"film_steps={list(cfg.film_steps)!r}: {bad} outside the episode's steps 0..{horizon}")
+    bad = [i for i in cfg.trace_iterations if not 0 <= i <= cfg.iterations]
+    if bad:
+        raise ValueError(f"trace_iterations={list(cfg.trace_iterations)!r}: {bad} outside the run's iterations 0..{cfg.iterations}")
+
+
 #: The sizes ``quick=true`` replaces by the smoke version's (:func:`scaled`).
 QUICK_FIXES = ("iterations", "trials", "eval_episodes", "eval_every", "film_steps", "trace_iterations", "frame_width",
                "frame_height")

@@ -124,3 +124,29 @@ def test_quick_refuses_the_sizes_it_replaces_and_names_only_fields_of_the_recipe
         check_quick_overrides(quick, module, ["quick=true", f"{fixed[0]}=3", "seed=1"], rid)
     check_quick_overrides(quick, module, ["quick=true", "seed=1"], rid)
     check_quick_overrides(full, module, [f"{fixed[0]}=3"], rid)
+
+
+def test_a_reach_recipes_film_camera_and_steps_are_checked_before_it_trains():
+    """Before session 44 these failed only after every method had trained (fig4_14: ~9 min), the
+    first two with a bare KeyError (an outside probe). Each is refused before anything runs."""
+    import pytest
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.experiments import fig4_9, fig4_12, fig4_14
+    from pgpe_rl.experiments.common import check_recipe_config
+
+    base = OmegaConf.structured(fig4_9.Fig49Config)
+    for module in (fig4_9, fig4_12, fig4_14):
+        check_recipe_config(base, module)
+    for change, match in [({"methods": ["pgpe_ob"]}, r"film_method='iw_pgpe_ob': the filmstrip .* methods=\['pgpe_ob'\]"),
+                          ({"film_method": "nope"}, r"film_method='nope'"),
+                          ({"camera": "top"}, r"camera='top': the model's cameras are side, front"),
+                          ({"film_steps": [0, 500]}, r"film_steps=\[0, 500\]: \[500\] outside the episode's steps 0..100"),
+                          ({"reach_radius": -1.0}, r"reach_radius=-1.0: must be > 0"),
+                          ({"trace_iterations": [99]}, r"trace_iterations=\[99\]: \[99\] outside the run's iterations 0..50"),
+                          ({"methods": ["pgpe_ob", "iw_pgpe_ob", "pgpe_ob"]}, r"a method is named twice")]:
+        cfg = OmegaConf.merge(base, change)
+        for module in (fig4_9, fig4_12, fig4_14):
+            with pytest.raises(ValueError, match=match):
+                check_recipe_config(cfg, module)
+    check_recipe_config(OmegaConf.merge(base, {"methods": ["iw_pgpe_ob_plus"], "film_method": "iw_pgpe_ob_plus"}), fig4_9)
