@@ -192,6 +192,38 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
     return main
 
 
+def check_train_overrides(field: str, own: Sequence[str], extra: Sequence[str],
+                          compose: Callable[[list[str]], DictConfig]) -> None:
+    """A recipe's pass-through training overrides ``extra`` (its ``field``: ``overrides``,
+    ``train_overrides``) before anything runs: each must be a Hydra override of a key the recipe
+    does not set itself (``own``, the overrides it passes; ``trials=5`` there trained 5 trials
+    while the recipe's standard errors and titles used its own 2), and the composed config must
+    validate (before session 44 a bad value failed after the output directory existed, as a
+    traceback; an outside probe).
+
+    Raises:
+        ValueError: naming ``field`` and the key.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from pgpe_rl.config import validate
+
+    parser = OverridesParser.create()
+    try:
+        parsed = parser.parse_overrides([str(o) for o in extra])
+    except Exception as err:  # hydra's OverrideParseException
+        raise ValueError(f"{field}={list(extra)!r}: not Hydra overrides ({err})") from None
+    mine = {o.key_or_group for o in parser.parse_overrides([str(o) for o in own])}
+    clash = [o.key_or_group for o in parsed if o.key_or_group in mine]
+    if clash:
+        raise ValueError(f"{field}={list(extra)!r}: {', '.join(clash)} is set by the recipe itself (from its own keys, "
+                         "e.g. trials, episodes, iterations, methods, seed); set the recipe's key instead")
+    try:
+        validate(compose([*own, *extra]))
+    except Exception as err:  # ConfigError, or Hydra's composition error for a key the config lacks
+        raise ValueError(f"{field}={list(extra)!r}: {type(err).__name__}: {err}") from None
+
+
 def start_over(run_dir: str) -> None:
     """Empty a recipe's own method run directory ``<out>/runs/<method>`` before the method trains
     again: a rerun of the recipe into the same ``out_dir`` (``recipes/reproduce_all.py --skip-done``

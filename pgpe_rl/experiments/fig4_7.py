@@ -28,7 +28,14 @@ from typing import Any, Optional
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import compose_train_config, experiment_figure, save_figure, start_over, write_csv
+from pgpe_rl.experiments.common import (
+    check_train_overrides,
+    compose_train_config,
+    experiment_figure,
+    save_figure,
+    start_over,
+    write_csv,
+)
 
 __all__ = ["Fig47Config", "METHODS", "run"]
 
@@ -47,7 +54,8 @@ class Fig47Config:
     iterations: int = 100
     eval_every: int = 5
     eval_episodes: int = 100
-    # further overrides applied to every method's training config (e.g. "env.force_bound=0.25")
+    # further overrides applied to every method's training config, on the command line
+    # 'overrides=["env.force_bound=0.25"]' (keys the recipe sets itself, trials etc., are refused)
     overrides: list[str] = field(default_factory=list)
 
 
@@ -58,22 +66,35 @@ def _label(name: str) -> str:
 #: The sizes ``quick=true`` replaces by the smoke version's (set with it, they would not be used).
 QUICK_FIXES = ('trials', 'iterations', 'eval_every', 'eval_episodes')
 
-def run(cfg: DictConfig, out: str) -> dict[str, Any]:
+def _sizes(cfg: DictConfig) -> tuple[int, int, int, int]:
     if cfg.quick:
-        trials, iterations, eval_every, eval_episodes = 2, 3, 3, 5
-    else:
-        trials, iterations, eval_every, eval_episodes = cfg.trials, cfg.iterations, cfg.eval_every, cfg.eval_episodes
+        return 2, 3, 3, 5
+    return cfg.trials, cfg.iterations, cfg.eval_every, cfg.eval_episodes
+
+
+def _own_overrides(cfg: DictConfig, method: str) -> list[str]:
+    """What the recipe sets in every method's training config (``cfg.overrides`` come after)."""
+    trials, iterations, eval_every, eval_episodes = _sizes(cfg)
+    return [f"algo={method}", "env=mountain_car", "logger=none", f"seed={cfg.seed}", f"trials={trials}",
+            f"episodes={cfg.episodes}", f"iterations={iterations}", f"eval_every={eval_every}",
+            f"eval_episodes={eval_episodes}", f"checkpoint_every={max(iterations, 1)}"]
+
+
+def check_config(cfg: DictConfig) -> None:
+    """``overrides`` before anything runs (:func:`check_recipe_config` calls it)."""
+    if cfg.overrides:
+        check_train_overrides("overrides", _own_overrides(cfg, cfg.methods[0]), cfg.overrides,
+                              lambda o: compose_train_config(*o))
+
+
+def run(cfg: DictConfig, out: str) -> dict[str, Any]:
+    trials, iterations, eval_every, eval_episodes = _sizes(cfg)
     from pgpe_rl.train import train
 
     curves: dict[str, dict[str, torch.Tensor]] = {}
     rows: list[dict[str, Any]] = []
     for method in cfg.methods:
-        tcfg = compose_train_config(
-            f"algo={method}", "env=mountain_car", "logger=none", f"seed={cfg.seed}", f"trials={trials}",
-            f"episodes={cfg.episodes}", f"iterations={iterations}", f"eval_every={eval_every}",
-            f"eval_episodes={eval_episodes}", f"checkpoint_every={max(iterations, 1)}",
-            *cfg.overrides,
-        )
+        tcfg = compose_train_config(*_own_overrides(cfg, method), *cfg.overrides)
         run_dir = os.path.join(out, "runs", method)
         start_over(run_dir)  # a rerun into the same out_dir regenerates the run
         res = train(tcfg, run_dir=run_dir)

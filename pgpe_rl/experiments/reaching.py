@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from pgpe_rl.experiments.common import experiment_figure, save_figure, start_over
+from pgpe_rl.experiments.common import check_train_overrides, experiment_figure, save_figure, start_over
 
 __all__ = [
     "ReachingConfig",
@@ -129,6 +129,10 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"reach_radius={cfg.reach_radius!r}: must be > 0 [m]")
     if len(set(cfg.methods)) != len(cfg.methods):
         raise ValueError(f"methods={list(cfg.methods)!r}: a method is named twice (each trains into runs/<method>)")
+    if cfg.train_overrides:
+        size = scaled(cfg)
+        check_train_overrides("train_overrides", _own_overrides(cfg, size, cfg.methods[0], "OUT", size["iterations"],
+                              size["eval_every"]), cfg.train_overrides, compose_train_config)
     if cfg.quick:  # the smoke sizes replace film_steps and trace_iterations
         return
     horizon = int(compose_train_config([f"env={cfg.env}", *cfg.train_overrides]).env.horizon)
@@ -186,17 +190,19 @@ class MethodRun:
     cfg: DictConfig
 
 
+def _own_overrides(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, iterations: int, eval_every: int) -> list[str]:
+    """What the recipe sets in a method's training config (``cfg.train_overrides`` come after)."""
+    return [f"env={cfg.env}", f"algo={algo}", "logger=none", "logger.csv=true",
+            f"seed={cfg.seed}", f"iterations={iterations}", f"episodes={cfg.episodes}",
+            f"trials={size['trials']}", f"eval_episodes={size['eval_episodes']}",
+            f"eval_every={eval_every}", f"checkpoint_every={max(iterations, 1)}", f"out_dir={run_dir}"]
+
+
 def _train_one(cfg: DictConfig, size: dict[str, Any], algo: str, run_dir: str, iterations: int, eval_every: int,
                params_at: tuple[int, ...] = ()) -> MethodRun:
     from pgpe_rl.train import train
 
-    tcfg = compose_train_config([
-        f"env={cfg.env}", f"algo={algo}", "logger=none", "logger.csv=true",
-        f"seed={cfg.seed}", f"iterations={iterations}", f"episodes={cfg.episodes}",
-        f"trials={size['trials']}", f"eval_episodes={size['eval_episodes']}",
-        f"eval_every={eval_every}", f"checkpoint_every={max(iterations, 1)}",
-        f"out_dir={run_dir}", *cfg.train_overrides,
-    ])
+    tcfg = compose_train_config([*_own_overrides(cfg, size, algo, run_dir, iterations, eval_every), *cfg.train_overrides])
     t0 = time.perf_counter()
     start_over(run_dir)  # a rerun into the same out_dir regenerates the run
     res = train(tcfg, run_dir, params_at=params_at)

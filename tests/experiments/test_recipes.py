@@ -150,3 +150,26 @@ def test_a_reach_recipes_film_camera_and_steps_are_checked_before_it_trains():
             with pytest.raises(ValueError, match=match):
                 check_recipe_config(cfg, module)
     check_recipe_config(OmegaConf.merge(base, {"methods": ["iw_pgpe_ob_plus"], "film_method": "iw_pgpe_ob_plus"}), fig4_9)
+
+
+def test_a_recipes_pass_through_training_overrides_are_checked_before_it_runs():
+    """fig4_7's ``overrides`` and the reach recipes' ``train_overrides`` before session 44: a key
+    the recipe sets itself (``trials=5``) trained 5 trials while the recipe's standard errors and
+    title used its own 2, and a bad value failed after the output directory existed, as a
+    traceback (an outside probe)."""
+    import pytest
+    from omegaconf import OmegaConf
+
+    from pgpe_rl.experiments import fig4_7, fig4_9
+    from pgpe_rl.experiments.common import check_recipe_config
+
+    cases = [(fig4_7, fig4_7.Fig47Config, "overrides"), (fig4_9, fig4_9.Fig49Config, "train_overrides")]
+    for module, schema, key in cases:
+        base = OmegaConf.structured(schema)
+        for bad, match in [(["trials=5"], r"trials is set by the recipe itself"), (["algo=rwr"], r"algo is set by the recipe itself"),
+                           (["env.gamma=-1"], r"ConfigError: env.gamma="), (["algo.lrr=1"], r"Could not override 'algo.lrr'"),
+                           (["[x"], r"not Hydra overrides")]:
+            with pytest.raises(ValueError, match=rf"^{key}=\[.*\]: .*{match}"):
+                check_recipe_config(OmegaConf.merge(base, {key: bad}), module)
+    check_recipe_config(OmegaConf.merge(OmegaConf.structured(fig4_7.Fig47Config), {"overrides": ["env.force_bound=0.25"]}), fig4_7)
+    check_recipe_config(OmegaConf.merge(OmegaConf.structured(fig4_9.Fig49Config), {"train_overrides": ["env.reach_model=original"]}), fig4_9)
