@@ -76,7 +76,13 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"== {rid}: {' '.join(cmd[1:])}", flush=True)
         t0, c0 = time.perf_counter(), _children_cpu()
-        proc = subprocess.run(cmd, cwd=REPO)
+        try:
+            proc = subprocess.run(cmd, cwd=REPO)
+        except KeyboardInterrupt:  # Ctrl-C reaches the recipe too, which says so itself
+            again = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--skip-done"]
+            print(f"\nreproduce_all: interrupted in {rid}; the recipes finished so far keep their outputs. Go on with\n"
+                  f"    python recipes/reproduce_all.py {' '.join([*again, '--skip-done'])}", file=sys.stderr)
+            return 130
         wall, cpu = time.perf_counter() - t0, _children_cpu() - c0
         if proc.returncode != 0 or not os.path.exists(summary_path):
             failed.append(rid)

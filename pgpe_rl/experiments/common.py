@@ -175,7 +175,12 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
             out = cfg.out_dir or HydraConfig.get().runtime.output_dir
             os.makedirs(out, exist_ok=True)
             t0 = time.perf_counter()
-            headline = run(cfg, out)
+            try:
+                headline = run(cfg, out)
+            except KeyboardInterrupt:  # as pgpe-train: a few lines, not a traceback, and status 130
+                sys.stderr.write(f"\n{experiment_id}: interrupted; {out} holds an unfinished run (no {experiment_id}.json). "
+                                 "The same command again starts its runs over\n")
+                raise SystemExit(130) from None
             wall = time.perf_counter() - t0
             summary = {"id": experiment_id, "quick": bool(cfg.quick), "wall_time_s": round(wall, 2), **(headline or {})}
             with open(os.path.join(out, f"{experiment_id}.json"), "w") as f:

@@ -173,3 +173,32 @@ def test_a_recipes_pass_through_training_overrides_are_checked_before_it_runs():
                 check_recipe_config(OmegaConf.merge(base, {key: bad}), module)
     check_recipe_config(OmegaConf.merge(OmegaConf.structured(fig4_7.Fig47Config), {"overrides": ["env.force_bound=0.25"]}), fig4_7)
     check_recipe_config(OmegaConf.merge(OmegaConf.structured(fig4_9.Fig49Config), {"train_overrides": ["env.reach_model=original"]}), fig4_9)
+
+
+def test_ctrl_c_in_a_recipe_says_how_to_go_on_in_a_few_lines_and_exits_130(tmp_path):
+    """Before session 44 SIGINT in a recipe printed ~50 lines of KeyboardInterrupt traceback and
+    exited 1 (an outside probe); pgpe-train already gave two lines and status 130. The same
+    command again then runs the recipe to the end (its runs start over)."""
+    import signal
+    import time
+
+    script = os.path.join(REPO, "recipes", "fig4_7.py")
+    start = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             f"sys.argv = [{script!r}, *sys.argv[1:]]; runpy.run_path({script!r}, run_name='__main__')")
+    out = tmp_path / "fig4_7"
+    args = ["methods=[pgpe_ob]", "trials=2", "iterations=100000", "eval_every=100000", "eval_episodes=2", f"out_dir={out}"]
+    proc = subprocess.Popen([sys.executable, "-c", start, *args], cwd=str(tmp_path), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    t0 = time.monotonic()
+    while not (out / "runs" / "pgpe_ob" / "config.yaml").exists():  # training has started
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() - t0 < 600, "timed out waiting for the run to start"  # a guard against hangs
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    text, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 130, text
+    assert "Traceback" not in text and "fig4_7: interrupted;" in text and "The same command again starts its runs over" in text, text
+    again = subprocess.run([sys.executable, script, "methods=[pgpe_ob]", "quick=true", f"out_dir={out}"], cwd=str(tmp_path),
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and (out / "fig4_7.json").exists(), again.stderr[-2000:]
