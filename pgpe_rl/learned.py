@@ -224,18 +224,46 @@ def _resized(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
 
 
 def load_policy(run: str | os.PathLike, trial: int = 0) -> LearnedPolicy:
-    """Trial ``trial``'s mean policy from ``run``: a run directory (its newest checkpoint) or a
-    checkpoint file (``<run>/checkpoints/ckpt_*.pt``)."""
+    """Trial ``trial``'s mean policy from ``run``: a run directory (its newest checkpoint; a recipe's
+    method run without checkpoints: its ``params.pt``) or a checkpoint file
+    (``<run>/checkpoints/ckpt_*.pt``)."""
     run = os.fspath(run)
     if os.path.isdir(run):
         state = latest_checkpoint(run)
         if state is None:
-            raise FileNotFoundError(f"{run!r}: no checkpoint in {os.path.join(run, 'checkpoints')}")
+            state = _recipe_run_state(run)
+        if state is None:
+            raise FileNotFoundError(f"{run!r}: no checkpoint in {os.path.join(run, 'checkpoints')}"
+                                    + ("" if os.path.isdir(os.path.join(run, "checkpoints")) or not os.path.isdir(os.path.join(run, "runs"))
+                                       else f" (a recipe's output: its methods' runs are {os.path.join(run, 'runs', '<method>')})"))
     elif os.path.isfile(run):
         state = load_checkpoint(run)
     else:
         raise FileNotFoundError(f"{run!r} is neither a run directory nor a checkpoint file")
     return policy_from_state(state, trial)
+
+
+def _recipe_run_state(run: str) -> dict[str, Any] | None:
+    """A recipe's method run without checkpoints (the reach recipes delete them unless
+    ``keep_checkpoints=true``) as the part of a checkpoint state :func:`policy_from_state` reads:
+    its ``config.yaml`` and the final parameters the recipe saved in ``params.pt``. Before session
+    44 ``pgpe-eval`` refused these, the runs a user most wants a GIF of (an outside probe). None
+    where the directory has neither; a run whose policy needs its observation map (kept only in
+    checkpoints) is refused."""
+    params_path, config_path = os.path.join(run, "params.pt"), os.path.join(run, "config.yaml")
+    if not (os.path.isfile(params_path) and os.path.isfile(config_path)):
+        return None
+    from pgpe_rl.config import from_yaml
+
+    with open(config_path) as f:
+        config_yaml = f.read()
+    cfg = from_yaml(config_yaml)
+    if cfg.env.get("normalize_obs"):
+        raise FileNotFoundError(f"{run!r}: no checkpoint, and its params.pt lacks the observation map its policy was learned "
+                                "under (env.normalize_obs=true); rerun it keeping its checkpoints (keep_checkpoints=true)")
+    params = torch.load(params_path, map_location="cpu", weights_only=True)
+    loss = {"hyper_policy.eta": params["eta"]} if "eta" in params else {"policy.mu": params["mu"]}
+    return {"config_yaml": config_yaml, "loss": loss, "iteration": int(cfg.iterations), "episode_task": {}}
 
 
 def policy_from_state(state: dict[str, Any], trial: int = 0) -> LearnedPolicy:

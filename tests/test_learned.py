@@ -286,3 +286,27 @@ def test_a_reach_runs_mean_policy_is_rendered_and_written_by_the_console_script(
     assert f"wrote {tmp_path / 'reach.gif'}" in capsys.readouterr().out
     with Image.open(tmp_path / "reach.gif") as gif:
         assert gif.size == (160, 120) and gif.n_frames >= 2
+
+
+def test_a_recipes_method_run_without_checkpoints_loads_from_its_params(tmp_path):
+    """The reach recipes delete their runs' checkpoints (keep_checkpoints=false) and keep
+    config.yaml and params.pt: before session 44 load_policy (pgpe-eval) refused these runs (an
+    outside probe). It now builds the same mean policy from them as from the checkpoint."""
+    import shutil
+
+    from pgpe_rl.train import train
+
+    from .training._util import compose_cfg
+
+    run = tmp_path / "runs" / "iw_pgpe_ob"
+    res = train(compose_cfg("env=reach_2dof", "trials=2", "episodes=2", "iterations=2", "eval_episodes=1", "env.horizon=10",
+                            "logger=none"), run_dir=str(run))
+    want = [load_policy(run, t) for t in range(2)]
+    shutil.rmtree(run / "checkpoints")
+    torch.save(res.params, run / "params.pt")  # what pgpe_rl.experiments.reaching keeps
+    for t in range(2):
+        got = load_policy(run, t)
+        assert torch.equal(got.theta, want[t].theta) and got.iteration == want[t].iteration == 2
+        assert torch.equal(got.evaluate(episodes=1, seed=3), want[t].evaluate(episodes=1, seed=3))
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*\(a recipe's output: its methods' runs are .*runs/<method>\)"):
+        load_policy(tmp_path)
