@@ -308,7 +308,10 @@ def policy_from_state(state: dict[str, Any], trial: int = 0) -> LearnedPolicy:
 def main(argv: list[str] | None = None) -> None:
     """Console script ``pgpe-eval RUN``: the mean policy θ = η of each trial of a run (or of one),
     on fresh episodes of the run's env; ``--gif`` renders one episode of an ``env=gym`` or reach task."""
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    if args.every is not None and not args.gif:  # before session 44 it was ignored without a word
+        p.error("--every sets the GIF's frame stride: it needs --gif PATH")
     _evaluate_run(args)
 
 
@@ -333,7 +336,7 @@ def parser():
     parser.add_argument("--episodes", type=at_least(1), default=10, help="fresh episodes per trial (default 10)")
     parser.add_argument("--seed", type=at_least(0), default=0, help="the env's seed (default 0)")
     parser.add_argument("--gif", default=None, help="env=gym or a reach task: write one episode of the trial (default 0) as a GIF")
-    parser.add_argument("--every", type=at_least(1), default=2, help="with --gif: every k-th frame (default 2)")
+    parser.add_argument("--every", type=at_least(1), default=None, help="with --gif: every k-th frame (default 2)")
     return parser
 
 
@@ -355,7 +358,7 @@ def _evaluate_run(args) -> None:
             se = float(r.std(unbiased=True)) / len(r) ** 0.5 if len(r) > 1 else 0.0
             print(f"trial {trial}: {float(r.mean()):.3f} ± {se:.3f}")
         if args.gif:
-            print(f"wrote {first.save_animation(args.gif, seed=args.seed, every=args.every)}")
+            print(f"wrote {first.save_animation(args.gif, seed=args.seed, every=2 if args.every is None else args.every)}")
     except (FileNotFoundError, ValueError, CheckpointError) as err:
         print(f"pgpe-eval: {type(err).__name__}: {err}", file=__import__("sys").stderr)
         raise SystemExit(1) from None

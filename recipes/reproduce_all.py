@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(ids) - set(recipes()))
     if unknown:
         p.error(f"unknown recipe ids {unknown}; known: {recipes()}")
+    if os.path.exists(a.out) and not os.path.isdir(a.out):  # before session 44: a traceback after the first recipe ran
+        p.error(f"--out {a.out}: a file, not a directory")
     rows, failed = [], []
     for rid in ids:
         out = os.path.abspath(os.path.join(a.out, rid))

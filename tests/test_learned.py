@@ -175,7 +175,8 @@ def test_the_console_scripts_bad_arguments_are_refused_before_any_work(point_run
                       (["--seed", "-1"], "argument --seed: must be ≥ 0, got -1"),
                       (["--episodes", "0"], "argument --episodes: must be ≥ 1, got 0"),
                       (["--trial", "-1"], "argument --trial: must be ≥ 0, got -1"),
-                      (["--episodes", "two"], "argument --episodes: expected an integer, got 'two'")):
+                      (["--episodes", "two"], "argument --episodes: expected an integer, got 'two'"),
+                      (["--every", "3"], "--every sets the GIF's frame stride: it needs --gif PATH")):  # ignored before session 44
         with pytest.raises(SystemExit) as stop:
             main([point_run, *argv])
         captured = capsys.readouterr()

@@ -84,3 +84,15 @@ def test_a_recipe_rerun_into_its_own_out_dir_regenerates_its_method_runs(tmp_pat
     with pytest.raises(RunDirectoryError):
         start_over(str(held))
     assert (held / "keep.txt").exists()
+
+
+def test_an_out_that_is_a_file_is_refused_before_any_recipe_runs(tmp_path, capsys):
+    """Before session 44 the first recipe ran, then a FileExistsError traceback (an outside probe)."""
+    import pytest
+
+    mod = _module()
+    out = tmp_path / "afile"
+    out.write_text("")
+    with pytest.raises(SystemExit) as stop:
+        mod.main(["--quick", "--only", "fig4_7", "--out", str(out)])
+    assert stop.value.code == 2 and f"--out {out}: a file, not a directory" in capsys.readouterr().err
