@@ -146,12 +146,35 @@ class EpisodeTaskCollection:
     def param_dim(self) -> int:
         return self.policy.param_dim
 
+    def _guard(self, it: int, what: str, fn):
+        """``fn()``, with a worker process of TorchRL's multi-process collector that died (killed,
+        out of memory) reported as :class:`~pgpe_rl.collectors.WorkerDiedError` naming the iteration
+        and how to go on. These collectors are not rerun (``collector.retries`` applies to the
+        thesis' tasks' workers, docs/scaling_out.md); before session 44 the run stopped with
+        TorchRL's "At least one process failed" only (an outside probe)."""
+        try:
+            return fn()
+        except RuntimeError as err:
+            if "process failed" not in str(err) and "exited" not in str(err):
+                raise
+            from pgpe_rl.collectors import WorkerDiedError
+
+            raise WorkerDiedError(
+                f"a worker of the {what} of iteration {it} died ({err}); env=gym's and env=torchrl's collection by "
+                "TorchRL's collectors is not rerun on fresh workers (collector.retries applies to the thesis' tasks): "
+                "the last checkpoint holds whole iterations, and pgpe-train resume=<run dir> goes on from it, bit for bit"
+            ) from err
+
     def collect(self, theta: torch.Tensor, it: int, *, eta: torch.Tensor, tau: torch.Tensor):
         """One episode per θ ``[M, N, d]`` of iteration ``it``; adds its states to the normaliser's
         running statistics (the map applied changes only at :meth:`refresh`)."""
         c = self.cfg
-        self.train.set_seed(_env_seed(c.seed, "env", it))
-        return self.train.collect(theta, gamma=c.env.gamma, iteration=it, eta=eta, tau=tau)
+
+        def run():
+            self.train.set_seed(_env_seed(c.seed, "env", it))
+            return self.train.collect(theta, gamma=c.env.gamma, iteration=it, eta=eta, tau=tau)
+
+        return self._guard(it, "collection", run)
 
     def collect_gaussian(self, mu: torch.Tensor, sigma: torch.Tensor, it: int, generator: torch.Generator):
         """The REINFORCE family's N episodes per trial of iteration ``it`` under (M ``[M, ℓ, k]``,
@@ -160,8 +183,12 @@ class EpisodeTaskCollection:
         c = self.cfg
         theta = mu.detach().flatten(-2).unsqueeze(-2).expand(self.m, self.n, -1)
         self.policy.set_noise(sigma.detach().repeat_interleave(self.n, 0), generator)
-        self.train.set_seed(_env_seed(c.seed, "env", it))
-        return self.train.collect(theta, gamma=c.env.gamma, iteration=it, gaussian=(mu.detach(), sigma.detach()))
+
+        def run():
+            self.train.set_seed(_env_seed(c.seed, "env", it))
+            return self.train.collect(theta, gamma=c.env.gamma, iteration=it, gaussian=(mu.detach(), sigma.detach()))
+
+        return self._guard(it, "collection", run)
 
     def evaluate(self, both: torch.Tensor, it: int, sigma: torch.Tensor | None = None,
                  generator: torch.Generator | None = None) -> torch.Tensor:
@@ -172,13 +199,14 @@ class EpisodeTaskCollection:
         c = self.cfg
         out = []
         for r, start in enumerate(range(0, both.shape[-2], self.round)):
-            self.eval.set_seed(_env_seed(c.seed, f"eval_env/{r}", it))
+            self._guard(it, "evaluation", lambda r=r: self.eval.set_seed(_env_seed(c.seed, f"eval_env/{r}", it)))
             part = both[..., start : start + self.round, :]
             if sigma is not None:  # σ where the episode's index is below E, 0 (the mean action) after
                 noisy = (torch.arange(start, start + part.shape[-2]) < self.e).to(sigma.dtype)
                 slot_sigma = sigma.detach().unsqueeze(-2) * noisy.unsqueeze(-1)  # [M, c, k]
                 self.eval_policy.set_noise(slot_sigma.reshape(-1, sigma.shape[-1]), generator)
-            out.append(self.eval.collect(part, gamma=c.env.gamma, iteration=it, update_normalizer=False).returns)
+            out.append(self._guard(it, "evaluation", lambda part=part: self.eval.collect(part, gamma=c.env.gamma, iteration=it,
+                                                                                          update_normalizer=False)).returns)
         return torch.cat(out, -1)
 
     def refresh(self) -> torch.Tensor | None:

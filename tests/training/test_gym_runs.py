@@ -459,3 +459,29 @@ def test_the_episode_envs_store_no_trajectories_by_default_and_the_same_rho(tmp_
     for k in full.params:
         assert torch.equal(lean.params[k], full.params[k]), k
     assert compose_cfg("env=mountain_car").store.keep_trajectories is True
+
+
+def test_a_dead_torchrl_collector_worker_is_reported_as_worker_died_naming_the_iteration():
+    """env=gym/env=torchrl with collector.workers=K collect through TorchRL's multi-process
+    collector, which does not rerun a collection whose worker died: before session 44 the run
+    stopped with TorchRL's "At least one process failed" only (an outside probe killed one with
+    SIGKILL). It is now a WorkerDiedError naming the iteration, what it was doing, and that the
+    last checkpoint resumes the run; another RuntimeError passes through unchanged."""
+    from pgpe_rl.collectors import WorkerDiedError
+    from pgpe_rl.trainers.episode_task import EpisodeTaskCollection
+
+    task = EpisodeTaskCollection.__new__(EpisodeTaskCollection)  # _guard reads nothing of the instance
+
+    def dead():
+        raise RuntimeError("At least one process failed: worker 1 (exit code -9). Check for more infos in the log.")
+
+    with pytest.raises(WorkerDiedError, match=r"a worker of the evaluation of iteration 4 died \(At least one process failed: "
+                                              r"worker 1 \(exit code -9\).*pgpe-train resume=<run dir> goes on from it"):
+        task._guard(4, "evaluation", dead)
+
+    def other():
+        raise RuntimeError("shape mismatch")
+
+    with pytest.raises(RuntimeError, match="^shape mismatch$"):
+        task._guard(4, "collection", other)
+    assert task._guard(4, "collection", lambda: 7) == 7
