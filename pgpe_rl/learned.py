@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from pgpe_rl.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from pgpe_rl.estimators._checks import check_finite
 
 __all__ = ["LearnedPolicy", "can_render", "load_policy", "policy_from_state", "main"]
 
@@ -81,10 +82,8 @@ class LearnedPolicy:
         rows = obs.reshape(1, -1) if single else obs
         if rows.ndim != 2 or (self.obs_dim is not None and rows.shape[-1] != self.obs_dim):
             raise ValueError(f"observation must be [o] or [B, o] with o = {self.obs_dim}; got {tuple(obs.shape)}")
-        if rows.is_floating_point() and not bool(torch.isfinite(rows).all()):
-            bad = (~torch.isfinite(rows)).nonzero()[0].tolist()
-            raise ValueError(f"observation is not finite at [row, coordinate] {bad}: {rows[bad[0], bad[1]].item()} "
-                             "(a linear policy would act on it with a NaN or ±inf action)")
+        if rows.is_floating_point():  # a linear policy would act on a NaN or ±inf with one
+            check_finite("observation [row, coordinate]", rows)
         index = torch.zeros(rows.shape[0], dtype=torch.int64)  # every row is the one episode's
         action = self.policy.act(rows, index)["action"]
         action = action[0] if single else action

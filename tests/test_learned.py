@@ -79,7 +79,7 @@ def test_a_checkpoint_file_and_bad_arguments(point_run, tmp_path):
         with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*32\)"):
             policy.evaluate(episodes=1, seed=seed)
     assert policy.evaluate(episodes=1, seed=2**32 - 1, horizon=1).shape == (1,)
-    with pytest.raises(ValueError, match=r"observation is not finite at \[row, coordinate\] \[0, 0\]: nan"):
+    with pytest.raises(ValueError, match=r"observation \[row, coordinate\] contains a non-finite value nan at index \(0, 0\)"):
         policy(np.array([np.nan] * policy.obs_dim))
 
 

@@ -52,16 +52,13 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 from pgpe_rl._io import atomic_torch_save
 from pgpe_rl.checkpoint import content_digest
 from pgpe_rl.data.window import IterationWindowWriter, WindowSampler
+from pgpe_rl.estimators._checks import check_finite
 
 __all__ = ["EpisodeStore", "StoreCorruptError", "StoreSchemaError"]
 
 _FORMAT = "pgpe_rl.EpisodeStore"
 _VERSION = 2  # 2: nested keys (the trajectory), schema as a list; 1 had flat keys only
 _CHECKSUM = "checksum"  # a saved file's digest of its content (not part of state_dict)
-# every entry a saved file may hold: an unknown one is damage (a flipped byte in the key "checksum"
-# would otherwise pass as a file from before the checksum)
-_FILE_KEYS = frozenset({"format", "version", "window", "theta_key", "iteration_key", "theta_dim", "batch_shape",
-                        "schema", "groups", "nested_batch_dims", "data", "rng", _CHECKSUM})
 
 
 def _check_finite_records(records: TensorDictBase, where: str) -> None:
@@ -69,19 +66,16 @@ def _check_finite_records(records: TensorDictBase, where: str) -> None:
     steps) is NaN or ±inf: before session 44 the store took it and every loss over the window
     then raised until it left the window. The store is unchanged."""
     for key, value in records.items():
-        if is_tensor_collection(value) or not value.is_floating_point():
-            continue
-        bad = ~torch.isfinite(value)
-        if bool(bad.any()):
-            idx = [int(i) for i in bad.nonzero()[0]]
-            raise ValueError(f"{where}: the records' {key!r} is not finite at index {idx} (shape {tuple(value.shape)}): "
-                             f"{value[tuple(idx)].item()}; the store keeps only finite records (a loss over the window "
-                             "could not use it)")
+        if not is_tensor_collection(value) and value.is_floating_point():
+            check_finite(f"{where}: the records' {key!r} (the store keeps only finite records)", value)
 
 
-def _check_file_digest(payload: dict, path: Path) -> None:
-    """A saved store file's content against its ``"checksum"`` (:meth:`EpisodeStore.save`)."""
-    unknown = sorted(str(k) for k in payload if k not in _FILE_KEYS)
+def _check_file_digest(payload: dict, path: Path, known: set[str]) -> None:
+    """A saved store file's content against its ``"checksum"`` (:meth:`EpisodeStore.save`).
+    ``known``: the entries a file may hold (:meth:`EpisodeStore._header`'s, the data, the RNG and
+    the checksum); an unknown one is damage (a flipped byte in the key "checksum" would otherwise
+    pass as a file from before the checksum)."""
+    unknown = sorted(str(k) for k in payload if k not in known)
     if unknown:
         raise StoreCorruptError(f"{path}: corrupt store file: unknown entries {unknown}")
     stored = payload.pop(_CHECKSUM, None)
@@ -574,7 +568,8 @@ class EpisodeStore(TensorDictReplayBuffer):
                 f"{type(err).__name__}: {err}"
             ) from err
         if isinstance(payload, dict) and payload.get("format") == _FORMAT and payload.get("version") == _VERSION:
-            _check_file_digest(payload, path)  # (another version: load_state_dict says which)
+            known = {*self._header(), "data", "rng", _CHECKSUM}
+            _check_file_digest(payload, path, known)  # (another version: load_state_dict says which)
         self.load_state_dict(payload, where=str(path))
 
     def load_state_dict(self, payload: dict, where: str = "state_dict") -> None:

@@ -198,13 +198,16 @@ def recipe_main(experiment_id: str, schema: type, run: Callable[[DictConfig, str
 
 
 def check_train_overrides(field: str, own: Sequence[str], extra: Sequence[str],
-                          compose: Callable[[list[str]], DictConfig]) -> None:
+                          compose: Callable[[list[str]], DictConfig]) -> DictConfig:
     """A recipe's pass-through training overrides ``extra`` (its ``field``: ``overrides``,
     ``train_overrides``) before anything runs: each must be a Hydra override of a key the recipe
     does not set itself (``own``, the overrides it passes; ``trials=5`` there trained 5 trials
     while the recipe's standard errors and titles used its own 2), and the composed config must
     validate (before session 44 a bad value failed after the output directory existed, as a
     traceback; an outside probe).
+
+    Returns:
+        The composed training config (``own`` then ``extra``).
 
     Raises:
         ValueError: naming ``field`` and the key.
@@ -224,9 +227,11 @@ def check_train_overrides(field: str, own: Sequence[str], extra: Sequence[str],
         raise ValueError(f"{field}={list(extra)!r}: {', '.join(clash)} is set by the recipe itself (from its own keys, "
                          "e.g. trials, episodes, iterations, methods, seed); set the recipe's key instead")
     try:
-        validate(compose([*own, *extra]))
+        composed = compose([*own, *extra])
+        validate(composed)
     except Exception as err:  # ConfigError, or Hydra's composition error for a key the config lacks
         raise ValueError(f"{field}={list(extra)!r}: {type(err).__name__}: {err}") from None
+    return composed
 
 
 def start_over(run_dir: str) -> None:

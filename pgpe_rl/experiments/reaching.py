@@ -129,13 +129,12 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"reach_radius={cfg.reach_radius!r}: must be > 0 [m]")
     if len(set(cfg.methods)) != len(cfg.methods):
         raise ValueError(f"methods={list(cfg.methods)!r}: a method is named twice (each trains into runs/<method>)")
-    if cfg.train_overrides:
-        size = scaled(cfg)
-        check_train_overrides("train_overrides", _own_overrides(cfg, size, cfg.methods[0], "OUT", size["iterations"],
-                              size["eval_every"]), cfg.train_overrides, compose_train_config)
+    size = scaled(cfg)
+    first = check_train_overrides("train_overrides", _own_overrides(cfg, size, cfg.methods[0], "OUT", size["iterations"],
+                                  size["eval_every"]), cfg.train_overrides, compose_train_config)
     if cfg.quick:  # the smoke sizes replace film_steps and trace_iterations
         return
-    horizon = int(compose_train_config([f"env={cfg.env}", *cfg.train_overrides]).env.horizon)
+    horizon = int(first.env.horizon)
     bad = [s for s in cfg.film_steps if not 0 <= s <= horizon]
     if bad:
         raise ValueError(f"film_steps={list(cfg.film_steps)!r}: {bad} outside the episode's steps 0..{horizon}")

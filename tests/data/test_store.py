@@ -705,8 +705,8 @@ def test_a_non_finite_record_is_refused_and_changes_nothing(how, key, value):
     before = store.read()
     bad = records(1, batch=(2,))
     bad.get(key)[1, 2] = value  # trial 1, episode 2
-    where = r"\[1, 2" if how == "add" else r"\[2, 1"  # extend takes records first, [N, *B]
-    with pytest.raises(ValueError, match=rf"{how}: the records' '{key}' is not finite at index {where}"):
+    where = r"\(1, 2" if how == "add" else r"\(2, 1"  # extend takes records first, [N, *B]
+    with pytest.raises(ValueError, match=rf"{how}: the records' '{key}' .* non-finite value .* at index {where}"):
         store.add(bad) if how == "add" else store.extend(bad.movedim(-1, 0))
     assert_equal(store.read(), before)
     assert store.iterations == [0]
